@@ -1,0 +1,5 @@
+"""scalablemap.model: the ScalableMap network in plain PyTorch (see model/README in docs)."""
+
+from scalablemap.model.config import ModelConfig, PRESETS, get_preset
+
+__all__ = ["ModelConfig", "PRESETS", "get_preset"]

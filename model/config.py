@@ -1,0 +1,224 @@
+"""Model configuration: one frozen dataclass, presets as plain named functions.
+
+Frame: nuScenes ego frame (x forward, y left, z up, metres). The BEV grid has H rows along x (row 0 at
+x_range[0], the rear) and W columns along y (column 0 at y_range[0], the right side). Normalised point
+coordinates are u = (x - x0) / (x1 - x0), v = (y - y0) / (y1 - y0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+from scalablemap.geometry import CAMERA_ORDER, CLASSES
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    cls: float = 2.0  # sigmoid focal classification
+    pts: float = 5.0  # L1 on vertices (+ added-vertex edge distance), normalised coordinates
+    dir: float = 0.005  # edge-direction cosine, metres
+    angle: float = 0.005  # angle between consecutive edges, normalised coordinates
+    drivable: float = 5.0  # drivable-area focal loss
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    cls: float = 2.0  # focal class cost
+    pts: float = 5.0  # ordered L1 point cost (sum over points and coordinates, normalised)
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 6e-4
+    weight_decay: float = 0.01
+    backbone_lr_mult: float = 0.1
+    grad_clip: float = 35.0
+    warmup_iters: int = 500
+    warmup_ratio: float = 1.0 / 3.0
+    min_lr_ratio: float = 1e-3
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str
+    # --- frame and grid ---
+    x_range: tuple[float, float] = (-60.0, 60.0)
+    y_range: tuple[float, float] = (-15.0, 15.0)
+    z_range: tuple[float, float] = (-1.16, 2.84)  # pillar anchor span (ego z), anchors at fractions (k+0.5)/n
+    num_z_anchors: int = 4
+    bev_size: tuple[int, int] = (200, 100)  # (H along x, W along y)
+    classes: tuple[str, ...] = CLASSES
+    cameras: tuple[str, ...] = CAMERA_ORDER
+    # --- input ---
+    image_size: tuple[int, int] = (450, 800)  # (H, W) every camera is resized to
+    pad_multiple: int = 32  # bottom/right zero padding (after normalisation) to a multiple of this
+    # --- backbone / neck ---
+    backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50
+    backbone_width: int = 64  # stem width; 64 = torchvision
+    backbone_out_stage: int = 4  # 4 = C5 (stride 32), 3 = C4 (stride 16)
+    frozen_stages: int = 1  # 1 freezes the stem and layer1
+    freeze_bn: bool = True
+    # --- transformer sizes ---
+    embed_dims: int = 256
+    ffn_dims: int = 512
+    num_heads: int = 8
+    dropout: float = 0.1
+    num_encoder_layers: int = 1
+    sca_points: int = 8  # per head, split evenly over the z anchors
+    bev_sa_points: int = 4
+    dec_points: int = 4
+    # --- instance-aware branch ---
+    mlp_topview: int = 1250  # per camera top-view tokens; 6 * mlp_topview -> H * W
+    # --- decoder ---
+    num_instances: int = 50
+    points_schedule: tuple[int, ...] = (3, 5, 9, 17, 17, 17)
+    head_offset: str = "double"  # "double" = official (quirk Q2), "single" = MapTR style
+    # --- ablation switches (paper Table 3) ---
+    use_hsmr: bool = True  # hierarchical sparse map representation GT (else uniform sampling)
+    use_sqg: bool = True  # structural query generation + dynamic query insertion (else fixed density)
+    use_sgff: bool = True  # structure-guided feature fusion (else position-aware BEV only)
+    # --- targets / loss ---
+    rdp_eps: float = 0.05
+    legacy_inside_test: bool = False  # quirk Q1, ablation only
+    loss_weights: LossWeights = field(default_factory=LossWeights)
+    cost_weights: CostWeights = field(default_factory=CostWeights)
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    # --- post-processing ---
+    score_threshold: float = 0.1
+    max_dets: int = 50
+    # --- optimisation ---
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self):
+        sched = self.points_schedule
+        if not sched:
+            raise ValueError("points_schedule must not be empty")
+        for a, b in zip(sched, sched[1:]):
+            if b not in (a, 2 * a - 1):
+                raise ValueError(f"points_schedule step {a} -> {b} must keep P or go to 2P - 1")
+        if self.sca_points % self.num_z_anchors:
+            raise ValueError("sca_points must be a multiple of num_z_anchors")
+        if self.embed_dims % self.num_heads:
+            raise ValueError("embed_dims must be divisible by num_heads")
+        if self.backbone not in ("resnet18", "resnet34", "resnet50"):
+            raise ValueError(f"unknown backbone {self.backbone!r}")
+        if self.backbone_out_stage not in (3, 4):
+            raise ValueError("backbone_out_stage must be 3 (C4) or 4 (C5)")
+
+    # ---- derived sizes ----
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    @property
+    def num_points(self) -> int:
+        """GT / final-layer vertex count."""
+        return self.points_schedule[-1]
+
+    @property
+    def effective_schedule(self) -> tuple[int, ...]:
+        """The schedule actually run: without SQG&DQI every layer uses the final density."""
+        if self.use_sqg:
+            return self.points_schedule
+        return (self.points_schedule[-1],) * len(self.points_schedule)
+
+    @property
+    def num_decoder_layers(self) -> int:
+        return len(self.points_schedule)
+
+    @property
+    def padded_size(self) -> tuple[int, int]:
+        m = self.pad_multiple
+        h, w = self.image_size
+        return (-(-h // m) * m, -(-w // m) * m)
+
+    @property
+    def stride(self) -> int:
+        return 32 if self.backbone_out_stage == 4 else 16
+
+    @property
+    def feat_size(self) -> tuple[int, int]:
+        h, w = self.padded_size
+        return (h // self.stride, w // self.stride)
+
+    # ---- (de)serialisation ----
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys {unknown}")
+        sub = {"loss_weights": LossWeights, "cost_weights": CostWeights, "optim": OptimConfig}
+        for k, typ in sub.items():
+            if k in d and isinstance(d[k], dict):
+                d[k] = typ(**d[k])
+        for f in dataclasses.fields(cls):
+            if f.name in d and isinstance(d[f.name], list):
+                d[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in d[f.name])
+        return cls(**d)
+
+    def replace(self, **kw) -> "ModelConfig":
+        return dataclasses.replace(self, **kw)
+
+
+# ------------------------------------------------------------------ presets
+
+
+def paper_r50_long() -> ModelConfig:
+    """The paper's long-range setting: x in [-60, 60], y in [-15, 15], BEV 200x100, input 480x800 (padded)."""
+    return ModelConfig(name="paper-r50-long")
+
+
+def paper_r50_regular() -> ModelConfig:
+    """The regular range x in [-30, 30]: BEV 200x100 cells of 0.3 x 0.3 m."""
+    return ModelConfig(name="paper-r50-regular", x_range=(-30.0, 30.0))
+
+
+def nano() -> ModelConfig:
+    """Small enough to train on a 2-core CPU in about an hour on the synthetic data (long range)."""
+    return ModelConfig(
+        name="nano",
+        bev_size=(80, 20),  # 1.5 m x 1.5 m cells over 120 m x 30 m
+        image_size=(180, 320),
+        backbone="resnet18",
+        backbone_width=32,
+        backbone_out_stage=3,  # C4, stride 16 -> 12 x 20 features
+        frozen_stages=0,
+        freeze_bn=False,
+        embed_dims=64,
+        ffn_dims=128,
+        num_heads=4,
+        dropout=0.0,
+        mlp_topview=200,
+        num_instances=30,
+        optim=OptimConfig(lr=1e-3, backbone_lr_mult=1.0, warmup_iters=100),
+    )
+
+
+PRESETS = {
+    "paper-r50-long": paper_r50_long,
+    "paper-r50-regular": paper_r50_regular,
+    "nano": nano,
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}") from None
+
+
+def ablation(cfg: ModelConfig, *, hsmr: bool = True, sqg: bool = True, sgff: bool = True) -> ModelConfig:
+    """Switch the three ablated components of the paper's Table 3 on or off."""
+    return cfg.replace(use_hsmr=hsmr, use_sqg=sqg, use_sgff=sgff, name=f"{cfg.name}+abl")

@@ -1,0 +1,73 @@
+"""The `scalablemap` command line: one entry point, lazily imported subcommands.
+
+Each subcommand lives in its own module exposing `add_arguments(parser)` and `main(args) -> int`.
+Only the chosen subcommand's module is imported, so torch-free commands (`label`, `render`, eval of a
+prediction file) work with the base install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "serve": ("scalablemap.service.cli", "run the HTTP inference service"),
+    "info": ("scalablemap.model.info", "model summary of a preset (and checkpoint)"),
+    "synth": ("scalablemap.data.synth_cli", "generate synthetic surround-view scenes"),
+    "convert-nuscenes": ("scalablemap.data.nuscenes", "convert nuScenes + map expansion to a manifest"),
+    "train": ("scalablemap.training.cli", "train a preset on a manifest dataset"),
+    "eval": ("scalablemap.evaluation.cli", "chamfer-distance AP (MapTR protocol)"),
+    "label": ("scalablemap.client.label", "label a manifest through one or more servers"),
+    "render": ("scalablemap.client.render_cli", "draw a prediction (BEV, cameras, ground truth) to PNG"),
+    "bench": ("scalablemap.bench.cli", "benchmarks: model speed and HTTP serving"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="scalablemap",
+        description="ScalableMap Serve. All coordinates: nuScenes ego frame (x forward, y left, z up, metres, "
+        "origin at the rear axle on the ground).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="commands:\n" + "\n".join(f"  {k:18s}{v[1]}" for k, v in COMMANDS.items()),
+    )
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("command", nargs="?", help="one of the commands below")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = _top_parser()
+    if not argv or argv[0] in ("-h", "--help"):
+        top.print_help()
+        return 0
+    if argv[0] == "--version":
+        from scalablemap import __version__
+
+        print(__version__)
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
+    module_name, help_text = COMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:  # an optional extra is missing
+        print(
+            f"scalablemap {name}: cannot import {module_name} ({e}). "
+            f"Install the extra it needs, e.g. pip install 'scalablemap-serve[serve]'.",
+            file=sys.stderr,
+        )
+        return 2
+    parser = argparse.ArgumentParser(prog=f"scalablemap {name}", description=help_text)
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    rc = module.main(args)
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
