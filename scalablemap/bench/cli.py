@@ -1,0 +1,69 @@
+"""`scalablemap bench model|serve`: benchmarks. Numbers are medians after warm-up; compare ratios within a run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="what", required=True)
+    m = sub.add_parser("model", help="model forward latency per stage")
+    m.add_argument("--preset", action="append", help="preset (repeatable); default: every preset")
+    m.add_argument("--batch-size", type=int, action="append", help="batch size (repeatable); default 1")
+    m.add_argument("--device", default="cpu")
+    m.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], default="float32")
+    m.add_argument("--compile", action="store_true", help="torch.compile the stages")
+    m.add_argument("--repeats", type=int, default=10)
+    m.add_argument("--warmup", type=int, default=2)
+    m.add_argument("--checkpoint", help="load weights (and preset) from a checkpoint")
+    m.add_argument("--json", help="write the results here")
+
+    s = sub.add_parser("serve", help="HTTP latency/throughput against a real server")
+    s.add_argument("--preset")
+    s.add_argument("--checkpoint")
+    s.add_argument("--concurrency", type=int, nargs="+", default=[1, 8])
+    s.add_argument("--max-batch-size", type=int, default=8, help="the batched setting")
+    s.add_argument("--max-wait-ms", type=float, default=10.0)
+    s.add_argument("--requests-per-worker", type=int, default=6)
+    s.add_argument("--open-loop", type=float, nargs="*", default=[], metavar="RATE",
+                   help="also run open-loop Poisson arrivals at these rates (requests/s), batched setting")
+    s.add_argument("--open-loop-duration", type=float, default=20.0)
+    s.add_argument("--model-repeats", type=int, default=10)
+    s.add_argument("--workdir", help="where to keep the sample and server logs")
+    s.add_argument("--json", help="write the results here")
+
+
+def main(args) -> int:
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    if args.what == "model":
+        from scalablemap.bench.model_bench import bench_model, format_table
+        from scalablemap.model.config import PRESETS
+
+        presets = args.preset or list(PRESETS)
+        sizes = args.batch_size or [1]
+        results = []
+        for p in presets:
+            for b in sizes:
+                log(f"bench model {p} batch {b} on {args.device} ({args.dtype})...")
+                results.append(bench_model(p, b, args.device, args.repeats, args.warmup, args.dtype, args.compile,
+                                           args.checkpoint))
+        print(format_table(results))
+        print("stages: backbone (+FPN), position-aware encoder, instance branch + SGFF fusion, decoder + heads, "
+              "post-processing; medians in ms")
+        out = {"results": results}
+    else:
+        from scalablemap.bench.serve_bench import bench_serve
+
+        out = bench_serve(args.preset, args.checkpoint, tuple(args.concurrency), args.max_batch_size,
+                          args.max_wait_ms, args.requests_per_worker, open_loop_rates=tuple(args.open_loop),
+                          open_loop_duration=args.open_loop_duration, model_repeats=args.model_repeats,
+                          workdir=args.workdir, log=log)
+        print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain")}, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0

@@ -1,0 +1,163 @@
+"""`scalablemap bench serve`: the real server, driven over HTTP from a separate process.
+
+One run measures, in this order and on the same machine:
+  1. the bare model forward at batch 1 (preprocessed tensors -> post-processed elements), in this process;
+  2. the server with max_batch_size 1, closed loop at each concurrency;
+  3. the server with the batched setting, closed loop at each concurrency (and open loop, if asked);
+  4. the bare model forward again (the two medians are pooled, to cancel slow drift of a shared machine).
+Requests are six 1600x900 JPEGs of a synthetic sample plus its calibration.
+
+    overhead_ratio = median HTTP latency at concurrency 1 (max_batch_size 1) / median model forward at batch 1
+    batching_gain  = samples/s at concurrency 8 batched / samples/s at concurrency 8 with max_batch_size 1
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional
+
+import httpx
+import numpy as np
+
+from scalablemap.bench.stats import machine_info
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_sample(out_dir: Path, seed: int = 0) -> Path:
+    """One synthetic long-range sample with 1600x900 JPEGs, written by `scalablemap synth`."""
+    if not (out_dir / "manifest.jsonl").exists():
+        subprocess.run(
+            [sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(out_dir), "--samples", "1",
+             "--seed", str(seed), "--workers", "1"],
+            check=True, stdout=subprocess.DEVNULL,
+        )
+    return out_dir
+
+
+class Server:
+    """A `scalablemap serve` subprocess on a free loopback port."""
+
+    def __init__(self, args: list[str], env: Optional[dict] = None, log_path: Optional[Path] = None):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = open(log_path, "w") if log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "scalablemap.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+             *args],
+            env={**os.environ, **(env or {})}, stdout=self.log, stderr=subprocess.STDOUT,
+        )
+
+    def wait_ready(self, timeout: float = 600.0) -> None:
+        t_end = time.time() + timeout
+        while time.time() < t_end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode} before it was ready")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2.0).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        raise TimeoutError("server did not become ready")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        if self.log is not subprocess.DEVNULL:
+            self.log.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def drive(url: str, sample: Path, mode: str, concurrency: int = 1, requests: int = 20, duration: float = 60.0,
+          rate: float = 1.0, warmup: int = 2) -> dict:
+    cmd = [sys.executable, "-m", "scalablemap.bench.loadgen", "--url", url + "/v1/predict", "--sample", str(sample),
+           "--mode", mode, "--concurrency", str(concurrency), "--requests", str(requests),
+           "--duration", str(duration), "--rate", str(rate), "--warmup", str(warmup)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout)
+
+
+def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, concurrency=(1, 8),
+                batched_max_batch_size: int = 8, max_wait_ms: float = 10.0, requests_per_worker: int = 6,
+                min_requests: int = 12, open_loop_rates=(), open_loop_duration: float = 20.0,
+                model_repeats: int = 10, workdir: Optional[str] = None, log=print) -> dict:
+    from scalablemap.bench.model_bench import bench_model
+    from scalablemap.model.checkpoint import default_checkpoint_path
+
+    tmp = Path(workdir or tempfile.mkdtemp(prefix="smbench-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    sample = make_sample(tmp / "sample")
+    server_args: list[str] = []
+    if preset:
+        server_args += ["--preset", preset]
+    if checkpoint:
+        server_args += ["--checkpoint", checkpoint]
+    ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
+    ckpt = str(ckpt) if ckpt else None
+
+    def model_forward():
+        r = bench_model(preset or "nano", 1, "cpu", repeats=model_repeats, warmup=2,
+                        checkpoint=ckpt)
+        log(f"model forward batch 1: p50 {r['latency_ms']['p50']:.1f} ms")
+        return r
+
+    fwd_before = model_forward()
+    settings = {"max_batch_size_1": 1, "batched": batched_max_batch_size}
+    results: dict = {}
+    for name, mbs in settings.items():
+        res = {}
+        with Server(server_args + ["--max-batch-size", str(mbs), "--max-wait-ms", str(max_wait_ms)],
+                    log_path=tmp / f"server-{name}.log") as srv:
+            srv.wait_ready()
+            for c in concurrency:
+                n = max(min_requests, requests_per_worker * c)
+                r = drive(srv.url, sample, "closed", concurrency=c, requests=n, warmup=max(2, c))
+                log(f"{name:18s} concurrency {c:3d}: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} ms  "
+                    f"{r['samples_per_s']:6.2f} samples/s  status {r['status']}")
+                res[str(c)] = r
+            if name == "batched":
+                for rate in open_loop_rates:
+                    r = drive(srv.url, sample, "open", rate=rate, duration=open_loop_duration)
+                    log(f"{name:18s} open loop {rate:5.2f}/s: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} "
+                        f"ms  p99 {r['latency_ms'].get('p99', float('nan')):8.1f} ms")
+                    res[f"open@{rate}"] = r
+        results[name] = res
+    fwd_after = model_forward()
+
+    fwd_p50 = float(np.median([fwd_before["latency_ms"]["p50"], fwd_after["latency_ms"]["p50"]]))
+    http_c1 = results["max_batch_size_1"].get("1", {}).get("latency_ms", {}).get("p50")
+    c_hi = str(8 if 8 in concurrency else max(concurrency))
+    sps_b = results["batched"].get(c_hi, {}).get("samples_per_s")
+    sps_1 = results["max_batch_size_1"].get(c_hi, {}).get("samples_per_s")
+    return {
+        "preset": preset or "nano",
+        "checkpoint": ckpt,
+        "machine": machine_info("cpu"),
+        "model_forward_ms": {"before": fwd_before["latency_ms"], "after": fwd_after["latency_ms"], "p50": fwd_p50},
+        "settings": {k: {"max_batch_size": v, "max_wait_ms": max_wait_ms} for k, v in settings.items()},
+        "results": results,
+        "overhead_ratio": (http_c1 / fwd_p50) if http_c1 else None,
+        "batching_gain": (sps_b / sps_1) if sps_b and sps_1 else None,
+        "batching_gain_concurrency": int(c_hi),
+    }

@@ -1,0 +1,308 @@
+"""The training loop: AdamW with a backbone learning-rate multiplier, warm-up + cosine decay, gradient clipping,
+bf16 autocast on CUDA, photometric augmentation, periodic safetensors checkpoints with exact resume, a JSONL
+metrics log and a loss-curve PNG.
+
+Determinism: on CPU, a run with a given seed is reproducible, and a run resumed from a checkpoint reaches the same
+weights as an uninterrupted one. The data order of epoch e is a permutation drawn from (seed, e); augmentation is
+a function of (seed, epoch, sample index); the dropout RNG is saved in the training state.
+
+Output folder layout:
+    model_last.safetensors (+ .json)    the latest weights, loadable by `scalablemap serve --checkpoint`
+    model_final.safetensors (+ .json)   written when the run completes
+    train_state.safetensors             optimiser state, step, RNG (for --resume)
+    metrics.jsonl                       one line per logged step
+    loss_curve.png
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from scalablemap.model.config import ModelConfig
+from scalablemap.training.schedule import lr_factor
+
+STATE_FILE = "train_state.safetensors"
+LAST_MODEL = "model_last.safetensors"
+FINAL_MODEL = "model_final.safetensors"
+
+
+@dataclass
+class TrainOptions:
+    data: str
+    out: str
+    steps: Optional[int] = None
+    epochs: Optional[float] = None
+    batch_size: int = 2
+    resume: bool = False
+    device: str = "cpu"
+    seed: int = 0
+    workers: int = 0
+    ckpt_every: int = 200
+    log_every: int = 10
+    init: Optional[str] = None  # warm-start weights from a checkpoint (not a resume)
+    augment: bool = True
+    progress: bool = True
+    save_dtype: str = "float32"
+
+
+class _Collate:
+    """Collates dataset items and builds the HSMR targets (runs inside the loader workers)."""
+
+    def __init__(self, cfg: ModelConfig):
+        self.cfg = cfg
+
+    def __call__(self, items):
+        from scalablemap.model.targets import build_targets
+
+        images = torch.stack([it["images"] for it in items])
+        ego2img = torch.stack([it["ego2img"] for it in items])
+        targets = [build_targets(it["vectors"] or [], self.cfg) for it in items]
+        if all(it.get("drivable") is not None for it in items):
+            drivable = torch.stack([torch.as_tensor(it["drivable"]).long() for it in items])
+        else:
+            drivable = None
+        return images, ego2img, targets, drivable, [it["sample_id"] for it in items]
+
+
+def param_groups(model: torch.nn.Module, cfg: ModelConfig):
+    """Two AdamW groups: backbone (lr x backbone_lr_mult) and the rest. Frozen parameters are left out."""
+    backbone, rest = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (backbone if name.startswith("backbone.") else rest).append(p)
+    o = cfg.optim
+    groups = []
+    if backbone:
+        groups.append({"params": backbone, "lr": o.lr * o.backbone_lr_mult, "base_lr": o.lr * o.backbone_lr_mult,
+                       "name": "backbone"})
+    groups.append({"params": rest, "lr": o.lr, "base_lr": o.lr, "name": "rest"})
+    return groups
+
+
+def _move_targets(targets, device):
+    return [{k: (v.to(device) if torch.is_tensor(v) else v) for k, v in t.items()} for t in targets]
+
+
+# ------------------------------------------------------------------ training state (de)serialisation
+
+
+def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, extra: dict) -> None:
+    tensors = {}
+    opt_sd = optimizer.state_dict()
+    for pid, st in opt_sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"opt.{pid}.{k}"] = v.detach().cpu().contiguous()
+    tensors["rng.torch"] = torch.get_rng_state().contiguous()
+    groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]} for g in opt_sd["param_groups"]]
+    meta = {
+        "step": str(step),
+        "epoch_seed": str(epoch_seed),
+        "param_groups": json.dumps(groups),
+        "extra": json.dumps(extra),
+        "format": "scalablemap-train-state-v1",
+    }
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def load_train_state(path: Path, optimizer) -> tuple[int, dict]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+    if meta.get("format") != "scalablemap-train-state-v1":
+        raise ValueError(f"{path}: not a scalablemap training state file")
+    tensors = load_file(str(path))
+    state: dict[int, dict] = {}
+    for key, v in tensors.items():
+        if key.startswith("opt."):
+            _, pid, k = key.split(".", 2)
+            state.setdefault(int(pid), {})[k] = v
+    groups = json.loads(meta["param_groups"])
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+    torch.set_rng_state(tensors["rng.torch"])
+    return int(meta["step"]), json.loads(meta.get("extra", "{}"))
+
+
+# ------------------------------------------------------------------ loss curve
+
+
+def plot_loss_curve(metrics_path: Path, out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, losses, lrs = [], [], []
+    with open(metrics_path) as f:
+        for line in f:
+            rec = json.loads(line)
+            if "loss" in rec:
+                steps.append(rec["step"])
+                losses.append(rec["loss"])
+                lrs.append(rec["lr"])
+    if not steps:
+        return
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    ax.plot(steps, losses, lw=1.2, color="tab:blue")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("total loss", color="tab:blue")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(steps, lrs, lw=1.0, color="tab:orange")
+    ax2.set_ylabel("learning rate", color="tab:orange")
+    ax.set_title("ScalableMap training loss")
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ main loop
+
+
+def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
+    from scalablemap.data.dataset import MapDataset
+    from scalablemap.model.checkpoint import load_checkpoint, save_checkpoint
+    from scalablemap.model.network import build_model
+
+    device = torch.device(opts.device)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(opts.seed)
+
+    model, criterion, _ = build_model(cfg)
+    if opts.init:
+        init_model, _, _ = load_checkpoint(opts.init, cfg=cfg)
+        model.load_state_dict(init_model.state_dict())
+    model.to(device)
+    criterion.to(device) if isinstance(criterion, torch.nn.Module) else None
+
+    dataset = MapDataset(opts.data, cfg, augment=opts.augment, seed=opts.seed)
+    n = len(dataset)
+    if n == 0:
+        raise ValueError(f"{opts.data}: the dataset has no samples")
+    bs = min(opts.batch_size, n)
+    steps_per_epoch = max(n // bs, 1)
+    if opts.steps is not None:
+        total_steps = int(opts.steps)
+    elif opts.epochs is not None:
+        total_steps = int(math.ceil(opts.epochs * steps_per_epoch))
+    else:
+        raise ValueError("give --steps or --epochs")
+
+    optimizer = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    step = 0
+    state_path = out / STATE_FILE
+    if opts.resume and state_path.exists():
+        resumed, _ = load_checkpoint(out / LAST_MODEL, cfg=cfg)[0], None
+        model.load_state_dict(resumed.state_dict())
+        step, _extra = load_train_state(state_path, optimizer)
+        print(f"resumed from {out / LAST_MODEL} at step {step}", file=sys.stderr)
+    elif opts.resume:
+        print(f"--resume: no training state in {out}, starting from scratch", file=sys.stderr)
+
+    (out / "config.json").write_text(cfg.to_json())
+    metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w")
+    collate = _Collate(cfg)
+    use_amp = device.type == "cuda"
+    o = cfg.optim
+
+    pbar = None
+    if opts.progress:
+        from tqdm import tqdm
+
+        pbar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, file=sys.stderr)
+
+    t_window, n_window = time.perf_counter(), 0
+    last_loss = float("nan")
+    model.train()
+    while step < total_steps:
+        epoch, within = divmod(step, steps_per_epoch)
+        if hasattr(dataset, "set_epoch"):
+            dataset.set_epoch(epoch)
+        g = torch.Generator().manual_seed(opts.seed * 1_000_003 + epoch)
+        perm = torch.randperm(n, generator=g)[: steps_per_epoch * bs]
+        indices = perm[within * bs:].tolist()
+        loader = torch.utils.data.DataLoader(
+            torch.utils.data.Subset(dataset, indices),
+            batch_size=bs,
+            shuffle=False,
+            drop_last=True,
+            num_workers=opts.workers,
+            collate_fn=collate,
+            generator=torch.Generator().manual_seed(opts.seed + epoch),
+            persistent_workers=False,
+        )
+        for images, ego2img, targets, drivable, _ids in loader:
+            factor = lr_factor(step, total_steps, o.warmup_iters, o.warmup_ratio, o.min_lr_ratio)
+            for grp in optimizer.param_groups:
+                grp["lr"] = grp["base_lr"] * factor
+            images, ego2img = images.to(device, non_blocking=True), ego2img.to(device)
+            targets = _move_targets(targets, device)
+            drivable = drivable.to(device) if drivable is not None else None
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=use_amp):
+                outputs = model(images, ego2img)
+            outputs = _to_float(outputs)
+            loss, terms = criterion(outputs, targets, drivable)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
+            optimizer.step()
+            step += 1
+            n_window += images.shape[0]
+            last_loss = float(loss.detach())
+
+            if step % opts.log_every == 0 or step == total_steps or step == 1:
+                dt = time.perf_counter() - t_window
+                sps = n_window / dt if dt > 0 else 0.0
+                t_window, n_window = time.perf_counter(), 0
+                rec = {"step": step, "epoch": epoch, "loss": last_loss, "lr": optimizer.param_groups[-1]["lr"],
+                       "grad_norm": float(grad_norm), "samples_per_s": round(sps, 3),
+                       "terms": {k: round(float(v), 6) for k, v in terms.items()}}
+                metrics_f.write(json.dumps(rec) + "\n")
+                metrics_f.flush()
+                if pbar is not None:
+                    pbar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{rec['lr']:.2e}", sps=f"{sps:.2f}")
+            if pbar is not None:
+                pbar.update(1)
+            if step % opts.ckpt_every == 0 or step == total_steps:
+                save_checkpoint(out / LAST_MODEL, model, cfg, meta={"step": str(step)})
+                save_train_state(state_path, model, optimizer, step, opts.seed, {"total_steps": total_steps})
+                plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+            if step >= total_steps:
+                break
+    if pbar is not None:
+        pbar.close()
+    metrics_f.close()
+    dtype = torch.float16 if opts.save_dtype == "float16" else None
+    save_checkpoint(out / FINAL_MODEL, model, cfg, meta={"step": str(step), "seed": str(opts.seed)},
+                    **({"dtype": dtype} if dtype is not None else {}))
+    plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+    return {"steps": step, "final_loss": last_loss, "out": str(out)}
+
+
+def _to_float(outputs: dict) -> dict:
+    """Heads in fp32: cast autocast outputs back to float32 before the loss."""
+    def cast(v):
+        if torch.is_tensor(v):
+            return v.float()
+        if isinstance(v, list):
+            return [cast(x) for x in v]
+        if isinstance(v, dict):
+            return {k: cast(x) for k, x in v.items()}
+        return v
+    return cast(outputs)
