@@ -1,0 +1,170 @@
+"""`MapDataset`: a manifest dataset folder as a torch Dataset (ego frame: x forward, y left, z up, metres).
+
+Each item: {"images" (6, 3, Hp, Wp) float32 normalised, "ego2img" (6, 4, 4) float32 for the resized image,
+"vectors" list of {"category", "points" [[x, y], ...] ego metres, "closed"}, "drivable" (H, W) long in the
+BEV layout (row along x from x0, column along y from y0) or None, "sample_id"}.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from scalablemap.data.manifest import (
+    ManifestError,
+    drivable_png_to_bev,
+    load_dataset_info,
+    read_manifest,
+    sample_image_paths,
+    sample_mask_path,
+)
+from scalablemap.model.preprocess import preprocess_sample
+
+
+def load_image(path, target_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
+    """Decode an image to uint8 (H, W, 3) RGB. Returns (array, source size (W, H) of the file).
+
+    For JPEGs, PIL's `draft()` decodes at a reduced scale (1/2, 1/4, 1/8) when the target still gets at least
+    as many pixels; the caller passes the returned source size so the intrinsics stay right.
+    """
+    with Image.open(path) as im:
+        src = im.size  # (W, H)
+        if target_hw is not None and im.format == "JPEG":
+            im.draft("RGB", (int(target_hw[1]), int(target_hw[0])))
+        arr = np.asarray(im.convert("RGB"))
+    return arr, (int(src[0]), int(src[1]))
+
+
+# ---------------------------------------------------------------- photometric augmentation
+
+
+def _rgb_to_hsv(x: torch.Tensor) -> torch.Tensor:
+    """(3, H, W) RGB in [0, 1] -> HSV in [0, 1]."""
+    r, g, b = x[0], x[1], x[2]
+    maxc, _ = x.max(dim=0)
+    minc, _ = x.min(dim=0)
+    v = maxc
+    delta = maxc - minc
+    s = torch.where(maxc > 0, delta / maxc.clamp_min(1e-8), torch.zeros_like(maxc))
+    dc = delta.clamp_min(1e-8)
+    rc, gc, bc = (maxc - r) / dc, (maxc - g) / dc, (maxc - b) / dc
+    h = torch.where(maxc == r, bc - gc, torch.where(maxc == g, 2.0 + rc - bc, 4.0 + gc - rc))
+    h = torch.where(delta > 0, (h / 6.0) % 1.0, torch.zeros_like(h))
+    return torch.stack([h, s, v])
+
+
+def _hsv_to_rgb(x: torch.Tensor) -> torch.Tensor:
+    h, s, v = x[0], x[1], x[2]
+    i = torch.floor(h * 6.0)
+    f = h * 6.0 - i
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    i = i.long() % 6
+    r = torch.stack([v, q, p, p, t, v])
+    g = torch.stack([t, v, v, q, p, p])
+    b = torch.stack([p, p, t, v, v, q])
+    idx = i.unsqueeze(0)
+    return torch.stack([r.gather(0, idx)[0], g.gather(0, idx)[0], b.gather(0, idx)[0]])
+
+
+def photometric_jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Brightness +-32, contrast 0.5-1.5, saturation 0.5-1.5, hue +-18 deg, each with p = 0.5 (official order).
+
+    img: uint8 (H, W, 3) RGB; returns float32 (H, W, 3) on the 0-255 scale (not rounded).
+    """
+    x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float()  # (3, H, W)
+    if rng.random() < 0.5:
+        x = x + float(rng.uniform(-32, 32))
+    contrast_first = rng.random() < 0.5
+    do_contrast = rng.random() < 0.5
+    alpha = float(rng.uniform(0.5, 1.5))
+    if contrast_first and do_contrast:
+        x = x * alpha
+    do_sat, sat = rng.random() < 0.5, float(rng.uniform(0.5, 1.5))
+    do_hue, hue = rng.random() < 0.5, float(rng.uniform(-18, 18))
+    if do_sat or do_hue:
+        hsv = _rgb_to_hsv(x.clamp(0, 255) / 255.0)
+        if do_sat:
+            hsv[1] = (hsv[1] * sat).clamp(0, 1)
+        if do_hue:
+            hsv[0] = (hsv[0] + hue / 360.0) % 1.0
+        x = _hsv_to_rgb(hsv) * 255.0
+    if not contrast_first and do_contrast:
+        x = x * alpha
+    return x.clamp(0, 255).permute(1, 2, 0).numpy()
+
+
+# ---------------------------------------------------------------- dataset
+
+
+class MapDataset(Dataset):
+    """Manifest dataset folder -> model-ready samples.
+
+    Args:
+        root: dataset folder with `manifest.jsonl` (and optionally `dataset.json`).
+        cfg: ModelConfig (image_size, padded_size, bev_size, x_range / y_range).
+        augment: photometric jitter (deterministic given `seed` and the index).
+        seed: augmentation seed.
+        reduced_decode: decode JPEGs at reduced scale with PIL draft() when the network needs fewer pixels.
+    """
+
+    def __init__(self, root, cfg, augment: bool = False, seed: int = 0, reduced_decode: bool = True):
+        self.root = Path(root)
+        self.cfg = cfg
+        self.augment = augment
+        self.seed = int(seed)
+        self.reduced_decode = reduced_decode
+        self.info = load_dataset_info(self.root)
+        if self.info is not None:
+            for key in ("x_range", "y_range"):
+                if tuple(self.info[key]) != tuple(map(float, getattr(cfg, key))):
+                    raise ManifestError(
+                        self.root / "dataset.json", None, key,
+                        f"dataset {key} {self.info[key]} does not match the model config {getattr(cfg, key)}",
+                    )
+        self.samples = [s for _, s in read_manifest(self.root)]
+        if not self.samples:
+            raise ManifestError(self.root / "manifest.jsonl", None, None, "manifest holds no samples")
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict:
+        s = self.samples[index]
+        target = tuple(self.cfg.image_size) if self.reduced_decode else None
+        rng = np.random.default_rng([self.seed, index]) if self.augment else None
+        images, sizes = [], []
+        for path in sample_image_paths(self.root, s):
+            arr, src = load_image(path, target)
+            if rng is not None:
+                arr = photometric_jitter(arr, rng)
+            images.append(arr)
+            sizes.append(src)
+        imgs, ego2img = preprocess_sample(images, s.calibration(), self.cfg, source_sizes=sizes)
+        drivable = None
+        mask_path = sample_mask_path(self.root, s)
+        if mask_path is not None:
+            with Image.open(mask_path) as im:
+                png = np.asarray(im.convert("L"))
+            drivable = torch.from_numpy(drivable_png_to_bev(png, self.cfg.bev_size)).long()  # (H, W)
+        vectors = [v.model_dump() for v in (s.vectors or [])]
+        return {"images": imgs, "ego2img": ego2img, "vectors": vectors, "drivable": drivable, "sample_id": s.sample_id}
+
+
+def collate_fn(batch: list[dict]) -> dict:
+    """Stack images (B,6,3,Hp,Wp) and ego2img (B,6,4,4); vectors / sample ids as lists; drivable (B,H,W) or None."""
+    out = {
+        "images": torch.stack([b["images"] for b in batch]),  # (B, 6, 3, Hp, Wp)
+        "ego2img": torch.stack([b["ego2img"] for b in batch]),  # (B, 6, 4, 4)
+        "vectors": [b["vectors"] for b in batch],
+        "sample_id": [b["sample_id"] for b in batch],
+    }
+    masks = [b["drivable"] for b in batch]
+    out["drivable"] = torch.stack(masks) if all(m is not None for m in masks) else None  # (B, H, W)
+    return out
+
+
+__all__ = ["MapDataset", "collate_fn", "load_image", "photometric_jitter"]

@@ -1,0 +1,142 @@
+"""MapTR / ScalableMap ground-truth rules, applied to geometry already in the ego frame (shapely, torch-free).
+
+Ego frame: x forward, y left, z up, metres, origin at the rear axle on the ground. The patch is the axis box
+x_range x y_range. Rules (nuscenes-rig.md section 8, in our frame):
+- divider: lines clipped to the patch; every part of a multi-line is an instance; direction as given.
+- ped_crossing: union of the clipped polygons; exteriors clockwise, holes counter-clockwise; rings intersected
+  with the patch enlarged by 0.2 m (so they stay closed, first point repeated); linemerge; split.
+- boundary: union of the road area clipped to the patch; same winding; rings intersected with the patch shrunk
+  by 0.2 m (the straight cuts along the patch edge vanish, so road edges are open polylines); linemerge; split.
+Both the synthetic generator and the nuScenes converter call `extract_vectors`.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+from PIL import Image, ImageDraw
+from shapely.geometry import LineString, box
+from shapely.ops import linemerge, unary_union
+
+MARGIN = 0.2
+
+
+def _parts(geom) -> list:
+    if geom is None or geom.is_empty:
+        return []
+    if hasattr(geom, "geoms"):
+        out = []
+        for g in geom.geoms:
+            out.extend(_parts(g))
+        return out
+    return [geom]
+
+
+def _lines(geom) -> list[LineString]:
+    """All LineString parts of a geometry (points dropped)."""
+    return [g for g in _parts(geom) if g.geom_type == "LineString" and len(g.coords) >= 2]
+
+
+def _ring_line(coords, clockwise: bool) -> LineString:
+    ring = LineString(coords)
+    # signed area via the shoelace formula: > 0 counter-clockwise
+    c = np.asarray(coords)
+    area = 0.5 * np.sum(c[:-1, 0] * c[1:, 1] - c[1:, 0] * c[:-1, 1])
+    is_ccw = area > 0
+    if is_ccw == clockwise:
+        ring = LineString(c[::-1])
+    return ring
+
+
+def _polygon_rings(geom) -> list[LineString]:
+    """Exterior rings clockwise, holes counter-clockwise (closed LineStrings)."""
+    rings = []
+    for poly in _parts(geom):
+        if poly.geom_type != "Polygon":
+            continue
+        rings.append(_ring_line(poly.exterior.coords, clockwise=True))
+        for hole in poly.interiors:
+            rings.append(_ring_line(hole.coords, clockwise=False))
+    return rings
+
+
+def _rings_to_vectors(rings, clip_box, category: str) -> list[dict]:
+    out = []
+    for ring in rings:
+        clipped = ring.intersection(clip_box)
+        lines = _lines(clipped)
+        if not lines:
+            continue
+        merged = linemerge(lines) if len(lines) > 1 else lines[0]
+        for line in _lines(merged):
+            pts = [(float(x), float(y)) for x, y in line.coords]
+            closed = len(pts) >= 4 and np.allclose(pts[0], pts[-1])
+            if closed:
+                pts[-1] = pts[0]
+            out.append({"category": category, "points": pts, "closed": bool(closed)})
+    return out
+
+
+def extract_vectors(
+    dividers: Iterable,
+    crossings: Iterable,
+    road_polygons: Iterable,
+    x_range=(-60.0, 60.0),
+    y_range=(-15.0, 15.0),
+) -> list[dict]:
+    """Ego-frame geometry -> GT vectors [{"category", "points", "closed"}], ordered dividers, crossings, boundaries.
+
+    Args:
+        dividers: LineStrings / MultiLineStrings (road dividers first, then lane dividers).
+        crossings: Polygons of pedestrian crossings.
+        road_polygons: Polygons whose union is the road area (road segments and lanes).
+    """
+    patch = box(x_range[0], y_range[0], x_range[1], y_range[1])
+    big = box(x_range[0] - MARGIN, y_range[0] - MARGIN, x_range[1] + MARGIN, y_range[1] + MARGIN)
+    small = box(x_range[0] + MARGIN, y_range[0] + MARGIN, x_range[1] - MARGIN, y_range[1] - MARGIN)
+    out: list[dict] = []
+    for line in dividers:
+        if line is None or line.is_empty:
+            continue
+        for part in _lines(line.intersection(patch)):
+            out.append({"category": "divider", "points": [(float(x), float(y)) for x, y in part.coords], "closed": False})
+    polys = [p.intersection(patch) for p in crossings if p is not None and not p.is_empty]
+    polys = [p for p in polys if not p.is_empty and p.is_valid]
+    if polys:
+        out.extend(_rings_to_vectors(_polygon_rings(unary_union(polys)), big, "ped_crossing"))
+    roads = [p.intersection(patch) for p in road_polygons if p is not None and not p.is_empty]
+    roads = [p for p in roads if not p.is_empty and p.is_valid]
+    if roads:
+        out.extend(_rings_to_vectors(_polygon_rings(unary_union(roads)), small, "boundary"))
+    return out
+
+
+def rasterize_polygons_png(polygons: Iterable, x_range, y_range, resolution: float = 0.15) -> np.ndarray:
+    """Fill ego-frame polygons into a drivable PNG array (uint8 0/255, row 0 at x = x1, column 0 at y = y1).
+
+    Holes are cut out. The image covers exactly x_range x y_range at `resolution` metres per pixel.
+    """
+    rows = int(round((x_range[1] - x_range[0]) / resolution))
+    cols = int(round((y_range[1] - y_range[0]) / resolution))
+    img = Image.new("L", (cols, rows), 0)
+    draw = ImageDraw.Draw(img)
+    sx = cols / (y_range[1] - y_range[0])
+    sy = rows / (x_range[1] - x_range[0])
+
+    def px(coords):
+        c = np.asarray(coords, dtype=np.float64)
+        # PIL pixel (i, j) has its centre at integer coordinates
+        return [((y_range[1] - y) * sx - 0.5, (x_range[1] - x) * sy - 0.5) for x, y in c[:, :2]]
+
+    for poly in polygons:
+        for p in _parts(poly):
+            if p.geom_type != "Polygon" or p.is_empty:
+                continue
+            draw.polygon(px(p.exterior.coords), fill=255)
+            for hole in p.interiors:
+                draw.polygon(px(hole.coords), fill=0)
+    return np.asarray(img)
+
+
+__all__ = ["MARGIN", "extract_vectors", "rasterize_polygons_png"]

@@ -1,0 +1,231 @@
+"""Dataset manifest (`manifest.jsonl`), `dataset.json` and the drivable-area PNG convention (torch-free).
+
+A dataset folder holds `manifest.jsonl` (one `scalablemap.schema.ManifestSample` JSON object per line, paths
+relative to the folder), an optional `dataset.json` ({"x_range", "y_range", "range", "frame", "generator", ...})
+and the image / mask files. All coordinates are in the nuScenes ego frame (x forward, y left, z up, metres,
+origin at the rear axle on the ground).
+
+Drivable PNG: 8-bit grayscale, 255 = drivable, covering exactly the dataset's x/y range, row 0 at the front
+(x = x1), column 0 at the left (y = y1) - a top-down picture, forward up. The model's BEV layout is (H, W)
+with row r along x from x0 (rear) and column c along y from y0 (right): both axes flipped.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+from pydantic import ValidationError
+
+from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
+from scalablemap.schema import ManifestSample
+
+MANIFEST_NAME = "manifest.jsonl"
+DATASET_INFO_NAME = "dataset.json"
+
+RANGES = {
+    "long": {"x_range": (-60.0, 60.0), "y_range": (-15.0, 15.0)},
+    "regular": {"x_range": (-30.0, 30.0), "y_range": (-15.0, 15.0)},
+}
+
+
+class ManifestError(ValueError):
+    """A malformed manifest line or dataset file; the message names the file, line and field."""
+
+    def __init__(self, path, line_no: int | None, field: str | None, message: str):
+        self.path = str(path)
+        self.line_no = line_no
+        self.field = field
+        where = self.path if line_no is None else f"{self.path}:{line_no}"
+        what = f" field '{field}'" if field else ""
+        super().__init__(f"{where}:{what} {message}")
+
+
+def _loc_to_str(loc) -> str:
+    parts = []
+    for p in loc:
+        if isinstance(p, int):
+            parts.append(f"[{p}]")
+        else:
+            parts.append(("." if parts else "") + str(p))
+    return "".join(parts)
+
+
+def parse_manifest_line(text: str, path="<string>", line_no: int = 1) -> ManifestSample:
+    """Parse one manifest line; raises ManifestError naming path, line and the offending field."""
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ManifestError(path, line_no, None, f"invalid JSON ({e.msg} at column {e.colno})") from None
+    if not isinstance(obj, dict):
+        raise ManifestError(path, line_no, None, f"expected a JSON object, got {type(obj).__name__}")
+    try:
+        return ManifestSample.model_validate(obj)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = _loc_to_str(err.get("loc", ())) or None
+        more = f" (and {len(e.errors()) - 1} more error(s))" if len(e.errors()) > 1 else ""
+        raise ManifestError(path, line_no, field, f"{err.get('msg', 'invalid value')}{more}") from None
+
+
+def read_manifest(path) -> Iterator[tuple[int, ManifestSample]]:
+    """Stream (line_no, ManifestSample) from a manifest.jsonl (or a dataset folder holding one).
+
+    Blank lines are skipped; line numbers are 1-based. Duplicate sample ids raise ManifestError.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.is_file():
+        raise ManifestError(path, None, None, "manifest file not found")
+    seen: dict[str, int] = {}
+    with path.open("r", encoding="utf-8") as f:
+        for line_no, line in enumerate(f, start=1):
+            if not line.strip():
+                continue
+            sample = parse_manifest_line(line, path, line_no)
+            if sample.sample_id in seen:
+                raise ManifestError(
+                    path, line_no, "sample_id", f"duplicate sample_id {sample.sample_id!r} (first on line {seen[sample.sample_id]})"
+                )
+            seen[sample.sample_id] = line_no
+            yield line_no, sample
+
+
+def sample_to_json(sample) -> str:
+    """One compact JSON line for a ManifestSample or a dict (validated)."""
+    if not isinstance(sample, ManifestSample):
+        sample = ManifestSample.model_validate(sample)
+    return sample.model_dump_json(exclude_none=True)
+
+
+def write_manifest(path, samples: Iterable) -> int:
+    """Write ManifestSamples (or dicts) to a manifest.jsonl; returns the number of lines written."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    n = 0
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w", encoding="utf-8") as f:
+        for s in samples:
+            f.write(sample_to_json(s) + "\n")
+            n += 1
+    tmp.replace(path)
+    return n
+
+
+def _check_range(v, path, name):
+    if (
+        not isinstance(v, (list, tuple))
+        or len(v) != 2
+        or not all(isinstance(c, (int, float)) for c in v)
+        or not v[0] < v[1]
+    ):
+        raise ManifestError(path, None, name, f"must be [min, max] numbers with min < max, got {v!r}")
+    return (float(v[0]), float(v[1]))
+
+
+def load_dataset_info(root) -> dict | None:
+    """Read `dataset.json` of a dataset folder; None if absent. Validates x_range / y_range / range."""
+    path = Path(root) / DATASET_INFO_NAME
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ManifestError(path, e.lineno, None, f"invalid JSON ({e.msg})") from None
+    if not isinstance(info, dict):
+        raise ManifestError(path, None, None, "expected a JSON object")
+    if "range" in info and info["range"] not in RANGES:
+        raise ManifestError(path, None, "range", f"must be one of {sorted(RANGES)}, got {info['range']!r}")
+    default = RANGES[info.get("range", "long")]
+    info["x_range"] = _check_range(info.get("x_range", default["x_range"]), path, "x_range")
+    info["y_range"] = _check_range(info.get("y_range", default["y_range"]), path, "y_range")
+    return info
+
+
+def write_dataset_info(root, x_range, y_range, range_name: str, generator: str, **extra) -> Path:
+    """Write `dataset.json` (frame = the ego frame description)."""
+    info = {
+        "x_range": list(map(float, x_range)),
+        "y_range": list(map(float, y_range)),
+        "range": range_name,
+        "frame": EGO_FRAME,
+        "generator": generator,
+        **extra,
+    }
+    path = Path(root) / DATASET_INFO_NAME
+    path.write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def _resize_nearest(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour (cell-centre) resample of a 2-D array to (H, W)."""
+    H, W = size
+    h, w = a.shape
+    if (h, w) == (H, W):
+        return a
+    rows = np.minimum(((np.arange(H) + 0.5) * h / H).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(W) + 0.5) * w / W).astype(np.int64), w - 1)
+    return a[rows[:, None], cols[None, :]]
+
+
+def drivable_png_to_bev(array, bev_size: tuple[int, int]) -> np.ndarray:
+    """Drivable PNG (rows from the front, columns from the left) -> (H, W) uint8 {0, 1} in the BEV layout.
+
+    BEV layout: row r along x from x_range[0] (rear), column c along y from y_range[0] (right). The PNG may
+    have any resolution (it covers the same range); it is resampled at cell centres (nearest).
+    """
+    a = np.asarray(array)
+    if a.ndim == 3:
+        a = a[..., 0]
+    if a.ndim != 2:
+        raise ValueError(f"drivable mask must be 2-D grayscale, got shape {a.shape}")
+    bev = a[::-1, ::-1]  # row 0 = rear, column 0 = right
+    bev = _resize_nearest(bev, (int(bev_size[0]), int(bev_size[1])))
+    return (bev >= 128).astype(np.uint8)
+
+
+def bev_to_drivable_png(bev) -> np.ndarray:
+    """(H, W) BEV mask (nonzero = drivable; row 0 rear, column 0 right) -> uint8 PNG array (0/255, forward up)."""
+    b = np.asarray(bev)
+    if b.ndim != 2:
+        raise ValueError(f"BEV mask must be 2-D, got shape {b.shape}")
+    return np.where(b[::-1, ::-1] > 0, 255, 0).astype(np.uint8)
+
+
+def sample_image_paths(root, sample: ManifestSample) -> list[Path]:
+    """Absolute image paths of a sample, in CAMERA_ORDER (relative paths resolve against the dataset folder)."""
+    root = Path(root)
+    out = []
+    for cam in CAMERA_ORDER:
+        p = Path(sample.images[cam])
+        out.append(p if p.is_absolute() else root / p)
+    return out
+
+
+def sample_mask_path(root, sample: ManifestSample) -> Path | None:
+    if not sample.drivable_mask:
+        return None
+    p = Path(sample.drivable_mask)
+    return p if p.is_absolute() else Path(root) / p
+
+
+__all__ = [
+    "DATASET_INFO_NAME",
+    "MANIFEST_NAME",
+    "RANGES",
+    "ManifestError",
+    "bev_to_drivable_png",
+    "drivable_png_to_bev",
+    "load_dataset_info",
+    "parse_manifest_line",
+    "read_manifest",
+    "sample_image_paths",
+    "sample_mask_path",
+    "sample_to_json",
+    "write_dataset_info",
+    "write_manifest",
+]
