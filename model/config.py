@@ -53,6 +53,7 @@ class ModelConfig:
     cameras: tuple[str, ...] = CAMERA_ORDER
     # --- input ---
     image_size: tuple[int, int] = (450, 800)  # (H, W) every camera is resized to
+    crop_top: int = 0  # rows of the resized image dropped at the top (sky) before padding; 0 = none
     pad_multiple: int = 32  # bottom/right zero padding (after normalisation) to a multiple of this
     # --- backbone / neck ---
     backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50
@@ -105,6 +106,8 @@ class ModelConfig:
             raise ValueError("embed_dims must be divisible by num_heads")
         if self.backbone not in ("resnet18", "resnet34", "resnet50"):
             raise ValueError(f"unknown backbone {self.backbone!r}")
+        if not 0 <= self.crop_top < self.image_size[0]:
+            raise ValueError("crop_top must be in [0, image height)")
         if self.backbone_out_stage not in (3, 4):
             raise ValueError("backbone_out_stage must be 3 (C4) or 4 (C5)")
 
@@ -133,6 +136,7 @@ class ModelConfig:
     def padded_size(self) -> tuple[int, int]:
         m = self.pad_multiple
         h, w = self.image_size
+        h -= self.crop_top
         return (-(-h // m) * m, -(-w // m) * m)
 
     @property
@@ -189,7 +193,8 @@ def nano() -> ModelConfig:
     return ModelConfig(
         name="nano",
         bev_size=(80, 20),  # 1.5 m x 1.5 m cells over 120 m x 30 m
-        image_size=(180, 320),
+        image_size=(216, 384),  # 0.24 x 1600x900
+        crop_top=88,  # the horizon sits near row 116: keep 28 rows above it, drop the sky -> 128 x 384
         backbone="resnet18",
         backbone_width=32,
         backbone_out_stage=3,  # C4, stride 16 -> 12 x 20 features

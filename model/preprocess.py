@@ -61,7 +61,8 @@ def preprocess_sample(
 
     Returns:
         imgs (6, 3, Hp, Wp) float32, normalised, zero-padded bottom/right;
-        ego2img (6, 4, 4) float32, ego frame -> pixels of the resized (unpadded = padded) image.
+        ego2img (6, 4, 4) float32, ego frame -> pixels of the resized (and top-cropped, when cfg.crop_top > 0)
+        image; bottom/right padding does not change it.
     """
     if len(images) != len(CAMERA_ORDER):
         raise ValueError(f"expected {len(CAMERA_ORDER)} images in {CAMERA_ORDER}, got {len(images)}")
@@ -69,6 +70,7 @@ def preprocess_sample(
         raise ValueError(f"source_sizes must have {len(CAMERA_ORDER)} entries, got {len(source_sizes)}")
     Ht, Wt = (int(v) for v in cfg.image_size)
     Hp, Wp = (int(v) for v in cfg.padded_size)
+    crop = int(getattr(cfg, "crop_top", 0))  # rows dropped at the top of the resized image
     out = torch.zeros(len(images), 3, Hp, Wp, dtype=torch.float32)
     scales = []
     for i, image in enumerate(images):
@@ -76,10 +78,13 @@ def preprocess_sample(
         h, w = x.shape[-2:]
         if (h, w) != (Ht, Wt):
             x = F.interpolate(x, size=(Ht, Wt), mode="bilinear", align_corners=False, antialias=False)
-        out[i, :, :Ht, :Wt] = (x[0] - _MEAN) * _INV_STD
+        out[i, :, : Ht - crop, :Wt] = (x[0, :, crop:] - _MEAN) * _INV_STD
         src_w, src_h = (w, h) if source_sizes is None or source_sizes[i] is None else source_sizes[i]
         scales.append((Wt / float(src_w), Ht / float(src_h)))
-    ego2img = torch.from_numpy(calibration.ego2img_array(scales)).to(torch.float32)  # (6, 4, 4)
+    mats = calibration.ego2img_array(scales)  # (6, 4, 4) for the resized images
+    if crop:
+        mats[:, 1, :] -= crop * mats[:, 2, :]  # v' = v - crop: pixel rows of the cropped image
+    ego2img = torch.from_numpy(mats).to(torch.float32)  # (6, 4, 4)
     return out, ego2img
 
 
