@@ -1,0 +1,100 @@
+"""Hungarian matching of predicted instances to GT, per decoder layer (official-scalablemap.md §10).
+
+Cost C[k, g] = w_cls * focal_cost[k, label_g] + w_pts * min_o sum_{p, xy} |pred_k - order_o(g)| in normalised
+coordinates, the GT sub-indexed to the layer's density. The argmin order is returned with the assignment.
+"""
+
+from __future__ import annotations
+
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import nn
+
+from scalablemap.model.targets import layer_targets, normalize
+
+_BIG = 1e8  # cost of an invalid (padded) order; finite so scipy never sees inf
+
+
+def focal_class_cost(logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0):
+    """Focal matching cost (official/MapTR): (pos - neg)[k, label_g]. logits (K, C), labels (G,) -> (K, G)."""
+    eps = 1e-12
+    p = logits.sigmoid()
+    neg = -(1 - alpha) * p.pow(gamma) * (1 - p + eps).log()
+    pos = -alpha * (1 - p).pow(gamma) * (p + eps).log()
+    return (pos - neg)[:, labels]
+
+
+def order_point_cost(pred: torch.Tensor, orders: torch.Tensor, order_mask: torch.Tensor):
+    """Ordered L1 cost, min over the orders.
+
+    Args:
+        pred: (K, P, 2) normalised predictions.
+        orders: (G, S, P, 2) normalised GT orders; order_mask (G, S) bool.
+    Returns: cost (K, G) = min_o sum |pred - order|, order_idx (K, G) long (the argmin).
+    """
+    K, P, _ = pred.shape
+    G, S = order_mask.shape
+    d = torch.cdist(pred.reshape(1, K, P * 2), orders.reshape(1, G * S, P * 2), p=1)[0]  # (K, G*S)
+    d = d.view(K, G, S).masked_fill(~order_mask[None], _BIG)  # (K, G, S)
+    cost, order_idx = d.min(dim=-1)  # (K, G)
+    return cost, order_idx
+
+
+class HungarianMatcher(nn.Module):
+    """Matches one decoder layer's predictions to the GT at the same density.
+
+    forward(outputs, targets) with outputs {"pred_logits" (B, N, C), "pred_points" (B, N, P, 2) in [0, 1]} and
+    targets a list (B) of `build_targets` dicts (full density, metres). Returns per sample a tuple
+    (pred_idx (M,), gt_idx (M,), order_idx (M,)) of long tensors on the CPU, M = min(N, G).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.x_range, self.y_range = cfg.x_range, cfg.y_range
+        self.w_cls = cfg.cost_weights.cls
+        self.w_pts = cfg.cost_weights.pts
+        self.alpha, self.gamma = cfg.focal_alpha, cfg.focal_gamma
+
+    @torch.no_grad()
+    def forward(self, outputs: dict, targets: list[dict]):
+        logits, points = outputs["pred_logits"], outputs["pred_points"]
+        B, N, C = logits.shape
+        P = points.shape[2]
+        layer = [layer_targets(t, P) for t in targets]
+        sizes = [len(t["labels"]) for t in layer]
+        empty = torch.zeros(0, dtype=torch.long)
+        if sum(sizes) == 0:
+            return [(empty, empty, empty) for _ in range(B)]
+        dev = logits.device
+        labels = torch.cat([t["labels"] for t in layer]).to(dev)  # (Gt,)
+        orders = normalize(torch.cat([t["orders"] for t in layer]).to(dev, torch.float32), self.x_range, self.y_range)
+        order_mask = torch.cat([t["order_mask"] for t in layer]).to(dev)  # (Gt, S)
+
+        flat_logits = logits.detach().float().flatten(0, 1)  # (B*N, C)
+        flat_points = points.detach().float().flatten(0, 1)  # (B*N, P, 2)
+        c_cls = focal_class_cost(flat_logits, labels, self.alpha, self.gamma)  # (B*N, Gt)
+        c_pts, order_idx = order_point_cost(flat_points, orders, order_mask)  # (B*N, Gt)
+        cost = self.w_cls * c_cls + self.w_pts * c_pts
+        cost = torch.nan_to_num(cost, nan=_BIG, posinf=_BIG, neginf=-_BIG)
+        cost = cost.view(B, N, -1).cpu()
+        order_idx = order_idx.view(B, N, -1).cpu()
+
+        out, start = [], 0
+        for b, g in enumerate(sizes):
+            if g == 0:
+                out.append((empty, empty, empty))
+                continue
+            c = cost[b, :, start : start + g]  # (N, g)
+            rows, cols = linear_sum_assignment(c.numpy())
+            rows = torch.as_tensor(rows, dtype=torch.long)
+            cols = torch.as_tensor(cols, dtype=torch.long)
+            out.append((rows, cols, order_idx[b, :, start : start + g][rows, cols]))
+            start += g
+        return out
+
+
+def build_matcher(cfg) -> HungarianMatcher:
+    return HungarianMatcher(cfg)
+
+
+__all__ = ["HungarianMatcher", "build_matcher", "focal_class_cost", "order_point_cost"]

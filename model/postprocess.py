@@ -1,0 +1,80 @@
+"""Post-processing: final-layer logits and points -> scored map elements in ego metres (§12).
+
+Top-k over the N x C flattened sigmoid scores (one query may appear with two labels, quirk Q10, kept; the
+`query_id` lets a caller de-duplicate), a score threshold, de-normalisation to metres. Closed elements get an
+explicitly closed ring (last point == first point).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from scalablemap.model.targets import denormalize
+
+
+def decayed_threshold(scores: torch.Tensor, threshold: float) -> float:
+    """Official threshold decay (quirk Q11, parity evaluation only): multiply by 0.9 until some score passes;
+    below 0.01 keep everything (returns -inf)."""
+    thr = threshold
+    while thr >= 0.01:
+        if bool((scores > thr).any()):
+            return thr
+        thr *= 0.9
+    return float("-inf")
+
+
+class PostProcess(nn.Module):
+    """PostProcess(cfg)(outputs, score_threshold=None, max_elements=None, decay=False) -> per sample list of
+    {"category", "score", "points" (P, 2) float64 metres, "closed", "query_id"}, sorted by score descending.
+
+    closed: always for classes in `closed_classes` (ped crossings); for the others when the first and last
+    predicted points lie within `close_tol` metres.
+    """
+
+    def __init__(self, cfg, close_tol: float = 1.0, closed_classes: tuple[str, ...] = ("ped_crossing",)):
+        super().__init__()
+        self.classes = tuple(cfg.classes)
+        self.x_range, self.y_range = cfg.x_range, cfg.y_range
+        self.score_threshold = cfg.score_threshold
+        self.max_dets = cfg.max_dets
+        self.close_tol = close_tol
+        self.closed_classes = set(closed_classes)
+
+    @torch.no_grad()
+    def forward(self, outputs: dict, score_threshold: float | None = None, max_elements: int | None = None,
+                decay: bool = False) -> list[list[dict]]:
+        logits, points = outputs["pred_logits"], outputs["pred_points"]  # (B, N, C), (B, N, P, 2)
+        B, N, C = logits.shape
+        thr0 = self.score_threshold if score_threshold is None else float(score_threshold)
+        k = min(self.max_dets if max_elements is None else int(max_elements), N * C)
+        scores_all = logits.detach().float().sigmoid().flatten(1).cpu()  # (B, N*C)
+        pts_m = denormalize(points.detach().float(), self.x_range, self.y_range).cpu().double().numpy()
+        results = []
+        for b in range(B):
+            # stable descending sort: ties keep the lower flat index (deterministic)
+            scores, order = torch.sort(scores_all[b], descending=True, stable=True)
+            scores, order = scores[:k], order[:k]
+            thr = decayed_threshold(scores, thr0) if decay else thr0
+            elems = []
+            for s, idx in zip(scores.tolist(), order.tolist()):
+                if not s > thr:
+                    continue
+                q, c = divmod(idx, C)
+                p = pts_m[b, q].copy()  # (P, 2)
+                category = self.classes[c]
+                closed = category in self.closed_classes or float(np.linalg.norm(p[0] - p[-1])) <= self.close_tol
+                if closed:
+                    p[-1] = p[0]
+                elems.append({"category": category, "score": float(s), "points": p, "closed": bool(closed),
+                              "query_id": int(q)})
+            results.append(elems)
+        return results
+
+
+def build_postprocess(cfg) -> PostProcess:
+    return PostProcess(cfg)
+
+
+__all__ = ["PostProcess", "build_postprocess", "decayed_threshold"]
