@@ -1,0 +1,469 @@
+"""Everything of the map client that does no I/O (httpx style): servers and failover, headers, request building,
+image encoding, the retry policy and response parsing. `MapClient` and `AsyncMapClient` add only the I/O loop.
+
+Retry policy (numbers in `_constants.py`): connection errors and timeouts, 429 and 503 are retried up to
+`max_retries` times; the delay is the server's `Retry-After` (seconds or HTTP-date) when it lies in
+(0, MAX_RETRY_AFTER], else capped exponential backoff with jitter. After a connection failure the next try goes
+to the next server at once (failover) when another one is not cooling down. One `X-Request-Id` per call, kept
+across its retries.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import io
+import json
+import os
+import random
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from datetime import timezone
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import httpx
+import numpy as np
+from pydantic import ValidationError
+
+from scalablemap import __version__
+from scalablemap.client import _constants as C
+from scalablemap.client._errors import (
+    APIConnectionError,
+    APIResponseValidationError,
+    APITimeoutError,
+    InvalidInputError,
+    MapClientError,
+    make_status_error,
+)
+from scalablemap.client._types import MapPrediction, ModelInfo, parse_timing_headers
+from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.schema import Calibration, ManifestSample
+
+
+class NotGiven:
+    """Sentinel for 'use the client default' (distinct from None, which means 'no timeout')."""
+
+    _instance: Optional["NotGiven"] = None
+
+    def __new__(cls):
+        if cls._instance is None:
+            cls._instance = super().__new__(cls)
+        return cls._instance
+
+    def __bool__(self) -> bool:
+        return False
+
+    def __repr__(self) -> str:
+        return "NOT_GIVEN"
+
+
+NOT_GIVEN = NotGiven()
+
+ImageInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray, "PIL.Image.Image"]  # noqa: F821
+TimeoutTypes = Union[float, httpx.Timeout, None, NotGiven]
+
+
+# --- images ------------------------------------------------------------------------------------------------------
+def sniff_image_type(data: bytes) -> Optional[str]:
+    """'image/jpeg', 'image/png' or None, from the magic bytes."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "image/jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "image/png"
+    return None
+
+
+def _encode_pil(img, fmt: str, quality: int) -> tuple[bytes, str]:
+    buf = io.BytesIO()
+    if fmt == "png":
+        img.save(buf, format="PNG", compress_level=1)
+        return buf.getvalue(), "image/png"
+    img.convert("RGB").save(buf, format="JPEG", quality=quality)
+    return buf.getvalue(), "image/jpeg"
+
+
+def encode_image(image: Any, *, image_format: str = C.DEFAULT_IMAGE_FORMAT, quality: int = C.JPEG_QUALITY,
+                 name: str = "image") -> tuple[bytes, str]:
+    """One camera image -> (bytes, content type). Files and bytes in JPEG/PNG are sent as they are; other encoded
+    formats, PIL images and uint8 arrays (H, W, 3) RGB, (H, W) grey or (H, W, 4) RGBA are encoded as JPEG
+    (quality `quality`) or PNG (`image_format`)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if image_format not in ("jpeg", "png"):
+        raise InvalidInputError(f"image_format must be 'jpeg' or 'png', got {image_format!r}")
+    if isinstance(image, (str, os.PathLike)):
+        p = Path(image)
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise InvalidInputError(f"{name}: cannot read image file {p}: {e.strerror or e}") from e
+        what = f"{name} ({p})"
+    elif isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+        what = name
+    elif isinstance(image, np.ndarray):
+        if image.dtype != np.uint8:
+            raise InvalidInputError(f"{name}: array must be uint8, got {image.dtype}")
+        if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
+            raise InvalidInputError(f"{name}: array must be (H, W, 3) RGB, (H, W, 4) or (H, W), got {image.shape}")
+        if image.shape[0] < 1 or image.shape[1] < 1:
+            raise InvalidInputError(f"{name}: empty image {image.shape}")
+        arr = image[..., :3] if image.ndim == 3 else image
+        return _encode_pil(Image.fromarray(np.ascontiguousarray(arr)), image_format, quality)
+    elif isinstance(image, Image.Image):
+        return _encode_pil(image if image.mode in ("RGB", "L") else image.convert("RGB"), image_format, quality)
+    else:
+        raise InvalidInputError(
+            f"{name}: unsupported image type {type(image).__name__} (path, bytes, PIL image or uint8 array)"
+        )
+    if not data:
+        raise InvalidInputError(f"{what}: empty image")
+    ctype = sniff_image_type(data)
+    if ctype is not None:
+        return data, ctype
+    try:  # another format PIL reads (webp, bmp, ...): re-encode
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            return _encode_pil(im if im.mode in ("RGB", "L") else im.convert("RGB"), image_format, quality)
+    except (UnidentifiedImageError, OSError) as e:
+        raise InvalidInputError(f"{what}: not a decodable image") from e
+
+
+def coerce_calibration(calibration: Any, sample_id: Optional[str]) -> Calibration:
+    if isinstance(calibration, ManifestSample):
+        calibration = calibration.calibration()
+    elif isinstance(calibration, Mapping):
+        try:
+            calibration = Calibration.model_validate(calibration)
+        except ValidationError as e:
+            raise InvalidInputError(f"invalid calibration: {e}") from e
+    elif not isinstance(calibration, Calibration):
+        raise InvalidInputError(f"calibration must be a Calibration (or its dict), got {type(calibration).__name__}")
+    if sample_id is not None:
+        if not isinstance(sample_id, str) or not sample_id or len(sample_id) > 512:
+            raise InvalidInputError("sample_id must be a non-empty string of at most 512 characters")
+        calibration = calibration.model_copy(update={"sample_id": sample_id})
+    return calibration
+
+
+# --- servers -----------------------------------------------------------------------------------------------------
+@dataclass
+class _Server:
+    url: str
+    failures: int = 0
+    down_until: float = 0.0
+
+
+def _normalise_base_url(url: str) -> str:
+    if not isinstance(url, str) or not url.strip():
+        raise InvalidInputError(f"base URL must be a non-empty string, got {url!r}")
+    u = httpx.URL(url.strip())
+    if u.scheme not in ("http", "https") or not u.host:
+        raise InvalidInputError(f"base URL must be http(s)://host[:port][/prefix], got {url!r}")
+    return str(u).rstrip("/")
+
+
+@dataclass
+class PreparedRequest:
+    """A request built once and re-sent on every try (only the server changes)."""
+
+    method: str
+    path: str
+    params: dict = field(default_factory=dict)
+    data: Optional[dict] = None
+    files: Optional[list] = None
+    headers: dict = field(default_factory=dict)
+    timeout: Any = None
+    sample_id: Optional[str] = None
+
+
+class BaseMapClient:
+    """Shared state and policy of `MapClient` / `AsyncMapClient` (no I/O)."""
+
+    def __init__(
+        self,
+        base_url: Union[str, Sequence[str]],
+        *,
+        api_key: Optional[str] = None,
+        timeout: Union[float, httpx.Timeout, None] = C.DEFAULT_TIMEOUT,
+        max_retries: int = C.DEFAULT_MAX_RETRIES,
+        image_format: str = C.DEFAULT_IMAGE_FORMAT,
+        jpeg_quality: int = C.JPEG_QUALITY,
+        headers: Optional[Mapping[str, str]] = None,
+    ):
+        urls = [base_url] if isinstance(base_url, str) else list(base_url)
+        if not urls:
+            raise InvalidInputError("at least one base URL is needed")
+        self._servers = [_Server(_normalise_base_url(u)) for u in urls]
+        if not isinstance(max_retries, int) or max_retries < 0:
+            raise InvalidInputError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+        if image_format not in ("jpeg", "png"):
+            raise InvalidInputError(f"image_format must be 'jpeg' or 'png', got {image_format!r}")
+        if not 1 <= int(jpeg_quality) <= 100:
+            raise InvalidInputError("jpeg_quality must be in 1..100")
+        self.api_key = api_key
+        self.timeout = timeout
+        self.max_retries = max_retries
+        self.image_format = image_format
+        self.jpeg_quality = int(jpeg_quality)
+        self._custom_headers = dict(headers or {})
+        self._rr = 0
+        self._lock = threading.Lock()
+
+    @property
+    def base_urls(self) -> list[str]:
+        return [s.url for s in self._servers]
+
+    # --- httpx plumbing -----------------------------------------------------------------------------------------
+    @staticmethod
+    def _limits() -> httpx.Limits:
+        return httpx.Limits(
+            max_connections=C.MAX_CONNECTIONS,
+            max_keepalive_connections=C.MAX_KEEPALIVE_CONNECTIONS,
+            keepalive_expiry=C.KEEPALIVE_EXPIRY,
+        )
+
+    def _httpx_timeout(self, timeout: TimeoutTypes) -> httpx.Timeout:
+        t = self.timeout if isinstance(timeout, NotGiven) else timeout
+        if isinstance(t, httpx.Timeout):
+            return t
+        if t is None:
+            return httpx.Timeout(None)
+        if not isinstance(t, (int, float)) or t <= 0:
+            raise InvalidInputError(f"timeout must be a positive number of seconds or None, got {t!r}")
+        return httpx.Timeout(float(t), connect=min(float(t), C.DEFAULT_CONNECT_TIMEOUT))
+
+    def default_headers(self) -> dict[str, str]:
+        h = {"User-Agent": f"scalablemap-client/{__version__}", "Accept": "application/json"}
+        if self.api_key:
+            h["Authorization"] = f"Bearer {self.api_key}"
+        h.update(self._custom_headers)
+        return h
+
+    def _headers_for_try(self, prepared: PreparedRequest, request_id: str, retries: int) -> dict[str, str]:
+        h = self.default_headers()
+        h.update(prepared.headers)
+        h[C.REQUEST_ID_HEADER] = request_id
+        if retries:
+            h[C.RETRY_COUNT_HEADER] = str(retries)
+        return h
+
+    def _build_httpx_request(self, http, prepared: PreparedRequest, server: _Server, request_id: str,
+                             retries: int) -> httpx.Request:
+        return http.build_request(
+            prepared.method,
+            server.url + prepared.path,
+            params=prepared.params or None,
+            data=prepared.data,
+            files=prepared.files,
+            headers=self._headers_for_try(prepared, request_id, retries),
+            timeout=prepared.timeout,
+        )
+
+    # --- servers and failover ----------------------------------------------------------------------------------
+    def _pick_server(self, now: Optional[float] = None) -> _Server:
+        """Round robin over the servers that are not cooling down after a connection failure; when all are, the
+        one that recovers first."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            n = len(self._servers)
+            for k in range(n):
+                s = self._servers[(self._rr + k) % n]
+                if s.down_until <= now:
+                    self._rr = (self._rr + k + 1) % n
+                    return s
+            s = min(self._servers, key=lambda s: s.down_until)
+            self._rr = (self._servers.index(s) + 1) % n
+            return s
+
+    def _server_failed(self, server: _Server, now: Optional[float] = None) -> None:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            server.failures += 1
+            cool = min(C.SERVER_COOLDOWN * 2 ** (server.failures - 1), C.MAX_SERVER_COOLDOWN)
+            server.down_until = now + cool
+
+    def _server_ok(self, server: _Server) -> None:
+        with self._lock:
+            server.failures = 0
+            server.down_until = 0.0
+
+    def _other_server_available(self, server: _Server, now: Optional[float] = None) -> bool:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            return any(s is not server and s.down_until <= now for s in self._servers)
+
+    # --- retry policy ------------------------------------------------------------------------------------------
+    @staticmethod
+    def _should_retry(response: httpx.Response) -> bool:
+        """Whether a response is worth another try: 429 and 503 only (see _constants.RETRY_STATUSES)."""
+        return response.status_code in C.RETRY_STATUSES
+
+    @staticmethod
+    def _parse_retry_after(headers: Optional[Mapping[str, str]], now: Optional[float] = None) -> Optional[float]:
+        """Seconds to wait from `retry-after-ms`, or `Retry-After` as delta-seconds or an HTTP-date; None if absent
+        or unparseable."""
+        if not headers:
+            return None
+        ms = headers.get("retry-after-ms")
+        if ms is not None:
+            try:
+                return float(ms) / 1000.0
+            except ValueError:
+                pass
+        ra = headers.get("retry-after")
+        if ra is None:
+            return None
+        ra = ra.strip()
+        try:
+            return float(ra)
+        except ValueError:
+            pass
+        try:
+            when = email.utils.parsedate_to_datetime(ra)
+        except (TypeError, ValueError, IndexError):
+            return None
+        if when is None:
+            return None
+        if when.tzinfo is None:
+            when = when.replace(tzinfo=timezone.utc)
+        now = time.time() if now is None else now
+        return when.timestamp() - now
+
+    def _calculate_retry_timeout(self, retries_done: int, headers: Optional[Mapping[str, str]] = None,
+                                 *, rand: Optional[float] = None, now: Optional[float] = None) -> float:
+        """Seconds to sleep before retry number `retries_done + 1`."""
+        retry_after = self._parse_retry_after(headers, now=now)
+        if retry_after is not None and 0 < retry_after <= C.MAX_RETRY_AFTER:
+            return retry_after
+        delay = min(C.INITIAL_RETRY_DELAY * (2.0 ** retries_done), C.MAX_RETRY_DELAY)
+        r = random.random() if rand is None else rand
+        return delay * (1.0 - C.RETRY_JITTER * r)
+
+    def _delay_after_error(self, server: _Server, retries_done: int) -> float:
+        """After a connection failure: go to another server at once if one is up, else back off."""
+        if self._other_server_available(server):
+            return 0.0
+        return self._calculate_retry_timeout(retries_done)
+
+    @staticmethod
+    def _connection_error(exc: Exception, request: httpx.Request, tries: int) -> APIConnectionError:
+        where = f"{request.method} {request.url}"
+        if isinstance(exc, httpx.TimeoutException):
+            return APITimeoutError(f"request timed out after {tries} tries ({where}): {exc!r}", request=request)
+        return APIConnectionError(f"connection failed after {tries} tries ({where}): {exc!r}", request=request)
+
+    @staticmethod
+    def _is_server_down(exc: Exception) -> bool:
+        """Connection-level failures that say the server is not there (vs. a slow answer)."""
+        return isinstance(exc, (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolError,
+                                httpx.ReadError, httpx.WriteError, httpx.NetworkError))
+
+    # --- request building ---------------------------------------------------------------------------------------
+    def _prepare_predict(self, images: Mapping[str, Any], calibration: Any, *, score_threshold, max_elements,
+                         timeout: TimeoutTypes, sample_id: Optional[str]) -> PreparedRequest:
+        if not isinstance(images, Mapping):
+            raise InvalidInputError("images must map camera names to images")
+        unknown = sorted(set(images) - set(CAMERA_ORDER))
+        missing = [c for c in CAMERA_ORDER if c not in images]
+        if unknown or missing:
+            raise InvalidInputError(f"images: missing cameras {missing}, unknown cameras {unknown}; "
+                                    f"expected {list(CAMERA_ORDER)}")
+        calib = coerce_calibration(calibration, sample_id)
+        params: dict[str, Any] = {}
+        if score_threshold is not None:
+            if not isinstance(score_threshold, (int, float)) or not 0.0 <= float(score_threshold) <= 1.0:
+                raise InvalidInputError(f"score_threshold must be in [0, 1], got {score_threshold!r}")
+            params["score_threshold"] = repr(float(score_threshold))
+        if max_elements is not None:
+            if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements < 0:
+                raise InvalidInputError(f"max_elements must be an integer >= 0, got {max_elements!r}")
+            params["max_elements"] = str(max_elements)
+        files = []
+        for cam in CAMERA_ORDER:
+            data, ctype = encode_image(images[cam], image_format=self.image_format, quality=self.jpeg_quality,
+                                       name=cam)
+            ext = "png" if ctype == "image/png" else "jpg"
+            files.append((cam, (f"{cam}.{ext}", data, ctype)))
+        httpx_timeout = self._httpx_timeout(timeout)
+        headers = {}
+        if httpx_timeout.read is not None:
+            headers[C.REQUEST_TIMEOUT_HEADER] = str(int(httpx_timeout.read * 1000))
+        return PreparedRequest(
+            method="POST",
+            path="/v1/predict",
+            params=params,
+            data={"calibration": calib.model_dump_json()},
+            files=files,
+            headers=headers,
+            timeout=httpx_timeout,
+            sample_id=calib.sample_id,
+        )
+
+    def _prepare_get(self, path: str, timeout: TimeoutTypes) -> PreparedRequest:
+        return PreparedRequest(method="GET", path=path, timeout=self._httpx_timeout(timeout))
+
+    @staticmethod
+    def _new_request_id() -> str:
+        return uuid.uuid4().hex
+
+    # --- response parsing ---------------------------------------------------------------------------------------
+    @staticmethod
+    def _json_body(response: httpx.Response, what: str) -> Any:
+        try:
+            return json.loads(response.content)
+        except (ValueError, UnicodeDecodeError) as e:
+            ctype = response.headers.get("content-type", "?")
+            raise APIResponseValidationError(f"{what}: response is not JSON (content-type {ctype})",
+                                             response=response) from e
+
+    def _parse_prediction(self, response: httpx.Response, prepared: PreparedRequest, server: _Server,
+                          request_id: str, elapsed_ms: float) -> MapPrediction:
+        doc = self._json_body(response, "predict")
+        try:
+            pred = MapPrediction.from_geojson(
+                doc,
+                request_id=response.headers.get("x-request-id") or request_id,
+                server=server.url,
+                timings=parse_timing_headers(response.headers),
+                elapsed_ms=round(elapsed_ms, 3),
+            )
+        except (ValueError, ValidationError) as e:
+            raise APIResponseValidationError(f"predict: invalid prediction from {server.url}: {e}",
+                                             response=response) from e
+        if prepared.sample_id is not None:
+            if pred.sample_id is None:
+                pred = pred.model_copy(update={"sample_id": prepared.sample_id})
+            elif pred.sample_id != prepared.sample_id:
+                raise APIResponseValidationError(
+                    f"predict: server {server.url} answered for sample {pred.sample_id!r}, "
+                    f"not {prepared.sample_id!r}", response=response)
+        return pred
+
+    def _parse_model_info(self, response: httpx.Response) -> ModelInfo:
+        doc = self._json_body(response, "model_info")
+        if not isinstance(doc, dict):
+            raise APIResponseValidationError("model_info: expected a JSON object", response=response)
+        try:
+            return ModelInfo.model_validate(doc)
+        except ValidationError as e:
+            raise APIResponseValidationError(f"model_info: {e}", response=response) from e
+
+    @staticmethod
+    def _parse_health(response: httpx.Response) -> dict:
+        try:
+            doc = json.loads(response.content) if response.content else {}
+        except (ValueError, UnicodeDecodeError):
+            doc = {"detail": response.text[:200]}
+        if not isinstance(doc, dict):
+            doc = {"detail": doc}
+        doc.setdefault("status", "ok" if response.is_success else "unavailable")
+        doc["http_status"] = response.status_code
+        return doc
+
+    _make_status_error = staticmethod(make_status_error)
+
+
+__all__ = ["BaseMapClient", "NOT_GIVEN", "NotGiven", "encode_image", "sniff_image_type", "MapClientError"]

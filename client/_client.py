@@ -1,0 +1,144 @@
+"""`MapClient`: the synchronous client (the I/O loop over `BaseMapClient`)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import httpx
+
+from scalablemap.client import _constants as C
+from scalablemap.client._base import NOT_GIVEN, BaseMapClient, PreparedRequest, TimeoutTypes, _Server
+from scalablemap.client._types import MapPrediction, ModelInfo
+
+
+class MapClient(BaseMapClient):
+    """Synchronous client of the ScalableMap service. Thread-safe; pooled keep-alive connections.
+
+    Example::
+
+        with MapClient(["http://gpu-a:8000", "http://gpu-b:8000"]) as client:
+            pred = client.predict({"CAM_FRONT": "front.jpg", ...}, calibration)
+            pred.elements  # in the ego frame: x forward, y left, metres
+
+    Args:
+        base_url: one URL or several (round robin, failover on connection errors).
+        api_key: sent as `Authorization: Bearer <key>`.
+        timeout: per-try timeout in seconds (or an httpx.Timeout; None = no timeout).
+        max_retries: retries after the first try on connection errors, timeouts, 429 and 503.
+        transport: an httpx transport (e.g. httpx.MockTransport in tests).
+        http_client: an httpx.Client to use instead of the client's own (not closed by `close()`).
+    """
+
+    def __init__(
+        self,
+        base_url: Union[str, Sequence[str]],
+        *,
+        api_key: Optional[str] = None,
+        timeout: Union[float, httpx.Timeout, None] = C.DEFAULT_TIMEOUT,
+        max_retries: int = C.DEFAULT_MAX_RETRIES,
+        image_format: str = C.DEFAULT_IMAGE_FORMAT,
+        jpeg_quality: int = C.JPEG_QUALITY,
+        headers: Optional[Mapping[str, str]] = None,
+        transport: Optional[httpx.BaseTransport] = None,
+        http_client: Optional[httpx.Client] = None,
+    ):
+        super().__init__(base_url, api_key=api_key, timeout=timeout, max_retries=max_retries,
+                         image_format=image_format, jpeg_quality=jpeg_quality, headers=headers)
+        self._owns_http = http_client is None
+        self._http = http_client or httpx.Client(transport=transport, limits=self._limits(),
+                                                 timeout=self._httpx_timeout(NOT_GIVEN))
+
+    # --- lifecycle ---------------------------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._owns_http:
+            self._http.close()
+
+    def __enter__(self) -> "MapClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- I/O loop ----------------------------------------------------------------------------------------------
+    def _sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+    def _send(self, prepared: PreparedRequest, *, max_retries: Any = NOT_GIVEN, server: Optional[_Server] = None,
+              raise_for_status: bool = True):
+        """Send with retries and failover. Returns (response, server, request_id, elapsed_ms of the last try)."""
+        max_r = self.max_retries if max_retries is NOT_GIVEN else int(max_retries)
+        request_id = self._new_request_id()
+        retries = 0
+        while True:
+            srv = server or self._pick_server()
+            req = self._build_httpx_request(self._http, prepared, srv, request_id, retries)
+            t0 = time.perf_counter()
+            try:
+                resp = self._http.send(req)
+            except httpx.TransportError as e:
+                if self._is_server_down(e):
+                    self._server_failed(srv)
+                if retries >= max_r:
+                    raise self._connection_error(e, req, retries + 1) from e
+                delay = (self._delay_after_error(srv, retries) if server is None
+                         else self._calculate_retry_timeout(retries))
+                self._sleep(delay)
+                retries += 1
+                continue
+            elapsed_ms = (time.perf_counter() - t0) * 1000.0
+            self._server_ok(srv)
+            if resp.is_success or not raise_for_status:
+                return resp, srv, request_id, elapsed_ms
+            if retries < max_r and self._should_retry(resp):
+                self._sleep(self._calculate_retry_timeout(retries, resp.headers))
+                retries += 1
+                continue
+            raise self._make_status_error(resp)
+
+    # --- API ---------------------------------------------------------------------------------------------------
+    def predict(
+        self,
+        images: Mapping[str, Any],
+        calibration: Any,
+        *,
+        score_threshold: Optional[float] = None,
+        max_elements: Optional[int] = None,
+        timeout: TimeoutTypes = NOT_GIVEN,
+        sample_id: Optional[str] = None,
+        max_retries: Any = NOT_GIVEN,
+    ) -> MapPrediction:
+        """The vectorized map (ego frame) of one sample.
+
+        Args:
+            images: camera name -> file path, bytes (JPEG/PNG), PIL image or uint8 (H, W, 3) RGB array; all six.
+            calibration: a `Calibration` (or its dict, or a `ManifestSample`); intrinsics of the images as sent.
+            score_threshold, max_elements: server-side filtering (None = the server's default).
+            timeout: per-try timeout in seconds (default: the client's).
+            sample_id: echoed back in the prediction (overrides calibration.sample_id).
+        """
+        prepared = self._prepare_predict(images, calibration, score_threshold=score_threshold,
+                                         max_elements=max_elements, timeout=timeout, sample_id=sample_id)
+        resp, srv, rid, ms = self._send(prepared, max_retries=max_retries)
+        return self._parse_prediction(resp, prepared, srv, rid, ms)
+
+    def health(self, *, timeout: TimeoutTypes = NOT_GIVEN) -> dict:
+        """`GET /healthz` of the next server (failover on connection errors); raises APIStatusError if not live."""
+        resp, srv, _, _ = self._send(self._prepare_get("/healthz", timeout))
+        out = self._parse_health(resp)
+        out["server"] = srv.url
+        return out
+
+    def ready(self, *, timeout: TimeoutTypes = NOT_GIVEN) -> bool:
+        """`GET /readyz` of the next server: True if it answers 2xx, False otherwise (no retry on 503)."""
+        resp, _, _, _ = self._send(self._prepare_get("/readyz", timeout), raise_for_status=False)
+        return resp.is_success
+
+    def model_info(self, *, timeout: TimeoutTypes = NOT_GIVEN) -> ModelInfo:
+        """`GET /v1/model`: name, version, sha256, config hash, ranges of the served model."""
+        resp, _, _, _ = self._send(self._prepare_get("/v1/model", timeout))
+        return self._parse_model_info(resp)
+
+
+__all__ = ["MapClient"]

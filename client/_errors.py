@@ -1,0 +1,156 @@
+"""The client's exceptions. Every error the client raises is a `MapClientError`::
+
+    MapClientError                      base class
+    ├── InvalidInputError               bad images / calibration / options, detected before sending (a ValueError)
+    ├── APIConnectionError              no HTTP response (refused, reset, DNS, TLS) after every retry and server
+    │   └── APITimeoutError             the last try timed out
+    ├── APIResponseValidationError      a 2xx response that is not a valid prediction / health document
+    └── APIStatusError                  a non-2xx response (.status_code, .response, .problem, .errors, .request_id)
+        ├── BadRequestError             400
+        ├── AuthenticationError         401, 403
+        ├── PayloadTooLargeError        413
+        ├── UnsupportedMediaTypeError   415
+        ├── UnprocessableEntityError    422
+        ├── RateLimitError              429 (after retries)
+        ├── InternalServerError         500 and other 5xx not listed here
+        └── ServiceUnavailableError     503 (after retries)
+
+`problem` is the server's RFC 9457 problem+json body as a dict (empty when the body was not JSON); `errors` its
+`errors` member (field-level validation errors) or an empty list.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Optional
+
+import httpx
+
+
+class MapClientError(Exception):
+    """Base class of every exception raised by scalablemap.client."""
+
+
+class InvalidInputError(MapClientError, ValueError):
+    """The call's arguments cannot be sent (unknown camera, undecodable image, bad calibration, ...)."""
+
+
+class APIConnectionError(MapClientError):
+    def __init__(self, message: str = "connection error", *, request: Optional[httpx.Request] = None):
+        super().__init__(message)
+        self.request = request
+
+
+class APITimeoutError(APIConnectionError):
+    def __init__(self, message: str = "request timed out", *, request: Optional[httpx.Request] = None):
+        super().__init__(message, request=request)
+
+
+class APIResponseValidationError(MapClientError):
+    def __init__(self, message: str, *, response: Optional[httpx.Response] = None):
+        super().__init__(message)
+        self.response = response
+
+
+class APIStatusError(MapClientError):
+    """A non-2xx answer. `problem` holds the problem+json body (dict), `errors` its field errors (list)."""
+
+    status_code: int
+
+    def __init__(self, message: str, *, response: httpx.Response, problem: Optional[dict] = None):
+        super().__init__(message)
+        self.response = response
+        self.status_code = response.status_code
+        self.problem: dict = dict(problem or {})
+        errs = self.problem.get("errors")
+        self.errors: list = list(errs) if isinstance(errs, list) else ([] if errs is None else [errs])
+        self.request_id: Optional[str] = response.headers.get("x-request-id") or self.problem.get("request_id")
+
+
+class BadRequestError(APIStatusError):
+    status_code = 400
+
+
+class AuthenticationError(APIStatusError):
+    status_code = 401
+
+
+class PayloadTooLargeError(APIStatusError):
+    status_code = 413
+
+
+class UnsupportedMediaTypeError(APIStatusError):
+    status_code = 415
+
+
+class UnprocessableEntityError(APIStatusError):
+    status_code = 422
+
+
+class RateLimitError(APIStatusError):
+    status_code = 429
+
+
+class InternalServerError(APIStatusError):
+    status_code = 500
+
+
+class ServiceUnavailableError(APIStatusError):
+    status_code = 503
+
+
+_BY_STATUS: dict[int, type[APIStatusError]] = {
+    400: BadRequestError,
+    401: AuthenticationError,
+    403: AuthenticationError,
+    413: PayloadTooLargeError,
+    415: UnsupportedMediaTypeError,
+    422: UnprocessableEntityError,
+    429: RateLimitError,
+    503: ServiceUnavailableError,
+}
+
+
+def _parse_problem(response: httpx.Response) -> dict:
+    try:
+        body = response.content
+    except httpx.ResponseNotRead:  # pragma: no cover - we always read
+        return {}
+    if not body:
+        return {}
+    try:
+        doc: Any = json.loads(body)
+    except (ValueError, UnicodeDecodeError):
+        return {"detail": body[:500].decode("utf-8", "replace")}
+    return doc if isinstance(doc, dict) else {"detail": doc}
+
+
+def make_status_error(response: httpx.Response) -> APIStatusError:
+    """The exception for a non-2xx response, with its problem+json detail attached."""
+    problem = _parse_problem(response)
+    code = response.status_code
+    cls = _BY_STATUS.get(code) or (InternalServerError if code >= 500 else APIStatusError)
+    title = problem.get("title") or response.reason_phrase or "error"
+    detail = problem.get("detail")
+    msg = f"HTTP {code} {title}" + (f": {detail}" if detail and detail != title else "")
+    msg += f" ({response.request.method} {response.request.url})"
+    return cls(msg, response=response, problem=problem)
+
+
+__all__ = [
+    "APIConnectionError",
+    "APIResponseValidationError",
+    "APIStatusError",
+    "APITimeoutError",
+    "AuthenticationError",
+    "BadRequestError",
+    "InternalServerError",
+    "InvalidInputError",
+    "MapClientError",
+    "PayloadTooLargeError",
+    "RateLimitError",
+    "ServiceUnavailableError",
+    "UnprocessableEntityError",
+    "UnsupportedMediaTypeError",
+    "make_status_error",
+]

@@ -1,0 +1,264 @@
+"""A stand-in for the ScalableMap service speaking its wire format, stdlib only (no torch, no FastAPI).
+
+For tests of code that calls the service (your labeling pipeline, the client's own tests): it validates a
+`POST /v1/predict` like the service does (six JPEG/PNG image parts named by camera plus the `calibration` JSON part,
+checked with `scalablemap.schema.Calibration`), and answers a deterministic fake map in the ego frame (x forward,
+y left, metres): two dividers, two boundaries and a ped crossing whose positions depend on the sample id. Errors
+are problem+json. `GET /healthz`, `/readyz`, `/v1/model` answer as the service does.
+
+    with StandInServer(delay=0.01) as srv:
+        MapClient(srv.url).predict(images, calibration)
+
+Run one in its own process: `python -m scalablemap.client.testing --port 8123 [--delay 0.05]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import email.parser
+import email.policy
+import hashlib
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Optional
+from urllib.parse import parse_qs, urlsplit
+
+from pydantic import ValidationError
+
+from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
+from scalablemap.schema import Calibration
+
+MODEL_INFO = {"name": "stand-in", "version": "0.0", "preset": "none", "sha256": "0" * 64,
+              "config_hash": "stand-in", "x_range": [-60.0, 60.0], "y_range": [-15.0, 15.0]}
+
+
+def fake_prediction(sample_id: Optional[str], score_threshold: float = 0.0,
+                    max_elements: Optional[int] = None) -> dict:
+    """The stand-in's deterministic answer for a sample id (a FeatureCollection in ego metres)."""
+    h = int(hashlib.sha256((sample_id or "").encode()).hexdigest()[:8], 16)
+    off = (h % 100) / 100.0  # 0 .. 0.99 m lateral offset
+    xc = 8.0 + (h >> 8) % 20  # crossing 8..27 m ahead
+    elems = [
+        ("divider", 0.91, [[-50.0, 1.75 + off], [0.0, 1.75 + off], [50.0, 1.9 + off]], False),
+        ("divider", 0.83, [[-50.0, -1.75 + off], [50.0, -1.6 + off]], False),
+        ("boundary", 0.88, [[-55.0, 5.4], [-10.0, 5.3], [20.0, 5.8], [55.0, 7.0]], False),
+        ("boundary", 0.79, [[-55.0, -5.3], [55.0, -5.3]], False),
+        ("ped_crossing", 0.72, [[xc, -5.0], [xc, 5.0], [xc + 4.0, 5.0], [xc + 4.0, -5.0], [xc, -5.0]], True),
+        ("divider", 0.12, [[30.0, -9.0], [45.0, -9.5]], False),
+    ]
+    feats = []
+    for q, (cat, score, pts, closed) in enumerate(elems):
+        if score < score_threshold:
+            continue
+        geom = {"type": "Polygon", "coordinates": [pts]} if closed else {"type": "LineString", "coordinates": pts}
+        feats.append({"type": "Feature", "geometry": geom,
+                      "properties": {"category": cat, "score": score, "query_id": q, "closed": closed}})
+    if max_elements is not None:
+        feats = feats[:max_elements]
+    return {"type": "FeatureCollection", "frame": dict(EGO_FRAME), "model": dict(MODEL_INFO),
+            "sample_id": sample_id, "features": feats}
+
+
+def _parse_multipart(content_type: str, body: bytes) -> dict[str, tuple[Optional[str], bytes]]:
+    msg = email.parser.BytesParser(policy=email.policy.HTTP).parsebytes(
+        b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body)
+    if not msg.is_multipart():
+        raise ValueError("body is not multipart/form-data")
+    parts: dict[str, tuple[Optional[str], bytes]] = {}
+    for part in msg.iter_parts():
+        name = part.get_param("name", header="content-disposition")
+        if not name:
+            raise ValueError("a part has no name")
+        if name in parts:
+            raise ValueError(f"duplicate part {name!r}")
+        parts[name] = (part.get_filename(), part.get_payload(decode=True) or b"")
+    return parts
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: "_HTTPServer"
+    protocol_version = "HTTP/1.1"
+
+    def log_message(self, *args) -> None:  # quiet
+        pass
+
+    def _send(self, status: int, doc: dict, *, ctype: str = "application/json", headers: Optional[dict] = None):
+        body = json.dumps(doc).encode()
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        rid = self.headers.get("X-Request-Id")
+        if rid:
+            self.send_header("X-Request-Id", rid)
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _problem(self, status: int, title: str, detail: str, errors=None, headers=None):
+        doc = {"type": "about:blank", "title": title, "status": status, "detail": detail}
+        if errors is not None:
+            doc["errors"] = errors
+        self._send(status, doc, ctype="application/problem+json", headers=headers)
+
+    def do_GET(self) -> None:  # noqa: N802
+        st = self.server.state
+        st.record(self)
+        path = urlsplit(self.path).path
+        if path == "/healthz":
+            self._send(200, {"status": "ok"})
+        elif path == "/readyz":
+            if st.ready:
+                self._send(200, {"status": "ready"})
+            else:
+                self._problem(503, "Service Unavailable", "model not loaded", headers={"Retry-After": "1"})
+        elif path == "/v1/model":
+            self._send(200, dict(MODEL_INFO))
+        else:
+            self._problem(404, "Not Found", f"no route {path}")
+
+    def do_POST(self) -> None:  # noqa: N802
+        st = self.server.state
+        st.record(self)
+        url = urlsplit(self.path)
+        length = int(self.headers.get("Content-Length") or 0)
+        body = self.rfile.read(length)
+        if url.path != "/v1/predict":
+            return self._problem(404, "Not Found", f"no route {url.path}")
+        if st.api_key is not None and self.headers.get("Authorization") != f"Bearer {st.api_key}":
+            return self._problem(401, "Unauthorized", "missing or wrong API key")
+        forced = st.next_forced_status()
+        if forced is not None:
+            return self._problem(forced, "Injected", "injected failure", headers={"Retry-After": "0.01"})
+        ctype = self.headers.get("Content-Type", "")
+        if not ctype.startswith("multipart/form-data"):
+            return self._problem(415, "Unsupported Media Type", "send multipart/form-data")
+        try:
+            parts = _parse_multipart(ctype, body)
+        except ValueError as e:
+            return self._problem(400, "Bad Request", str(e))
+        errors = []
+        missing = [c for c in CAMERA_ORDER if c not in parts]
+        unknown = sorted(set(parts) - set(CAMERA_ORDER) - {"calibration"})
+        if missing or unknown:
+            errors.append({"loc": ["body"], "msg": f"missing parts {missing}, unknown parts {unknown}"})
+        for cam in CAMERA_ORDER:
+            data = parts.get(cam, (None, b""))[1]
+            if cam in parts and not (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n"):
+                errors.append({"loc": ["body", cam], "msg": "not a JPEG or PNG image"})
+        sample_id = None
+        try:
+            calib = Calibration.model_validate_json(parts["calibration"][1])
+            sample_id = calib.sample_id
+        except KeyError:
+            errors.append({"loc": ["body", "calibration"], "msg": "missing"})
+        except ValidationError as e:
+            errors.append({"loc": ["body", "calibration"], "msg": str(e)})
+        if errors:
+            return self._problem(422, "Unprocessable Entity", "invalid request", errors=errors)
+        q = parse_qs(url.query)
+        thr = float(q.get("score_threshold", ["0"])[0])
+        mx = int(q["max_elements"][0]) if "max_elements" in q else None
+        t0 = time.perf_counter()
+        if st.delay:
+            time.sleep(st.delay)
+        doc = fake_prediction(sample_id, thr, mx)
+        ms = (time.perf_counter() - t0) * 1000
+        st.count_prediction()
+        self._send(200, doc, headers={"Server-Timing": f"infer;dur={ms:.3f}, total;dur={ms + 0.1:.3f}"})
+
+
+class _State:
+    def __init__(self, delay: float, api_key: Optional[str], ready: bool):
+        self.delay = delay
+        self.api_key = api_key
+        self.ready = ready
+        self.forced: list[int] = []
+        self.requests: list[dict] = []
+        self.predictions = 0
+        self._lock = threading.Lock()
+
+    def record(self, handler: BaseHTTPRequestHandler) -> None:
+        with self._lock:
+            self.requests.append({"method": handler.command, "path": handler.path,
+                                  "headers": {k.lower(): v for k, v in handler.headers.items()}})
+
+    def next_forced_status(self) -> Optional[int]:
+        with self._lock:
+            return self.forced.pop(0) if self.forced else None
+
+    def count_prediction(self) -> None:
+        with self._lock:
+            self.predictions += 1
+
+
+class _HTTPServer(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+    state: _State
+
+
+class StandInServer:
+    """A stand-in service on 127.0.0.1 in a background thread. `fail_next(503, 503)` injects statuses;
+    `.requests` records what arrived; `stop()` closes the socket (connections are then refused)."""
+
+    def __init__(self, port: int = 0, *, delay: float = 0.0, api_key: Optional[str] = None, ready: bool = True):
+        self._httpd = _HTTPServer(("127.0.0.1", port), _Handler)
+        self._httpd.state = _State(delay, api_key, ready)
+        self._thread: Optional[threading.Thread] = None
+
+    @property
+    def state(self) -> _State:
+        return self._httpd.state
+
+    @property
+    def url(self) -> str:
+        host, port = self._httpd.server_address[:2]
+        return f"http://{host}:{port}"
+
+    @property
+    def requests(self) -> list[dict]:
+        return self.state.requests
+
+    def fail_next(self, *statuses: int) -> None:
+        with self.state._lock:
+            self.state.forced.extend(statuses)
+
+    def start(self) -> "StandInServer":
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._httpd.shutdown()
+        self._httpd.server_close()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def __enter__(self) -> "StandInServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    p = argparse.ArgumentParser(description="stand-in ScalableMap service (fake predictions, same wire format)")
+    p.add_argument("--port", type=int, default=8123)
+    p.add_argument("--delay", type=float, default=0.0, help="seconds per prediction")
+    p.add_argument("--api-key", default=None)
+    a = p.parse_args(argv)
+    srv = StandInServer(a.port, delay=a.delay, api_key=a.api_key)
+    print(f"stand-in ScalableMap service on {srv.url}", flush=True)
+    try:
+        srv._httpd.serve_forever(poll_interval=0.05)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
