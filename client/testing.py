@@ -245,6 +245,50 @@ class StandInServer:
         self.stop()
 
 
+def write_synthetic_manifest(folder, n: int, *, image_size: tuple[int, int] = (64, 36), ids=None,
+                             with_vectors: bool = True) -> "Path":
+    """A small dataset folder for tests: `manifest.jsonl` with `n` samples (ids `ids` or sample-0000, ...) that
+    share six tiny JPEGs under `images/`, the nuScenes n015 rig rescaled to `image_size`, and (optionally) GT
+    vectors near the stand-in's answer. Returns the manifest path."""
+    from pathlib import Path
+
+    import numpy as np
+    from PIL import Image
+
+    from scalablemap.geometry import nuscenes_rig
+
+    root = Path(folder)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    rig = nuscenes_rig()
+    W, H = image_size
+    s = W / rig["image_size"][0], H / rig["image_size"][1]
+    rows = np.linspace(60, 200, H, dtype=np.uint8)[:, None, None]
+    cams = {}
+    images = {}
+    for k, cam in enumerate(CAMERA_ORDER):
+        arr = np.broadcast_to(rows, (H, W, 3)).copy()
+        arr[..., k % 3] = 40 * k
+        Image.fromarray(arr).save(root / "images" / f"{cam}.jpg", quality=90)
+        images[cam] = f"images/{cam}.jpg"
+        K = rig["cameras"][cam]["intrinsics"]
+        K = [[K[0][0] * s[0], 0.0, K[0][2] * s[0]], [0.0, K[1][1] * s[1], K[1][2] * s[1]], [0.0, 0.0, 1.0]]
+        cams[cam] = {"intrinsics": K, "sensor2ego": rig["cameras"][cam]["sensor2ego"]}
+    ids = list(ids) if ids is not None else [f"sample-{i:04d}" for i in range(n)]
+    path = root / "manifest.jsonl"
+    with path.open("w", encoding="utf-8") as f:
+        for sid in ids[:n]:
+            line = {"sample_id": sid, "images": images, "cameras": cams}
+            if with_vectors:
+                gt = fake_prediction(sid)["features"][:5]
+                line["vectors"] = [
+                    {"category": ft["properties"]["category"],
+                     "points": [[x + 0.3, y - 0.2] for x, y in (ft["geometry"]["coordinates"][0]
+                                if ft["geometry"]["type"] == "Polygon" else ft["geometry"]["coordinates"])],
+                     "closed": ft["properties"]["closed"]} for ft in gt]
+            f.write(json.dumps(line) + "\n")
+    return path
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     p = argparse.ArgumentParser(description="stand-in ScalableMap service (fake predictions, same wire format)")
     p.add_argument("--port", type=int, default=8123)

@@ -1,0 +1,496 @@
+"""`scalablemap label`: label a dataset manifest through one or more servers, resumably, exactly once per sample.
+
+    scalablemap label --manifest data/manifest.jsonl --server http://gpu-a:8000 --server http://gpu-b:8000 \\
+        --out labels/ [--concurrency 8] [--api-key K] [--retries 5] [--timeout 60]
+
+Output folder (every coordinate in the nuScenes ego frame: x forward, y left, z up, metres, origin rear axle):
+- `<name>.geojson`: one FeatureCollection per sample (the service's GeoJSON profile, with `frame` and
+  `sample_id`), written atomically (temp file in the folder, fsync, os.replace). `<name>` is `safe_name(sample_id)`.
+- `index.jsonl`: one line per finished sample: sample_id, file, status ("ok"), server, ms, request_id, elements.
+  Appended and flushed per line; a line cut short by a crash is dropped at the next start.
+- `failures.jsonl`: the samples that failed after retries in the latest run (sample_id, line, reason, ...).
+
+Resuming: the existence of `<name>.geojson` is the source of truth. A rerun removes leftover temp files, skips
+finished samples, adds the index line of a sample whose file was written just before a crash, and never writes a
+sample or an index line twice. One run per folder at a time (a lock file). Exit status 0 only if every sample of
+the manifest is labelled, 1 otherwise, 2 on usage errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import hashlib
+import json
+import os
+import re
+import signal
+import sys
+import time
+import unicodedata
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Optional, Sequence, TextIO
+
+from scalablemap.client import _constants as C
+from scalablemap.client._async import AsyncMapClient
+from scalablemap.client._errors import APIStatusError, MapClientError
+from scalablemap.client._manifest import ManifestError, count_manifest_lines, iter_manifest_lines, resolve_image_paths
+
+INDEX_NAME = "index.jsonl"
+FAILURES_NAME = "failures.jsonl"
+LOCK_NAME = ".label.lock"
+SUFFIX = ".geojson"
+_TMP_RE = re.compile(r"^\..+\.tmp$")
+
+# --- file names ----------------------------------------------------------------------------------------------------
+_SAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
+_WINDOWS_RESERVED = {"CON", "PRN", "AUX", "NUL", "CONIN$", "CONOUT$",
+                     *(f"COM{i}" for i in range(10)), *(f"LPT{i}" for i in range(10))}
+_MAX_STEM = 120
+_HASH_SEP = "~"  # never produced by the sanitiser, so a name with it always carries a hash
+
+
+def safe_name(sample_id: str) -> str:
+    """A file stem for a sample id that cannot escape the output folder and stays readable.
+
+    Keeps [A-Za-z0-9._-]; accents are dropped; everything else (path separators, '..' runs, control characters, spaces, non-ASCII)
+    becomes '_'; no leading '.' or '-', no Windows reserved names, at most 120 characters. When this changed the
+    id, or the id has upper-case letters (case-insensitive file systems), `~` + 12 hex digits of the id's sha256
+    are appended, so distinct ids give distinct names (ids that need no change have no '~').
+    """
+    if not isinstance(sample_id, str) or not sample_id:
+        raise ValueError("sample_id must be a non-empty string")
+    norm = unicodedata.normalize("NFKD", sample_id)
+    norm = "".join(c for c in norm if not unicodedata.combining(c))  # é -> e: keep it readable
+    stem = _SAFE_CHARS.sub("_", norm)
+    stem = re.sub(r"\.{2,}", "_", stem)  # no '..' anywhere
+    stem = stem.lstrip(".-_") or "sample"
+    stem = stem.rstrip(". ") or "sample"
+    if stem.split(".")[0].upper() in _WINDOWS_RESERVED:
+        stem = "_" + stem
+    stem = stem[:_MAX_STEM]
+    if stem != sample_id or any(c.isupper() for c in sample_id):
+        stem += _HASH_SEP + hashlib.sha256(sample_id.encode("utf-8", "surrogatepass")).hexdigest()[:12]
+    return stem
+
+
+def output_path(out_dir: Path, sample_id: str) -> Path:
+    p = out_dir / (safe_name(sample_id) + SUFFIX)
+    assert p.parent == out_dir  # guaranteed by safe_name; cheap belt and braces
+    return p
+
+
+# --- files -------------------------------------------------------------------------------------------------------
+def write_atomic(path: Path, data: bytes, *, fsync_dir: bool = True) -> None:
+    """Write `data` to `path` atomically: a temp file in the same folder, fsync, os.replace (, fsync the folder)."""
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    if fsync_dir and hasattr(os, "O_DIRECTORY"):
+        dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def remove_temp_files(out_dir: Path) -> int:
+    """Delete temp files left by an interrupted run (`.<name>.<pid>.<rand>.tmp`). Returns how many."""
+    n = 0
+    for entry in os.scandir(out_dir):
+        if entry.is_file(follow_symlinks=False) and _TMP_RE.match(entry.name):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(entry.path)
+                n += 1
+    return n
+
+
+def load_index(path: Path) -> set[str]:
+    """Sample ids with an 'ok' line in the index. A last line without its newline (a crash mid-write) is cut off
+    the file first; other unparseable lines are ignored."""
+    if not path.exists():
+        return set()
+    with path.open("rb+") as f:
+        data = f.read()
+        if data and not data.endswith(b"\n"):
+            cut = data.rfind(b"\n") + 1
+            f.truncate(cut)
+            data = data[:cut]
+    done: set[str] = set()
+    for raw in data.splitlines():
+        try:
+            doc = json.loads(raw)
+        except ValueError:
+            continue
+        if isinstance(doc, dict) and doc.get("status") == "ok" and isinstance(doc.get("sample_id"), str):
+            done.add(doc["sample_id"])
+    return done
+
+
+class _JsonlAppender:
+    def __init__(self, path: Path, mode: str = "a"):
+        self._f = path.open(mode, encoding="utf-8")
+
+    def write(self, doc: dict) -> None:
+        self._f.write(json.dumps(doc, ensure_ascii=False, separators=(",", ":")) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+@contextlib.contextmanager
+def _folder_lock(out_dir: Path):
+    """An exclusive lock on the output folder for this run (released by the OS even on SIGKILL)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows: no lock
+        yield
+        return
+    f = (out_dir / LOCK_NAME).open("a")
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise LabelUsageError(f"{out_dir} is being labelled by another process (lock {LOCK_NAME})") from None
+        yield
+    finally:
+        f.close()
+
+
+class LabelUsageError(Exception):
+    """Bad arguments or an unusable output folder (exit status 2)."""
+
+
+# --- progress ------------------------------------------------------------------------------------------------------
+def _fmt_eta(seconds: Optional[float]) -> str:
+    if seconds is None or seconds != seconds or seconds == float("inf"):
+        return "--:--"
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class Progress:
+    """A plain-text progress bar on stderr: samples/s (over this run's labelled samples) and ETA."""
+
+    def __init__(self, total: Optional[int], stream: TextIO = sys.stderr, *, enabled: bool = True,
+                 interval: Optional[float] = None):
+        self.total = total
+        self.stream = stream
+        self.enabled = enabled
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.interval = interval if interval is not None else (0.2 if self.tty else 10.0)
+        self.t0 = time.monotonic()
+        self._last = 0.0
+        self.counts: Counter = Counter()
+
+    def add(self, what: str) -> None:
+        self.counts[what] += 1
+        self.maybe_draw()
+
+    def rate(self) -> float:
+        dt = time.monotonic() - self.t0
+        return self.counts["ok"] / dt if dt > 0 else 0.0
+
+    def line(self) -> str:
+        c = self.counts
+        seen = c["ok"] + c["skipped"] + c["failed"]
+        rate = self.rate()
+        if self.total:
+            frac = min(seen / self.total, 1.0)
+            bar = "#" * int(frac * 24) + "." * (24 - int(frac * 24))
+            left = max(self.total - seen, 0)
+            eta = _fmt_eta(left / rate if rate > 0 else (0.0 if left == 0 else None))
+            head = f"[{bar}] {seen}/{self.total} {frac * 100:5.1f}%"
+        else:
+            head, eta = f"{seen}", "--:--"
+        return (f"{head}  {rate:6.2f} samples/s  ETA {eta}  "
+                f"ok {c['ok']}  skipped {c['skipped']}  failed {c['failed']}")
+
+    def maybe_draw(self, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < self.interval:
+            return
+        self._last = now
+        if self.tty:
+            self.stream.write("\r" + self.line() + "\x1b[K")
+        else:
+            self.stream.write(self.line() + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.enabled:
+            self.maybe_draw(force=True)
+            if self.tty:
+                self.stream.write("\n")
+                self.stream.flush()
+
+
+# --- the run -------------------------------------------------------------------------------------------------------
+@dataclass
+class LabelSummary:
+    total: int = 0
+    ok: int = 0
+    skipped: int = 0
+    failed: int = 0
+    recovered: int = 0
+    temp_removed: int = 0
+    interrupted: bool = False
+    seconds: float = 0.0
+    by_server: Counter = field(default_factory=Counter)
+
+    @property
+    def success(self) -> bool:
+        return self.failed == 0 and not self.interrupted
+
+    def text(self, out_dir: Path) -> str:
+        rate = self.ok / self.seconds if self.seconds > 0 else 0.0
+        lines = [
+            f"labelled {self.ok}, skipped {self.skipped} (already done), failed {self.failed}"
+            f" of {self.total} samples in {self.seconds:.1f} s ({rate:.2f} samples/s)"
+            + ("; INTERRUPTED" if self.interrupted else ""),
+        ]
+        if self.by_server:
+            lines.append("by server: " + ", ".join(f"{s} {n}" for s, n in sorted(self.by_server.items())))
+        if self.recovered or self.temp_removed:
+            lines.append(f"resume: {self.recovered} index lines recovered, {self.temp_removed} temp files removed")
+        lines.append(f"output: {out_dir} (ego frame: x forward, y left, metres); index {out_dir / INDEX_NAME}")
+        if self.failed:
+            lines.append(f"failures: {out_dir / FAILURES_NAME}")
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class _Job:
+    line_no: int
+    sample_id: str
+    path: Path
+    images: dict
+    calibration: object
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _reason(exc: BaseException) -> dict:
+    doc = {"error": type(exc).__name__, "reason": str(exc)}
+    if isinstance(exc, APIStatusError):
+        doc["status"] = exc.status_code
+        if exc.errors:
+            doc["errors"] = exc.errors
+    return doc
+
+
+async def label_manifest(
+    manifest: Path,
+    servers: Sequence[str],
+    out_dir: Path,
+    *,
+    concurrency: int = 8,
+    api_key: Optional[str] = None,
+    retries: int = C.DEFAULT_MAX_RETRIES,
+    timeout: Optional[float] = C.DEFAULT_TIMEOUT,
+    score_threshold: Optional[float] = None,
+    max_elements: Optional[int] = None,
+    progress: Optional[Progress] = None,
+    client: Optional[AsyncMapClient] = None,
+    stop: Optional[asyncio.Event] = None,
+) -> LabelSummary:
+    """Label every sample of `manifest` into `out_dir` (see the module docstring). `client` overrides the one
+    built from `servers` (tests pass a transport this way); setting `stop` ends the run after the in-flight
+    samples."""
+    manifest, out_dir = Path(manifest), Path(out_dir)
+    if concurrency < 1:
+        raise LabelUsageError("--concurrency must be >= 1")
+    if not manifest.is_file():
+        raise LabelUsageError(f"manifest {manifest} does not exist or is not a file")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise LabelUsageError(f"--out {out_dir} exists and is not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = out_dir.resolve()
+    stop = stop or asyncio.Event()
+    summary = LabelSummary()
+    t0 = time.monotonic()
+    with _folder_lock(out_dir):
+        summary.temp_removed = remove_temp_files(out_dir)
+        indexed = load_index(out_dir / INDEX_NAME)
+        summary.total = await asyncio.to_thread(count_manifest_lines, manifest)
+        if progress is not None:
+            progress.total = summary.total
+        index = _JsonlAppender(out_dir / INDEX_NAME, "a")
+        failures = _JsonlAppender(out_dir / FAILURES_NAME, "w")
+        own_client = client is None
+        if client is None:
+            client = AsyncMapClient(list(servers), api_key=api_key, timeout=timeout, max_retries=retries)
+        queue: asyncio.Queue = asyncio.Queue(maxsize=2 * concurrency)
+        in_flight: set[str] = set()
+
+        def count(what: str) -> None:
+            setattr(summary, what, getattr(summary, what) + 1)
+            if progress is not None:
+                progress.add(what)
+
+        def fail(line_no: int, sample_id: Optional[str], exc: BaseException) -> None:
+            failures.write({"sample_id": sample_id, "line": line_no, **_reason(exc), "time": _now()})
+            count("failed")
+
+        async def produce() -> None:
+            for k, ml in enumerate(iter_manifest_lines(manifest)):
+                if stop.is_set():
+                    break
+                if k % 256 == 255:
+                    await asyncio.sleep(0)  # let workers run during long runs of skipped lines
+                if ml.error is not None:
+                    fail(ml.line_no, ml.error.sample_id, ml.error)
+                    continue
+                sample = ml.sample
+                sid = sample.sample_id
+                path = output_path(out_dir, sid)
+                if path.exists():
+                    if sid not in indexed:  # written just before a crash, index line lost
+                        index.write({"sample_id": sid, "file": path.name, "status": "ok", "server": None,
+                                     "ms": None, "recovered": True, "time": _now()})
+                        indexed.add(sid)
+                        summary.recovered += 1
+                    count("skipped")
+                    continue
+                if sid in in_flight:  # the same sample twice in a row in the manifest
+                    count("skipped")
+                    continue
+                in_flight.add(sid)
+                await queue.put(_Job(ml.line_no, sid, path, resolve_image_paths(sample, manifest),
+                                     sample.calibration()))
+
+        async def work() -> None:
+            while True:
+                job = await queue.get()
+                try:
+                    if job is None:
+                        return
+                    if stop.is_set():
+                        summary.interrupted = True
+                        continue
+                    await handle(job)
+                finally:
+                    if job is not None:
+                        in_flight.discard(job.sample_id)
+                    queue.task_done()
+
+        async def handle(job: _Job) -> None:
+            t = time.perf_counter()
+            try:
+                pred = await client.predict(job.images, job.calibration, sample_id=job.sample_id,
+                                            score_threshold=score_threshold, max_elements=max_elements)
+                data = json.dumps(pred.to_geojson(), ensure_ascii=False, allow_nan=False).encode("utf-8")
+                await asyncio.to_thread(write_atomic, job.path, data)
+            except Exception as e:  # noqa: BLE001 - a failed sample is logged and must not stop the run
+                fail(job.line_no, job.sample_id, e)
+                return
+            ms = round((time.perf_counter() - t) * 1000.0, 1)
+            index.write({"sample_id": job.sample_id, "file": job.path.name, "status": "ok", "server": pred.server,
+                         "ms": ms, "request_id": pred.request_id, "elements": len(pred.elements),
+                         "line": job.line_no, "time": _now()})
+            indexed.add(job.sample_id)
+            summary.by_server[pred.server] += 1
+            count("ok")
+
+        workers = [asyncio.create_task(work()) for _ in range(concurrency)]
+        try:
+            try:
+                await produce()
+            finally:
+                for _ in workers:
+                    await queue.put(None)
+                await asyncio.gather(*workers)
+            if stop.is_set():
+                summary.interrupted = True
+        finally:
+            for w in workers:
+                w.cancel()
+            index.close()
+            failures.close()
+            if own_client:
+                await client.aclose()
+            summary.seconds = time.monotonic() - t0
+            if progress is not None:
+                progress.finish()
+    return summary
+
+
+# --- CLI -----------------------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Label a dataset manifest through one or more ScalableMap servers: one GeoJSON per sample (ego frame: "
+        "x forward, y left, z up, metres) written atomically, an index.jsonl, a failures.jsonl; resumable.")
+    parser.add_argument("--manifest", required=True, type=Path, help="manifest.jsonl (ground truth is ignored)")
+    parser.add_argument("--server", required=True, action="append", metavar="URL",
+                        help="server base URL; repeat for several (round robin with failover)")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    parser.add_argument("--concurrency", type=int, default=8, help="requests in flight (default 8)")
+    parser.add_argument("--api-key", default=os.environ.get("SCALABLEMAP_API_KEY"),
+                        help="sent as 'Authorization: Bearer K' (default $SCALABLEMAP_API_KEY)")
+    parser.add_argument("--retries", type=int, default=5, help="retries per sample after the first try (default 5)")
+    parser.add_argument("--timeout", type=float, default=C.DEFAULT_TIMEOUT,
+                        help=f"per-try timeout in seconds (default {C.DEFAULT_TIMEOUT:g})")
+    parser.add_argument("--score-threshold", type=float, default=None, help="server-side score filter")
+    parser.add_argument("--max-elements", type=int, default=None, help="server-side cap on elements per sample")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.retries < 0:
+        print("scalablemap label: --retries must be >= 0", file=sys.stderr)
+        return 2
+    if args.timeout is not None and args.timeout <= 0:
+        print("scalablemap label: --timeout must be > 0", file=sys.stderr)
+        return 2
+    progress = Progress(None, sys.stderr, enabled=not args.quiet)
+
+    async def run() -> LabelSummary:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, _on_signal, stop, loop, sig)
+        return await label_manifest(
+            args.manifest, args.server, args.out, concurrency=args.concurrency, api_key=args.api_key,
+            retries=args.retries, timeout=args.timeout, score_threshold=args.score_threshold,
+            max_elements=args.max_elements, progress=progress, stop=stop)
+
+    try:
+        summary = asyncio.run(run())
+    except (LabelUsageError, MapClientError) as e:
+        print(f"scalablemap label: {e}", file=sys.stderr)
+        return 2
+    print(summary.text(Path(args.out).resolve()), file=sys.stderr)
+    return 0 if summary.success else 1
+
+
+def _on_signal(stop: asyncio.Event, loop: asyncio.AbstractEventLoop, sig: int) -> None:
+    """First SIGINT/SIGTERM: finish the samples in flight, then stop. Second: exit at once (temp files are
+    cleaned up by the next run)."""
+    if stop.is_set():
+        os._exit(130)
+    print(f"\nscalablemap label: {signal.Signals(sig).name}: finishing the samples in flight "
+          "(again to abort)", file=sys.stderr)
+    stop.set()
+
+
+__all__ = ["LabelSummary", "Progress", "add_arguments", "label_manifest", "load_index", "main", "output_path",
+           "remove_temp_files", "safe_name", "write_atomic"]
