@@ -2,6 +2,8 @@
 
 Cost C[k, g] = w_cls * focal_cost[k, label_g] + w_pts * min_o sum_{p, xy} |pred_k - order_o(g)| in normalised
 coordinates, the GT sub-indexed to the layer's density. The argmin order is returned with the assignment.
+The point cost is one `cdist` per sample over all orders of all GT instances at once (no per-order loop); the
+Hungarian step runs on the small (N, G) matrix with scipy.
 """
 
 from __future__ import annotations
@@ -66,30 +68,23 @@ class HungarianMatcher(nn.Module):
         if sum(sizes) == 0:
             return [(empty, empty, empty) for _ in range(B)]
         dev = logits.device
-        labels = torch.cat([t["labels"] for t in layer]).to(dev)  # (Gt,)
-        orders = normalize(torch.cat([t["orders"] for t in layer]).to(dev, torch.float32), self.x_range, self.y_range)
-        order_mask = torch.cat([t["order_mask"] for t in layer]).to(dev)  # (Gt, S)
-
-        flat_logits = logits.detach().float().flatten(0, 1)  # (B*N, C)
-        flat_points = points.detach().float().flatten(0, 1)  # (B*N, P, 2)
-        c_cls = focal_class_cost(flat_logits, labels, self.alpha, self.gamma)  # (B*N, Gt)
-        c_pts, order_idx = order_point_cost(flat_points, orders, order_mask)  # (B*N, Gt)
-        cost = self.w_cls * c_cls + self.w_pts * c_pts
-        cost = torch.nan_to_num(cost, nan=_BIG, posinf=_BIG, neginf=-_BIG)
-        cost = cost.view(B, N, -1).cpu()
-        order_idx = order_idx.view(B, N, -1).cpu()
-
-        out, start = [], 0
-        for b, g in enumerate(sizes):
-            if g == 0:
+        logits_f = logits.detach().float()  # (B, N, C)
+        points_f = points.detach().float()  # (B, N, P, 2)
+        out = []
+        for b, t in enumerate(layer):
+            if sizes[b] == 0:
                 out.append((empty, empty, empty))
                 continue
-            c = cost[b, :, start : start + g]  # (N, g)
-            rows, cols = linear_sum_assignment(c.numpy())
+            labels = t["labels"].to(dev)  # (G,)
+            orders = normalize(t["orders"].to(dev, torch.float32), self.x_range, self.y_range)  # (G, S, P, 2)
+            c_cls = focal_class_cost(logits_f[b], labels, self.alpha, self.gamma)  # (N, G)
+            c_pts, order_idx = order_point_cost(points_f[b], orders, t["order_mask"].to(dev))  # (N, G)
+            cost = self.w_cls * c_cls + self.w_pts * c_pts
+            cost = torch.nan_to_num(cost, nan=_BIG, posinf=_BIG, neginf=-_BIG).cpu()
+            rows, cols = linear_sum_assignment(cost.numpy())
             rows = torch.as_tensor(rows, dtype=torch.long)
             cols = torch.as_tensor(cols, dtype=torch.long)
-            out.append((rows, cols, order_idx[b, :, start : start + g][rows, cols]))
-            start += g
+            out.append((rows, cols, order_idx.cpu()[rows, cols]))
         return out
 
 

@@ -223,3 +223,25 @@ def test_layer_targets_subindex():
     assert lt["orders"].shape == (1, 32, 5, 2)
     torch.testing.assert_close(lt["orders"][0, 0], t["points"][0, [0, 4, 8, 12, 16]])
     assert lt["num_flags"][0, 0].item() == 3
+
+
+def test_clip_boundary_ring_crossing_the_edge_becomes_one_open_line():
+    ring = [[50, -5], [70, -5], [70, 5], [50, 5], [50, -5]]  # starts inside, crosses x = 60 twice
+    out = clip_vectors([{"category": "boundary", "points": ring, "closed": True}], CFG.x_range, CFG.y_range,
+                       CFG.classes)
+    assert len(out) == 1
+    _, line, closed = out[0]
+    assert not closed
+    assert sorted(map(tuple, line[[0, -1]].round(6).tolist())) == [(60.0, -5.0), (60.0, 5.0)]
+    assert np.isclose(np.linalg.norm(np.diff(line, axis=0), axis=1).sum(), 30.0)
+
+
+def test_clip_ped_crossing_split_into_two_polygons():
+    # a U-shaped crossing whose base lies outside the range: two closed instances inside
+    u = [[55, -4], [65, -4], [65, 4], [55, 4], [55, 2], [62, 2], [62, -2], [55, -2], [55, -4]]
+    out = clip_vectors([{"category": "ped_crossing", "points": u, "closed": True}], CFG.x_range, CFG.y_range,
+                       CFG.classes)
+    assert len(out) == 2 and all(c for _, _, c in out)
+    for _, ring, _ in out:
+        assert ring[:, 0].max() <= 60 + 1e-9
+        np.testing.assert_allclose(ring[0], ring[-1])
