@@ -44,7 +44,8 @@ class PostProcess(nn.Module):
 
     @torch.no_grad()
     def forward(self, outputs: dict, score_threshold: float | None = None, max_elements: int | None = None,
-                decay: bool = False) -> list[list[dict]]:
+                decay: bool = False, dedupe: bool = False) -> list[list[dict]]:
+        """dedupe=True keeps only the best label of each query (the top-k still runs over N x C first)."""
         logits, points = outputs["pred_logits"], outputs["pred_points"]  # (B, N, C), (B, N, P, 2)
         B, N, C = logits.shape
         thr0 = self.score_threshold if score_threshold is None else float(score_threshold)
@@ -57,11 +58,14 @@ class PostProcess(nn.Module):
             scores, order = torch.sort(scores_all[b], descending=True, stable=True)
             scores, order = scores[:k], order[:k]
             thr = decayed_threshold(scores, thr0) if decay else thr0
-            elems = []
+            elems, seen = [], set()
             for s, idx in zip(scores.tolist(), order.tolist()):
                 if not s > thr:
                     continue
                 q, c = divmod(idx, C)
+                if dedupe and q in seen:
+                    continue
+                seen.add(q)
                 p = pts_m[b, q].copy()  # (P, 2)
                 category = self.classes[c]
                 closed = category in self.closed_classes or float(np.linalg.norm(p[0] - p[-1])) <= self.close_tol

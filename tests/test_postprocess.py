@@ -41,6 +41,8 @@ def test_topk_threshold_and_sorting():
     assert [e["query_id"] for e in r0] == [0, 1, 2, 2]
     np.testing.assert_allclose([e["score"] for e in r0], [0.9, 0.6, 0.3, 0.2], rtol=1e-5)
     assert res[1] == []  # everything at 0.01 < 0.1
+    dedup = PostProcess(CFG)(_outputs(), dedupe=True)[0]
+    assert [(e["query_id"], e["category"]) for e in dedup] == [(0, "divider"), (1, "ped_crossing"), (2, "boundary")]
     # explicit threshold and max_elements
     r = PostProcess(CFG)(_outputs(), score_threshold=0.5)[0]
     assert [e["score"] for e in r] == pytest.approx([0.9, 0.6], rel=1e-5)
