@@ -70,7 +70,7 @@ def test_allocation_hand_cases():
 L_SHAPE = np.array([[0, 0], [2, 0], [4, 0], [10, 0], [10, 3], [10, 5]], float)  # RDP keeps (0,0),(10,0),(10,5)
 
 
-@pytest.mark.parametrize("F", [3, 4, 5, 9, 17, 25, 40])
+@pytest.mark.parametrize("F", [2, 3, 4, 5, 9, 17, 25, 40])
 def test_hsmr_keeps_simplified_vertices_any_density(F):
     pts, flags, closed = hsmr.hsmr_points(L_SHAPE, F, 0.05)
     assert pts.shape == (F, 2) and flags.shape == (F,) and not closed
