@@ -7,10 +7,10 @@ num_pos = max(K, 1) (all samples together):
                           the dynamic added-vertex target (`dynamic_targets`)
     l{l}.dir    w_dir   * sum over edges of (1 - cos(e_hat, e)), metres / num_pos
     l{l}.angle  w_angle * sum over edge pairs |cos(e_hat_i, e_hat_i+1) - cos(e_i, e_i+1)|, normalised / num_pos
+and once `drivable` = w_drivable * mean sigmoid focal loss on (B, 2, H, W) against one-hot {0, 1}.
 The edge terms compare against the matched GT order itself (not the slid target): both give the same edge
 directions, and the GT never has the zero-length edges that coinciding projections can create.
 GT edges shorter than 1e-6 m carry no direction and are masked out of both edge terms.
-and once `drivable` = w_drivable * mean sigmoid focal loss on (B, 2, H, W) against one-hot {0, 1}.
 The returned dict holds the weighted, detached terms; total = their sum (with gradient).
 """
 
