@@ -1,0 +1,233 @@
+"""The Predictor: preprocessing + forward + post-processing for the service, evaluation and benchmarks.
+
+Output frame: nuScenes ego frame (x forward, y left, z up, metres, origin at the rear axle on the ground).
+
+`predict(list of (images, calibration, source_sizes))` runs `prepare` (resize/normalise/pad and the ego->image
+matrices) then `run` (forward under `torch.inference_mode` and post-processing WITHOUT threshold decay). The
+service calls `prepare` in its decode threads and `run` on its single inference thread.
+
+Batch execution (`batch_mode`): "batched" stacks the batch into one forward (the right choice on CUDA);
+"sequential" loops over batch-1 forwards (on a few CPU cores a batched convolution is slower per sample
+than single ones, and per-sample results then do not depend on the batch's other members); "auto" picks
+batched on CUDA and sequential on CPU.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import warnings
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
+from scalablemap.model.config import ModelConfig, get_preset
+from scalablemap.model.preprocess import collate, preprocess_sample
+from scalablemap.schema import Calibration
+
+log = logging.getLogger("scalablemap.model.inference")
+
+# Decoded images arrive as read-only numpy views of PIL's buffer; preprocessing only reads them (the first op
+# converts to a new float tensor), so the copy torch would like is unnecessary and so is its warning.
+warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
+
+BATCH_MODES = ("auto", "batched", "sequential")
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r} requested but CUDA is not available")
+    return torch.device(device)
+
+
+def resolve_batch_mode(batch_mode: str, device: torch.device) -> str:
+    if batch_mode not in BATCH_MODES:
+        raise ValueError(f"batch_mode must be one of {BATCH_MODES}, got {batch_mode!r}")
+    if batch_mode == "auto":
+        return "batched" if device.type == "cuda" else "sequential"
+    return batch_mode
+
+
+def _filter(elements: list[dict], score_threshold: float, max_elements: int) -> list[dict]:
+    """Per-request threshold (strict, as PostProcess) and cap on an already score-sorted list."""
+    out = [e for e in elements if e["score"] > score_threshold]
+    return out[:max_elements]
+
+
+class Predictor:
+    """Holds the config, the model (eval mode, on its device) and the post-processor.
+
+    Args:
+        cfg: the model's ModelConfig.
+        model: a ScalableMap (moved to `device`, put in eval mode here).
+        device: "cpu", "cuda", "cuda:1" or "auto".
+        checkpoint_sha256: sha256 of the weights file, None for an untrained random init.
+        postprocess: a PostProcess; default `PostProcess(cfg)`.
+        batch_mode: "auto" | "batched" | "sequential".
+    """
+
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        model: torch.nn.Module,
+        device="cpu",
+        checkpoint_sha256: Optional[str] = None,
+        postprocess=None,
+        batch_mode: str = "auto",
+        weights: str = "checkpoint",
+    ):
+        from scalablemap.model.postprocess import PostProcess
+
+        self.cfg = cfg
+        self.device = resolve_device(str(device))
+        self.model = model.to(self.device).eval()
+        self.postprocess = postprocess if postprocess is not None else PostProcess(cfg)
+        self.batch_mode = resolve_batch_mode(batch_mode, self.device)
+        self.checkpoint_sha256 = checkpoint_sha256
+        self.weights = weights  # "checkpoint" | "untrained"
+        self.warm_batch_sizes: tuple[int, ...] = ()
+        self._lock = threading.Lock()  # forward passes are serialised (the service has one worker anyway)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def load(
+        cls,
+        preset: str = "nano",
+        checkpoint: Optional[str | Path] = None,
+        device: str = "auto",
+        batch_mode: str = "auto",
+        seed: int = 0,
+        use_default_checkpoint: bool = True,
+    ) -> "Predictor":
+        """A checkpoint (its own config wins), else the embedded default for `nano`, else an untrained model
+        (random init with `seed`, logged as a WARNING)."""
+        from scalablemap.model import checkpoint as ckpt
+
+        dev = resolve_device(device)
+        path = Path(checkpoint) if checkpoint is not None else None
+        if path is None and use_default_checkpoint and preset == "nano":
+            default = ckpt.default_checkpoint_path()
+            if default is not None and Path(default).exists():
+                path = Path(default)
+        if path is not None:
+            if not path.exists():
+                raise FileNotFoundError(f"checkpoint not found: {path}")
+            model, cfg, _meta = ckpt.load_checkpoint(path, map_location="cpu")
+            sha = ckpt.file_sha256(path)
+            log.info("loaded checkpoint", extra={"checkpoint": str(path), "sha256": sha, "preset": cfg.name})
+            return cls(cfg, model, dev, sha, batch_mode=batch_mode)
+        from scalablemap.model.network import build_model
+
+        cfg = get_preset(preset)
+        torch.manual_seed(seed)
+        model, _criterion, postprocess = build_model(cfg)
+        log.warning(
+            "no checkpoint for preset %r: serving an UNTRAINED model (random init, seed %d); predictions are "
+            "meaningless until trained weights are provided (--checkpoint)",
+            preset,
+            seed,
+        )
+        return cls(cfg, model, dev, None, postprocess, batch_mode=batch_mode, weights="untrained")
+
+    # ------------------------------------------------------------------ stages
+    def prepare(self, images: Sequence, calibration: Calibration, source_sizes=None):
+        """Six images (CAMERA_ORDER) -> (imgs (6,3,Hp,Wp), ego2img (6,4,4)) float32 CPU tensors."""
+        return preprocess_sample(images, calibration, self.cfg, source_sizes)
+
+    def run(
+        self,
+        prepared: Sequence[tuple[torch.Tensor, torch.Tensor]],
+        score_threshold=None,
+        max_elements=None,
+    ) -> list[list[dict]]:
+        """Forward + post-processing of prepared samples.
+
+        Args:
+            prepared: list of (imgs (6,3,Hp,Wp), ego2img (6,4,4)).
+            score_threshold: None (cfg default), a float, or one value (or None) per sample.
+            max_elements: None (cfg.max_dets), an int, or one value (or None) per sample.
+        Returns:
+            per sample, elements {"category", "score", "points" (P,2) ego metres, "closed", "query_id"},
+            sorted by score descending.
+        """
+        n = len(prepared)
+        thr = self._per_sample(score_threshold, n, self.cfg.score_threshold, float)
+        cap = self._per_sample(max_elements, n, self.cfg.max_dets, int)
+        k = max(cap) if cap else 0
+        low = min(thr) if thr else 0.0
+        with self._lock, torch.inference_mode():
+            if self.batch_mode == "batched":
+                imgs, ego2img = collate(prepared)
+                out = self.model(imgs.to(self.device, non_blocking=True), ego2img.to(self.device))
+                elems = self.postprocess(out, score_threshold=low, max_elements=k, decay=False)
+            else:
+                elems = []
+                for imgs, ego2img in prepared:
+                    out = self.model(imgs.unsqueeze(0).to(self.device), ego2img.unsqueeze(0).to(self.device))
+                    elems.extend(self.postprocess(out, score_threshold=low, max_elements=k, decay=False))
+        assert len(elems) == n
+        return [_filter(e, t, c) for e, t, c in zip(elems, thr, cap)]
+
+    def predict(self, batch: Sequence, score_threshold=None, max_elements=None) -> list[list[dict]]:
+        """list of (images, calibration, source_sizes) -> list of element lists (ego metres)."""
+        prepared = [self.prepare(*item) if len(item) == 3 else self.prepare(*item, None) for item in batch]
+        return self.run(prepared, score_threshold, max_elements)
+
+    @staticmethod
+    def _per_sample(value, n: int, default, typ) -> list:
+        if isinstance(value, (list, tuple)):
+            if len(value) != n:
+                raise ValueError(f"expected {n} per-sample values, got {len(value)}")
+            return [default if v is None else typ(v) for v in value]
+        return [default if value is None else typ(value)] * n
+
+    # ------------------------------------------------------------------ warm-up and info
+    def batch_sizes(self, max_batch_size: int) -> tuple[int, ...]:
+        """The forward batch sizes the service will run."""
+        return (1,) if self.batch_mode == "sequential" else tuple(range(1, max_batch_size + 1))
+
+    def warmup(self, max_batch_size: int = 1) -> tuple[int, ...]:
+        """Run every batch size once on a synthetic sample (allocator, kernels, autotuning) before ready."""
+        rig = nuscenes_rig()
+        calib = Calibration.model_validate({"cameras": rig["cameras"]})
+        w, h = rig["image_size"]
+        H, W = self.cfg.image_size
+        images = [np.zeros((H, W, 3), dtype=np.uint8) for _ in CAMERA_ORDER]
+        sample = self.prepare(images, calib, [(w, h)] * len(CAMERA_ORDER))
+        sizes = self.batch_sizes(max_batch_size)
+        for b in sizes:
+            self.run([sample] * b)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.warm_batch_sizes = sizes
+        return sizes
+
+    def info(self) -> dict:
+        cfg = self.cfg
+        return {
+            "preset": cfg.name,
+            "checkpoint_sha256": self.checkpoint_sha256,
+            "weights": self.weights,
+            "device": str(self.device),
+            "batch_mode": self.batch_mode,
+            "classes": list(cfg.classes),
+            "camera_order": list(cfg.cameras),
+            "x_range": list(cfg.x_range),
+            "y_range": list(cfg.y_range),
+            "bev_size": list(cfg.bev_size),
+            "input_size": {"height": cfg.image_size[0], "width": cfg.image_size[1]},
+            "padded_size": {"height": cfg.padded_size[0], "width": cfg.padded_size[1]},
+            "vertex_schedule": list(cfg.effective_schedule),
+            "num_points": cfg.num_points,
+            "num_instances": cfg.num_instances,
+            "score_threshold": cfg.score_threshold,
+            "max_elements": cfg.max_dets,
+        }
+
+
+__all__ = ["BATCH_MODES", "Predictor", "resolve_batch_mode", "resolve_device"]

@@ -1,0 +1,311 @@
+"""A generic dynamic batcher: one worker thread, a bounded queue, futures resolved on the event loop.
+
+Free of torch and of any HTTP framework, so a fake callback can test it.
+
+Shape (after BentoML's dispatcher, with its weaknesses fixed):
+- a job is (enqueue time, input, asyncio future, optional deadline);
+- `submit` puts a job on a bounded deque or raises `QueueFull` with a `retry_after_s` estimated from the
+  measured drain rate;
+- ONE worker thread owns the device. It sleeps on a `threading.Condition` (no polling), takes the oldest job,
+  then waits at most `max_wait_ms` *counted from that job's arrival* (not from the worker's wake-up) for
+  up to `max_batch_size` jobs, drops jobs whose future is already done (client gone, cancelled) or whose
+  deadline has passed, and calls `fn(inputs) -> outputs` with `len(outputs) == len(inputs)` asserted;
+- results and exceptions go back with `loop.call_soon_threadsafe`; a failing batch fails only its own
+  futures (`set_exception`), the worker keeps running.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Generic, Optional, Sequence, TypeVar
+
+log = logging.getLogger("scalablemap.service.batcher")
+
+In = TypeVar("In")
+Out = TypeVar("Out")
+
+
+class BatcherError(Exception):
+    """Base class of the batcher's errors."""
+
+
+class QueueFull(BatcherError):
+    """The bounded queue is full (or the deadline cannot be met); retry after `retry_after_s` seconds."""
+
+    def __init__(self, depth: int, retry_after_s: float, reason: str = "queue_full"):
+        self.depth = depth
+        self.retry_after_s = retry_after_s
+        self.reason = reason
+        super().__init__(f"{reason}: {depth} request(s) queued, retry after {retry_after_s:.1f} s")
+
+
+class DeadlineExceeded(BatcherError):
+    """The job's deadline passed while it waited in the queue; it was dropped before execution."""
+
+
+class BatcherStopped(BatcherError):
+    """The batcher is stopped (or stopping) and admits no new jobs."""
+
+
+@dataclass(eq=False)
+class Job(Generic[In]):
+    item: In
+    future: asyncio.Future
+    loop: asyncio.AbstractEventLoop
+    enqueued: float  # time.monotonic()
+    deadline: Optional[float] = None  # time.monotonic() seconds
+    started: float = 0.0  # set by the worker when the batch starts
+    batch_size: int = 0
+    exec_s: float = 0.0
+
+
+@dataclass
+class BatchStats:
+    """What the worker reports for each executed batch (for metrics)."""
+
+    size: int
+    exec_s: float
+    queue_wait_s: list[float] = field(default_factory=list)
+
+
+def _resolve(fut: asyncio.Future, value) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+def _fail(fut: asyncio.Future, exc: BaseException) -> None:
+    if not fut.done():
+        fut.set_exception(exc)
+
+
+class Batcher(Generic[In, Out]):
+    """Dynamic batcher around `fn(list[In]) -> list[Out]`.
+
+    Args:
+        fn: the batch callback, run on the worker thread only.
+        max_batch_size: most jobs per call of `fn`.
+        max_wait_ms: how long the oldest job may wait for companions (0 = take what is queued now).
+        max_queue: most jobs waiting (not counting the batch being executed).
+        on_batch: optional callback(BatchStats) run on the worker thread after each batch.
+        on_drop: optional callback(reason: str) for jobs dropped before execution ("cancelled", "deadline").
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[list[In]], Sequence[Out]],
+        *,
+        max_batch_size: int = 1,
+        max_wait_ms: float = 0.0,
+        max_queue: int = 64,
+        on_batch: Optional[Callable[[BatchStats], None]] = None,
+        on_drop: Optional[Callable[[str], None]] = None,
+        name: str = "batcher",
+    ):
+        if max_batch_size < 1:
+            raise ValueError("max_batch_size must be >= 1")
+        if max_wait_ms < 0:
+            raise ValueError("max_wait_ms must be >= 0")
+        if max_queue < 1:
+            raise ValueError("max_queue must be >= 1")
+        self.fn = fn
+        self.max_batch_size = int(max_batch_size)
+        self.max_wait_s = float(max_wait_ms) / 1000.0
+        self.max_queue = int(max_queue)
+        self.on_batch = on_batch
+        self.on_drop = on_drop
+        self.name = name
+        self._queue: deque[Job[In]] = deque()
+        self._cond = threading.Condition()
+        self._thread: Optional[threading.Thread] = None
+        self._stopping = False
+        self._executing = 0  # jobs in the batch being executed
+        # Drain-rate estimate (jobs per second of execution), exponential moving average.
+        self._rate: Optional[float] = None
+        self._exec_per_batch: Optional[float] = None
+        self.heartbeat = time.monotonic()  # last time the worker woke up or finished a batch
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=f"{self.name}-worker", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: Optional[float] = None, drain: bool = True) -> None:
+        """Stop admitting; with `drain`, execute what is queued first; join the worker."""
+        with self._cond:
+            self._stopping = True
+            if not drain:
+                while self._queue:
+                    job = self._queue.popleft()
+                    job.loop.call_soon_threadsafe(_fail, job.future, BatcherStopped("batcher stopped"))
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if not self._thread.is_alive():
+                self._thread = None
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def depth(self) -> int:
+        """Jobs waiting in the queue (lock-free read)."""
+        return len(self._queue)
+
+    @property
+    def executing(self) -> int:
+        return self._executing
+
+    # ------------------------------------------------------------------ admission
+    def retry_after_s(self, depth: Optional[int] = None) -> float:
+        """Seconds until the current backlog is expected to drain (at least 1 s, at most 60 s)."""
+        depth = self.depth + self._executing if depth is None else depth
+        rate = self._rate
+        if not rate:
+            return 1.0
+        return float(min(60.0, max(1.0, math.ceil(depth / rate))))
+
+    def expected_wait_s(self) -> Optional[float]:
+        """Predicted queue wait + execution for a job admitted now (None before any batch ran)."""
+        if not self._rate or self._exec_per_batch is None:
+            return None
+        return (self.depth + self._executing) / self._rate + self._exec_per_batch
+
+    def submit_nowait(self, item: In, *, deadline: Optional[float] = None) -> asyncio.Future:
+        """Enqueue `item` from the event loop; returns the future that the worker resolves."""
+        return self.enqueue(item, deadline=deadline).future
+
+    def enqueue(self, item: In, *, deadline: Optional[float] = None) -> Job[In]:
+        """Enqueue `item` from the event loop; returns the Job (its `future`, and timings once executed).
+
+        Raises QueueFull when the queue is full or when `deadline` (time.monotonic() seconds) cannot be met
+        by the current estimate, DeadlineExceeded when it already passed, BatcherStopped when stopping.
+        """
+        loop = asyncio.get_running_loop()
+        now = time.monotonic()
+        if deadline is not None:
+            if deadline <= now:
+                raise DeadlineExceeded("deadline already passed at admission")
+            expected = self.expected_wait_s()
+            if expected is not None and now + expected > deadline:
+                raise QueueFull(self.depth, self.retry_after_s(), reason="deadline_unmeetable")
+        fut = loop.create_future()
+        job = Job(item=item, future=fut, loop=loop, enqueued=now, deadline=deadline)
+        with self._cond:
+            if self._stopping or self._thread is None:
+                raise BatcherStopped("batcher is not running")
+            if len(self._queue) >= self.max_queue:
+                raise QueueFull(len(self._queue), self.retry_after_s())
+            self._queue.append(job)
+            self._cond.notify()
+        return job
+
+    async def submit(self, item: In, *, deadline: Optional[float] = None) -> Out:
+        fut = self.submit_nowait(item, deadline=deadline)
+        return await fut
+
+    # ------------------------------------------------------------------ worker
+    def _collect(self) -> Optional[list[Job[In]]]:
+        """Block until a batch is formed; None when stopping with an empty queue."""
+        with self._cond:
+            while not self._queue:
+                if self._stopping:
+                    return None
+                self._cond.wait()
+                self.heartbeat = time.monotonic()
+            first_arrival = self._queue[0].enqueued
+            # Wait for companions until the oldest job has waited max_wait (from its arrival).
+            while len(self._queue) < self.max_batch_size and not self._stopping:
+                remaining = first_arrival + self.max_wait_s - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._cond.wait(remaining)
+            batch = []
+            while self._queue and len(batch) < self.max_batch_size:
+                batch.append(self._queue.popleft())
+            self._executing = len(batch)
+            return batch
+
+    def _run(self) -> None:
+        while True:
+            batch = self._collect()
+            if batch is None:
+                return
+            try:
+                self._execute(batch)
+            except BaseException:  # never let the worker die  # pragma: no cover - defensive
+                log.exception("batcher worker: unexpected error")
+            finally:
+                self._executing = 0
+                self.heartbeat = time.monotonic()
+
+    def _execute(self, batch: list[Job[In]]) -> None:
+        now = time.monotonic()
+        live: list[Job[In]] = []
+        for job in batch:
+            if job.future.done():  # cancelled: the client disconnected or gave up
+                self._dropped("cancelled")
+            elif job.deadline is not None and job.deadline <= now:
+                self._dropped("deadline")
+                job.loop.call_soon_threadsafe(
+                    _fail, job.future, DeadlineExceeded("deadline passed while queued; not executed")
+                )
+            else:
+                live.append(job)
+        if not live:
+            return
+        t0 = time.monotonic()
+        for job in live:
+            job.started = t0
+            job.batch_size = len(live)
+        try:
+            outputs = self.fn([job.item for job in live])
+            if len(outputs) != len(live):
+                raise AssertionError(
+                    f"batch callback returned {len(outputs)} outputs for {len(live)} inputs"
+                )
+        except Exception as exc:  # fail only this batch's requests
+            exec_s = time.monotonic() - t0
+            log.exception("batch of %d failed", len(live))
+            for job in live:
+                job.exec_s = exec_s
+                job.loop.call_soon_threadsafe(_fail, job.future, exc)
+            self._observe(len(live), exec_s, live)
+            return
+        exec_s = time.monotonic() - t0
+        for job, out in zip(live, outputs):
+            job.exec_s = exec_s
+            job.loop.call_soon_threadsafe(_resolve, job.future, out)
+        self._observe(len(live), exec_s, live)
+
+    def _observe(self, n: int, exec_s: float, jobs: list[Job[In]]) -> None:
+        rate = n / max(exec_s, 1e-6)
+        a = 0.3
+        self._rate = rate if self._rate is None else (1 - a) * self._rate + a * rate
+        self._exec_per_batch = exec_s if self._exec_per_batch is None else (
+            (1 - a) * self._exec_per_batch + a * exec_s
+        )
+        if self.on_batch is not None:
+            try:
+                self.on_batch(BatchStats(n, exec_s, [j.started - j.enqueued for j in jobs]))
+            except Exception:  # metrics must never break serving  # pragma: no cover
+                log.exception("on_batch callback failed")
+
+    def _dropped(self, reason: str) -> None:
+        if self.on_drop is not None:
+            try:
+                self.on_drop(reason)
+            except Exception:  # pragma: no cover
+                log.exception("on_drop callback failed")
+
+
+__all__ = ["Batcher", "BatcherError", "BatcherStopped", "BatchStats", "DeadlineExceeded", "Job", "QueueFull"]

@@ -1,0 +1,61 @@
+"""`scalablemap serve`: run the HTTP inference service.
+
+Every option is also an environment variable SCALABLEMAP_<NAME> (e.g. SCALABLEMAP_PORT=8080); a CLI flag
+wins over the environment, which wins over the default. With no arguments: preset `nano` with the embedded
+checkpoint (or, until it exists, an untrained random init, logged as a WARNING) on 127.0.0.1:8000.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+# flag -> Settings field
+_FLAGS = {
+    "preset": ("--preset", str, "model preset when no checkpoint is given (default nano)"),
+    "checkpoint": ("--checkpoint", str, "safetensors checkpoint (default: the embedded nano weights)"),
+    "device": ("--device", str, "auto | cpu | cuda (default auto: the GPU when present)"),
+    "host": ("--host", str, "bind address (default 127.0.0.1; 0.0.0.0 in containers)"),
+    "port": ("--port", int, "TCP port (default 8000)"),
+    "max_batch_size": ("--max-batch-size", int, "most requests per batch (default 4)"),
+    "max_wait_ms": ("--max-wait-ms", float, "longest wait for a batch to fill (default auto: 0 on CPU, 5 on GPU)"),
+    "max_queue": ("--max-queue", int, "most queued requests before 503 + Retry-After (default 32)"),
+    "batch_mode": ("--batch-mode", str, "auto | batched | sequential (default auto)"),
+    "drain_timeout_s": ("--drain-timeout", float, "seconds to finish admitted requests after SIGTERM (default 30)"),
+    "log_level": ("--log-level", str, "DEBUG | INFO | WARNING (default INFO)"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    for field, (flag, typ, help_text) in _FLAGS.items():
+        kw = {"choices": ["auto", "cpu", "cuda"]} if field == "device" else {}
+        if field == "batch_mode":
+            kw = {"choices": ["auto", "batched", "sequential"]}
+        parser.add_argument(flag, dest=field, type=typ, default=None, help=help_text + f" [env SCALABLEMAP_{field.upper()}]", **kw)
+
+
+def settings_from_args(args: argparse.Namespace):
+    from .config import Settings
+
+    overrides = {f: getattr(args, f) for f in _FLAGS if getattr(args, f, None) is not None}
+    return Settings(**overrides)
+
+
+def main(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .logs import setup_logging
+
+    try:
+        settings = settings_from_args(args)
+    except ValidationError as e:
+        for err in e.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            print(f"scalablemap serve: invalid setting {loc}: {err['msg']}")
+        return 2
+    setup_logging(settings.log_level, settings.log_json)
+    from .server import serve
+
+    return serve(settings)
+
+
+__all__ = ["add_arguments", "main", "settings_from_args"]

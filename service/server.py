@@ -1,0 +1,88 @@
+"""Run the app under uvicorn programmatically, with our own SIGTERM/SIGINT handling.
+
+First signal: readiness goes 503 at once; predictions are still admitted for `drain_delay_s` (load balancers
+and Kubernetes endpoints deregister the pod meanwhile), then new predictions get 503 + Retry-After while
+every admitted request finishes (at most `drain_timeout_s`); then uvicorn stops (listener closed, idle
+keep-alive connections closed, lifespan shutdown) and the process exits 0. A second signal forces the exit.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from typing import Callable, Optional
+
+import uvicorn
+
+from .app import create_app
+from .config import Settings
+
+log = logging.getLogger("scalablemap.service")
+
+
+class DrainingServer(uvicorn.Server):
+    def __init__(self, config: uvicorn.Config, runtime, settings: Settings):
+        super().__init__(config)
+        self.runtime = runtime
+        self.settings = settings
+        self._drain_started = False
+        self.exit_code = 0
+
+    def handle_exit(self, sig: int, frame) -> None:  # runs in the main thread (signal handler)
+        if self._drain_started:
+            log.warning("second signal %s: forcing exit", signal.Signals(sig).name)
+            self.force_exit = True
+            self.should_exit = True
+            return
+        self._drain_started = True
+        self.runtime.begin_drain()
+        threading.Thread(target=self._drain, name="drain", daemon=True).start()
+
+    def _drain(self) -> None:
+        s = self.settings
+        t0 = time.monotonic()
+        if s.drain_delay_s > 0:
+            time.sleep(s.drain_delay_s)
+        self.runtime.stop_admitting()
+        idle = self.runtime.wait_idle(s.drain_timeout_s)
+        log.info(
+            "drain finished" if idle else "drain timeout: exiting with requests in flight",
+            extra={"drain_s": round(time.monotonic() - t0, 3), "inflight": self.runtime.inflight},
+        )
+        self.should_exit = True
+
+    def fatal(self) -> None:
+        """Model load failed: exit non-zero (the orchestrator restarts us)."""
+        self.exit_code = 3
+        self.should_exit = True
+
+
+def build_server(settings: Settings, predictor_factory: Optional[Callable] = None) -> DrainingServer:
+    app = create_app(settings, predictor_factory)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_config=None,  # our JSON logging (service/logs.py)
+        access_log=False,
+        lifespan="on",
+        timeout_keep_alive=int(settings.timeout_keep_alive_s),
+        # Connections still open after our own drain: give them a short, bounded grace.
+        timeout_graceful_shutdown=max(1, int(settings.drain_timeout_s)),
+        server_header=False,
+        backlog=2048,
+    )
+    server = DrainingServer(config, app.state.runtime, settings)
+    app.state.runtime.fatal_callback = server.fatal
+    return server
+
+
+def serve(settings: Settings, predictor_factory: Optional[Callable] = None) -> int:
+    server = build_server(settings, predictor_factory)
+    server.run()
+    return server.exit_code
+
+
+__all__ = ["DrainingServer", "build_server", "serve"]
