@@ -137,6 +137,13 @@ class MapDecoder(nn.Module):
         nn.init.xavier_uniform_(self.reference_points.weight)
         nn.init.zeros_(self.reference_points.bias)
 
+    def initial_queries(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Structural queries: instance row + point row, split into (query_pos, content), each (B, N * P0, C)."""
+        N, P, C = self.num_instances, self.schedule[0], self.embed_dims
+        query = self.instance_embedding.weight[:, None, :] + self.pts_embedding.weight.view(N, P, 2 * C)
+        query = query.view(1, N * P, 2 * C).expand(batch_size, -1, -1)  # (B, N*P, 2C)
+        return query[..., :C], query[..., C:]
+
     def forward(self, memory: torch.Tensor) -> dict:
         """
         Args:
@@ -147,10 +154,9 @@ class MapDecoder(nn.Module):
              "aux_outputs": [{"pred_logits", "pred_points"} for the earlier layers, in layer order]}
         """
         B, _, C = memory.shape
-        N, P = self.num_instances, self.schedule[0]
-        query = self.instance_embedding.weight[:, None, :] + self.pts_embedding.weight.view(N, P, 2 * C)
-        query = query.view(1, N * P, 2 * C).expand(B, -1, -1).to(memory.dtype)  # (B, N*P, 2C)
-        pos, x = query[..., :C], query[..., C:]  # (B, T, C) each
+        N = self.num_instances
+        pos, x = self.initial_queries(B)
+        pos, x = pos.to(memory.dtype), x.to(memory.dtype)
         ref = self.reference_points(pos).sigmoid()  # (B, T, 2)
         outputs = []
         for lid, layer in enumerate(self.layers):

@@ -89,8 +89,8 @@ def ms_deform_attn_reference(
                     for p in range(P):
                         x = sampling_locations[b, q, m, lvl, p, 0] * w - 0.5
                         y = sampling_locations[b, q, m, lvl, p, 1] * h - 0.5
-                        x0 = math.floor(float(x))
-                        y0 = math.floor(float(y))
+                        x0 = math.floor(x.item())
+                        y0 = math.floor(y.item())
                         fx = x - x0
                         fy = y - y0
                         corners = (
