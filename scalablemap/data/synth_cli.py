@@ -1,0 +1,170 @@
+"""`scalablemap synth`: write a synthetic surround-view dataset (nuScenes-like layout, ego-frame ground truth).
+
+Output folder:
+    samples/<CAMERA>/<sample_id>.jpg   six JPEGs per sample (quality 90), CAMERA_ORDER names
+    masks/<sample_id>.png              drivable area (255 = drivable, row 0 at the front, column 0 at the left)
+    manifest.jsonl                     one ManifestSample per line (calibration of the written images)
+    dataset.json                       x/y range, range name, frame, generator, seed
+    preview/<sample_id>.png            (--preview) cameras with GT projected + BEV with GT
+Frame: nuScenes ego frame (x forward, y left, z up, metres, origin at the rear axle on the ground).
+Sample i of seed S depends only on (S, i), not on --workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from scalablemap.data.manifest import RANGES, sample_to_json, write_dataset_info
+from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
+
+log = logging.getLogger("scalablemap.synth")
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--image-size must look like 1600x900, got {text!r}") from None
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise argparse.ArgumentTypeError(f"--image-size {w}x{h} out of range (16..4096)")
+    return w, h
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="output dataset folder")
+    p.add_argument("--samples", type=int, default=100, help="number of samples (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed; sample i depends only on (seed, i)")
+    p.add_argument("--range", choices=sorted(RANGES), default="long", help="GT range: long (x +-60 m) or regular (+-30 m)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--preview", action="store_true", help="also write PNG previews with the GT projected")
+    p.add_argument("--image-size", type=_parse_size, default=(1600, 900), help="camera image size WxH (default 1600x900)")
+    p.add_argument("--jitter", action="store_true", help="small per-sample calibration perturbations")
+    p.add_argument("--start", type=int, default=0, help="first sample index (to extend a dataset)")
+
+
+def preview_image(images, cameras, vectors, x_range, y_range, drivable=None, tile_w: int = 480) -> Image.Image:
+    """Mosaic: FRONT_LEFT/FRONT/FRONT_RIGHT over BACK_LEFT/BACK/BACK_RIGHT with GT, plus the BEV panel."""
+    from scalablemap.data.draw import draw_vectors_on_bev, draw_vectors_on_camera
+    from scalablemap.geometry import ego_to_image
+
+    H0, W0 = images[0].shape[:2]
+    s = tile_w / W0
+    tile_h = int(round(H0 * s))
+    layout = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+    bev_h = 2 * tile_h
+    bev_w = max(40, int(round(bev_h * (y_range[1] - y_range[0]) / (x_range[1] - x_range[0]))))
+    canvas = Image.new("RGB", (3 * tile_w + bev_w + 8, bev_h), (20, 20, 20))
+    for k, name in enumerate(layout):
+        i = CAMERA_ORDER.index(name)
+        im = Image.fromarray(images[i]).resize((tile_w, tile_h), Image.BILINEAR)
+        cam = cameras[name]
+        M = ego_to_image(cam["intrinsics"], cam["sensor2ego"]["translation"], cam["sensor2ego"]["rotation"], (s, s))
+        draw_vectors_on_camera(im, vectors, M, width=2)
+        canvas.paste(im, ((k % 3) * tile_w, (k // 3) * tile_h))
+    if drivable is not None:
+        bev = Image.fromarray((np.asarray(drivable) // 4 + 30).astype(np.uint8)).convert("RGB").resize((bev_w, bev_h))
+    else:
+        bev = Image.new("RGB", (bev_w, bev_h), (30, 30, 30))
+    draw_vectors_on_bev(bev, vectors, x_range, y_range, width=2)
+    from PIL import ImageDraw
+
+    d = ImageDraw.Draw(bev)  # the ego at the origin, pointing up (forward)
+    ex = (y_range[1] - 0.0) / (y_range[1] - y_range[0]) * bev_w
+    ey = (x_range[1] - 0.0) / (x_range[1] - x_range[0]) * bev_h
+    d.polygon([(ex, ey - 6), (ex - 4, ey + 4), (ex + 4, ey + 4)], fill=(0, 255, 0))
+    canvas.paste(bev, (3 * tile_w + 8, 0))
+    return canvas
+
+
+def _work(job) -> str:
+    """Generate, write and describe one sample; returns its manifest line (JSON)."""
+    from scalablemap.data.synth import make_sample
+
+    out, seed, index, size, jitter, range_name, preview = job
+    out = Path(out)
+    xr, yr = RANGES[range_name]["x_range"], RANGES[range_name]["y_range"]
+    s = make_sample(seed, index, size, jitter, xr, yr)
+    sid = s["sample_id"]
+    images = {}
+    for cam, arr in zip(CAMERA_ORDER, s["images"]):
+        rel = f"samples/{cam}/{sid}.jpg"
+        Image.fromarray(arr).save(out / rel, quality=90)
+        images[cam] = rel
+    mask_rel = f"masks/{sid}.png"
+    Image.fromarray(s["drivable"]).save(out / mask_rel, optimize=False)
+    if preview:
+        preview_image(s["images"], s["cameras"], s["vectors"], xr, yr, s["drivable"]).save(out / f"preview/{sid}.png")
+    record = {
+        "sample_id": sid,
+        "images": images,
+        "cameras": s["cameras"],
+        "ego_pose": {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]},
+        "vectors": s["vectors"],
+        "drivable_mask": mask_rel,
+        "meta": {**s["meta"], "frame": "ego", "image_size": list(size)},
+    }
+    return sample_to_json(record)
+
+
+def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers: int = 1, preview: bool = False,
+             image_size=(1600, 900), jitter: bool = False, start: int = 0) -> dict:
+    """Write a synthetic dataset; returns {"samples", "seconds", "rate"} (samples per second)."""
+    out = Path(out)
+    for cam in CAMERA_ORDER:
+        (out / "samples" / cam).mkdir(parents=True, exist_ok=True)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    if preview:
+        (out / "preview").mkdir(parents=True, exist_ok=True)
+    r = RANGES[range_name]
+    write_dataset_info(out, r["x_range"], r["y_range"], range_name, "scalablemap.synth", seed=seed,
+                       image_size=list(image_size), jitter=jitter)
+    jobs = [(str(out), seed, i, tuple(image_size), jitter, range_name, preview) for i in range(start, start + samples)]
+    t0 = time.perf_counter()
+    tmp = out / "manifest.jsonl.tmp"
+    with tmp.open("w", encoding="utf-8") as f:
+        if workers > 1:
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            with ctx.Pool(workers) as pool:
+                for k, line in enumerate(pool.imap(_work, jobs, chunksize=1)):
+                    f.write(line + "\n")
+                    if (k + 1) % 50 == 0:
+                        log.info("%d / %d samples", k + 1, samples)
+        else:
+            for k, job in enumerate(jobs):
+                f.write(_work(job) + "\n")
+                if (k + 1) % 50 == 0:
+                    log.info("%d / %d samples", k + 1, samples)
+    manifest = out / "manifest.jsonl"
+    if start > 0 and manifest.exists():  # extend an existing dataset
+        with manifest.open("a", encoding="utf-8") as f:
+            f.write(tmp.read_text(encoding="utf-8"))
+        tmp.unlink()
+    else:
+        tmp.replace(manifest)
+    dt = time.perf_counter() - t0
+    return {"samples": samples, "seconds": dt, "rate": samples / dt if dt > 0 else float("inf")}
+
+
+def main(args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.samples < 1:
+        log.error("--samples must be >= 1")
+        return 2
+    stats = generate(args.out, args.samples, args.seed, args.range, max(1, args.workers), args.preview,
+                     args.image_size, args.jitter, args.start)
+    log.info(
+        "wrote %d samples to %s in %.1f s (%.2f samples/s); frame: %s (%s)",
+        stats["samples"], args.out, stats["seconds"], stats["rate"], EGO_FRAME["description"],
+        "x forward, y left, z up, metres",
+    )
+    return 0
+
+
+__all__ = ["add_arguments", "generate", "main", "preview_image"]

@@ -1,0 +1,379 @@
+"""Rendering of a synthetic scene into the six cameras by inverse warping (nuscenes-rig.md section 6).
+
+1. The scene's ground (grass / sidewalk / curb / asphalt / paint / shadows) is drawn with PIL into two label
+   rasters in the ego frame: fine (0.05 m over x in [-64, 64], y in [-36, 36]) and coarse (0.25 m out to 200 m).
+   Raster layout = the drivable-PNG convention: row 0 at the largest x, column 0 at the largest y.
+2. Each camera pixel (u, v) is back-projected onto the ground z = 0: ray = R K^-1 [u, v, 1], depth
+   lambda = -t_z / ray_z. Only pixels with depth >= Z_NEAR hit the ground (no behind-camera artefacts); they take
+   the label of the fine raster when inside it, else of the coarse one, then a per-label colour, a BEV-anchored
+   texture, distance haze. Other pixels show a sky gradient over a skyline silhouette.
+3. Vehicles and buildings are upright boxes drawn with the painter's algorithm, faces clipped at the near plane
+   before projection (draw.clip_polygon_near).
+Pixel centres are at integer (u, v), as in PIL drawing and the GT overlays.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+from PIL import Image, ImageDraw
+from shapely.geometry import box
+
+from scalablemap.data.draw import clip_polygon_near
+from scalablemap.geometry import quat_to_rot
+
+Z_NEAR = 0.5
+FINE = {"res": 0.05, "x": (-64.0, 64.0), "y": (-36.0, 36.0)}
+COARSE = {"res": 0.25, "x": (-200.0, 200.0), "y": (-200.0, 200.0)}
+BG, SIDEWALK, CURB, ASPHALT, WHITE, YELLOW, ISLAND, SHADOW, PATCH = range(9)
+NUM_LABELS = 9
+TEX = 1024  # texture tile size (fine raster pixels)
+
+
+# ---------------------------------------------------------------- fixed noise tiles (same in every process)
+
+
+@lru_cache(maxsize=1)
+def _texture_tile() -> np.ndarray:
+    """(TEX, TEX) float32 multi-scale noise in about [-1, 1], from a fixed seed."""
+    rng = np.random.default_rng(20231106)
+    out = np.zeros((TEX, TEX), np.float32)
+    for cell, amp in ((1, 0.55), (4, 0.3), (32, 0.35)):
+        n = TEX // cell
+        coarse = rng.standard_normal((n, n)).astype(np.float32)
+        out += amp * np.kron(coarse, np.ones((cell, cell), np.float32))
+    return out / 1.2
+
+
+@lru_cache(maxsize=1)
+def _sensor_noise() -> np.ndarray:
+    """(1100, 1800, 3) int8 Gaussian-ish sensor noise (sigma 16), cropped at random offsets per image."""
+    rng = np.random.default_rng(77)
+    return np.clip(rng.normal(0, 16, (1100, 1800, 3)), -127, 127).astype(np.int8)
+
+
+# ---------------------------------------------------------------- label rasters
+
+
+class _Canvas:
+    """A PIL label raster covering x_range x y_range at `res` m/px (row 0 at x1, column 0 at y1)."""
+
+    def __init__(self, spec):
+        self.res = spec["res"]
+        self.x1, self.y1 = spec["x"][1], spec["y"][1]
+        self.h = int(round((spec["x"][1] - spec["x"][0]) / self.res))
+        self.w = int(round((spec["y"][1] - spec["y"][0]) / self.res))
+        self.bounds = box(spec["x"][0] - 2, spec["y"][0] - 2, spec["x"][1] + 2, spec["y"][1] + 2)
+        self.img = Image.new("L", (self.w, self.h), BG)
+        self.draw = ImageDraw.Draw(self.img)
+
+    def _px(self, coords):
+        c = np.asarray(coords, dtype=np.float64)[:, :2]
+        cols = (self.y1 - c[:, 1]) / self.res - 0.5
+        rows = (self.x1 - c[:, 0]) / self.res - 0.5
+        return list(zip(cols.tolist(), rows.tolist()))
+
+    def fill(self, geom, label: int, hole_label: int | None = None, clip: bool = True):
+        if geom is None or geom.is_empty:
+            return
+        if clip:
+            geom = geom.intersection(self.bounds)
+        for g in getattr(geom, "geoms", [geom]):
+            if g.geom_type == "Polygon" and not g.is_empty:
+                self.draw.polygon(self._px(g.exterior.coords), fill=label)
+                for hole in g.interiors:
+                    self.draw.polygon(self._px(hole.coords), fill=label if hole_label is None else hole_label)
+            elif hasattr(g, "geoms"):
+                self.fill(g, label, hole_label, clip=False)
+
+    def array(self) -> np.ndarray:
+        return np.asarray(self.img)
+
+
+def _dashes(line, dash, phase):
+    """Sub-lines of `line` painted by a (paint, gap) dash pattern."""
+    from shapely.ops import substring
+
+    if dash is None:
+        return [line]
+    paint, gap = dash
+    period = paint + gap
+    out, s = [], -(phase % period)
+    L = line.length
+    while s < L:
+        a, b = max(s, 0.0), min(s + paint, L)
+        if b - a > 0.05:
+            out.append(substring(line, a, b))
+        s += period
+    return out
+
+
+def _zebra(poly, tangent, style: str, rng_bar: float, rng_gap: float):
+    """Paint polygons of a crossing: bars along the road tangent (zebra), or two edge lines (ladder)."""
+    from shapely.affinity import rotate
+    from shapely.geometry import MultiPolygon, Polygon
+
+    ang = math.degrees(math.atan2(tangent[1], tangent[0]))
+    c = poly.centroid
+    local = rotate(poly, -ang, origin=c)  # road tangent -> +x
+    x0, y0, x1, y1 = local.bounds
+    bars = []
+    if style == "zebra":
+        y = y0 + 0.3
+        while y < y1 - 0.3:
+            bars.append(box(x0 - 1, y, x1 + 1, min(y + rng_bar, y1 - 0.3)))
+            y += rng_bar + rng_gap
+    else:
+        w = 0.3
+        bars = [box(x0 - 1, y0 - 1, x0 + w, y1 + 1), box(x1 - w, y0 - 1, x1 + 1, y1 + 1)]
+    paint = MultiPolygon([b for b in bars if isinstance(b, Polygon)]).intersection(local)
+    return rotate(paint, ang, origin=c)
+
+
+def scene_rasters(scene, rng) -> tuple[np.ndarray, np.ndarray]:
+    """(fine, coarse) uint8 label rasters of the scene's ground."""
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    rasters = []
+    islands = unary_union(scene.islands) if scene.islands else None
+    patches = []
+    for _ in range(int(rng.integers(0, 6))):
+        cx, cy = rng.uniform(-60, 60), rng.uniform(-20, 20)
+        w, h = rng.uniform(1, 8), rng.uniform(1, 4)
+        patches.append(box(cx - w, cy - h, cx + w, cy + h).intersection(scene.area))
+    bar, gap = float(rng.uniform(0.4, 0.6)), float(rng.uniform(0.45, 0.8))
+    style = scene.style
+    zebras = [_zebra(p, d, style["crossing_style"], bar, gap) for p, d in zip(scene.crossings, scene.crossing_dirs)]
+    for spec in (FINE, COARSE):
+        cv = _Canvas(spec)
+        minw = spec["res"] * 1.01
+        full = scene.area if islands is None else scene.area.union(islands)
+        if style["surround"] == "sidewalk":
+            cv.fill(full.buffer(style["sidewalk_width"], quad_segs=4), SIDEWALK)
+        if style["curb"]:
+            cv.fill(scene.area.buffer(0.25, quad_segs=4), CURB)
+        cv.fill(scene.area, ASPHALT, hole_label=CURB if style["curb"] else ISLAND)
+        if islands is not None and style["curb"]:
+            cv.fill(islands.buffer(-0.25), ISLAND)
+        for p in patches:
+            cv.fill(p, PATCH)
+        for line, stripe in scene.paint:
+            line = line.intersection(cv.bounds)
+            if line.is_empty:
+                continue
+            label = YELLOW if stripe.color == "yellow" else WHITE
+            for part in getattr(line, "geoms", [line]):
+                if part.geom_type != "LineString":
+                    continue
+                for d in _dashes(part, stripe.dash, stripe.phase):
+                    cv.fill(d.buffer(max(stripe.width, minw) / 2, cap_style="flat"), label, clip=False)
+        for z in zebras:
+            cv.fill(z, WHITE)
+        for b in scene.boxes:
+            if b.height < 4.0:  # vehicles cast a soft contact shadow
+                cv.fill(Polygon(b.footprint()).buffer(0.25), SHADOW)
+        rasters.append(cv.array())
+    return rasters[0], rasters[1]
+
+
+# ---------------------------------------------------------------- appearance
+
+
+def random_palette(rng, scene) -> dict:
+    """Per-label base colours (float RGB 0-255), texture amplitudes, lighting, sky, haze."""
+    gain = float(rng.uniform(0.55, 1.25))
+    tint = rng.uniform(0.92, 1.08, 3)
+    asphalt = rng.uniform(55, 120) * np.array([1.0, 1.0, 1.0]) + rng.uniform(-6, 6, 3)
+    surround = scene.style["surround"]
+    bg = {"sidewalk": rng.uniform(80, 150) * np.array([0.85, 0.95, 0.7]),
+          "grass": np.array([rng.uniform(50, 90), rng.uniform(80, 130), rng.uniform(30, 70)]),
+          "dirt": np.array([rng.uniform(110, 160), rng.uniform(90, 130), rng.uniform(60, 100)])}[surround]
+    pal = np.zeros((NUM_LABELS, 3), np.float32)
+    pal[BG] = bg
+    pal[SIDEWALK] = rng.uniform(130, 200) * np.array([1.0, 0.98, 0.95])
+    pal[CURB] = rng.uniform(150, 215) * np.array([1.0, 1.0, 1.0])
+    pal[ASPHALT] = asphalt
+    pal[WHITE] = rng.uniform(185, 245) * np.array([1.0, 1.0, 1.0])
+    pal[YELLOW] = np.array([rng.uniform(190, 240), rng.uniform(150, 200), rng.uniform(20, 70)])
+    pal[ISLAND] = pal[BG] if rng.random() < 0.5 else np.array([70, 110, 50])
+    pal[SHADOW] = asphalt * 0.45
+    pal[PATCH] = asphalt * rng.uniform(0.75, 1.25)
+    paint_wear = rng.uniform(0.0, 0.5)  # faded markings
+    pal[WHITE] = pal[WHITE] * (1 - paint_wear) + asphalt * paint_wear
+    pal[YELLOW] = pal[YELLOW] * (1 - paint_wear) + asphalt * paint_wear
+    amp = np.array([22, 12, 8, rng.uniform(4, 16), 10, 10, 18, 4, 8], np.float32)
+    sky_top = np.array([rng.uniform(60, 140), rng.uniform(110, 170), rng.uniform(170, 240)])
+    sky_low = sky_top * 0.4 + rng.uniform(170, 235) * 0.6
+    prof = np.cumsum(rng.normal(0, 0.004, 720))
+    prof = np.clip(0.02 + 0.06 * rng.random() + prof - prof.mean(), 0.0, 0.25).astype(np.float32)
+    return {
+        "pal": (pal * tint * gain).astype(np.float32),
+        "amp": amp * gain,
+        "sky_top": (sky_top * tint * min(gain * 1.1, 1.3)).astype(np.float32),
+        "sky_low": (sky_low * tint * min(gain * 1.1, 1.3)).astype(np.float32),
+        "skyline": prof,
+        "skyline_color": (rng.uniform(40, 110, 3) * gain).astype(np.float32),
+        "haze_dist": float(rng.uniform(120, 400)),
+        "far": float(rng.uniform(150, 260)),
+        "noise": float(rng.uniform(0.1, 0.6)),
+        "sun": np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 1.5)]),
+        "gain": gain,
+    }
+
+
+def _sky(rx, ry, rz, look) -> np.ndarray:
+    """Sky gradient over a skyline silhouette, (..., 3) float32, for ray directions (...)."""
+    elev = np.arctan2(rz, np.sqrt(rx * rx + ry * ry))
+    az = ((np.arctan2(ry, rx) + math.pi) * (720 / (2 * math.pi))).astype(np.int32) % 720
+    t = np.clip(elev * (1 / 0.6), 0, 1)[..., None]
+    col = look["sky_low"] * (1 - t) + look["sky_top"] * t
+    sil = (elev < look["skyline"][az])[..., None]
+    shade = (0.8 + 0.2 * np.clip(elev * 4.0, 0, 1))[..., None]
+    return np.where(sil, look["skyline_color"] * shade, col).astype(np.float32)
+
+
+def _lookup(raster: np.ndarray, spec, x, y, inv_res):
+    """Labels of `raster` at ego (x, y); (labels, inside mask, fine row, fine col)."""
+    i = np.floor((spec["x"][1] - x) * inv_res).astype(np.int32)
+    j = np.floor((spec["y"][1] - y) * inv_res).astype(np.int32)
+    H, W = raster.shape
+    inside = (i.view(np.uint32) < H) & (j.view(np.uint32) < W)  # negative indices wrap to huge values
+    lab = raster.ravel().take(np.where(inside, i * W + j, 0))
+    return lab, inside, i, j
+
+
+def _render_ground(K, R, t, W, H, fine, coarse, look) -> np.ndarray:
+    """(H, W, 3) float32 ground + sky image of one camera (ground hits only where camera depth >= Z_NEAR)."""
+    M = (R @ np.linalg.inv(K)).astype(np.float32)  # pixel (u, v, 1) -> ego ray direction (camera depth 1)
+    u = np.arange(W, dtype=np.float32)
+    v = np.arange(H, dtype=np.float32)[:, None]
+    tx, ty, tz = (float(c) for c in t)
+    far = look["far"]
+    rz_full = M[2, 0] * u + M[2, 1] * v + M[2, 2]  # (H, W)
+    # a ground hit needs rz < 0, depth = -tz / rz >= Z_NEAR and distance < far
+    hit_rows = np.nonzero((rz_full < -tz / (far * 1.5)).any(axis=1))[0]
+    sky_rows = np.nonzero((rz_full > -tz / far).any(axis=1))[0]
+    img = np.empty((H, W, 3), np.float32)
+    r1 = int(sky_rows[-1]) + 1 if len(sky_rows) else 0
+    if r1 > 0:  # the sky is smooth: evaluate it on a 4x coarser grid and repeat
+        us, vs = u[::4] + 1.5, v[:r1:4] + 1.5
+        sky = _sky(M[0, 0] * us + M[0, 1] * vs + M[0, 2], M[1, 0] * us + M[1, 1] * vs + M[1, 2],
+                   M[2, 0] * us + M[2, 1] * vs + M[2, 2], look)
+        img[:r1] = np.repeat(np.repeat(sky, 4, axis=0), 4, axis=1)[:r1, :W]
+    if len(hit_rows) == 0:
+        return img
+    r0 = int(hit_rows[0])
+    vg = v[r0:]
+    rz = rz_full[r0:]
+    rx = M[0, 0] * u + M[0, 1] * vg + M[0, 2]
+    ry = M[1, 0] * u + M[1, 1] * vg + M[1, 2]
+    lam = np.divide(-tz, rz, out=np.zeros(rz.shape, np.float32), where=rz < -1e-6)  # camera depth (0: no hit)
+    dx, dy = lam * rx, lam * ry
+    x, y = dx + tx, dy + ty
+    dist = np.sqrt(dx * dx + dy * dy)
+    ground = (lam >= Z_NEAR) & (dist < far)
+    lab, inf, fi, fj = _lookup(fine, FINE, x, y, 1.0 / FINE["res"])
+    lab_c, inc, _, _ = _lookup(coarse, COARSE, x, y, 1.0 / COARSE["res"])
+    lab = np.where(inf, lab, np.where(inc, lab_c, BG))
+    tex = _texture_tile().ravel().take((fi & (TEX - 1)) * TEX + (fj & (TEX - 1)))
+    col = look["pal"].take(lab, axis=0) + (look["amp"].take(lab) * tex)[..., None]  # (h, W, 3)
+    haze = (1.0 - np.exp(dist * (-1.0 / look["haze_dist"])))[..., None]
+    col += (look["sky_low"] - col) * haze
+    block = img[r0:]
+    if r0 < r1:  # rows holding both sky and ground
+        np.copyto(block, col, where=ground[..., None])
+        low = r1 - r0
+        rest = block[low:]
+        np.copyto(rest, col[low:])
+        if not ground[low:].all():  # ground beyond `far` below the sky rows cannot happen; keep safe
+            rest[~ground[low:]] = look["sky_low"]
+    else:
+        block[:] = col
+        block[~ground] = look["sky_low"]
+    return img
+
+
+_FACES = ((0, 1, 2, 3), (4, 7, 6, 5), (0, 4, 5, 1), (1, 5, 6, 2), (2, 6, 7, 3), (3, 7, 4, 0))
+
+
+def _draw_boxes(image: Image.Image, boxes, K, R, t, look):
+    """Painter's algorithm for convex upright boxes, near-plane clipped faces."""
+    draw = ImageDraw.Draw(image)
+    sun = look["sun"] / np.linalg.norm(look["sun"])
+    items = []
+    for b in boxes:
+        fp = b.footprint()
+        d = float(np.hypot(b.x - t[0], b.y - t[1]))
+        if d > 250:
+            continue
+        bottom = np.concatenate([fp, np.full((4, 1), b.z0)], axis=1)
+        top = np.concatenate([fp, np.full((4, 1), b.z0 + b.height)], axis=1)
+        items.append((d, np.concatenate([bottom, top]), b))
+        if b.height < 4.0:  # a cabin on cars and trucks
+            c, s = math.cos(b.yaw), math.sin(b.yaw)
+            shift = np.array([c, s]) * (-0.12 * b.length)
+            loc = np.array([[0.28, 0.45], [-0.3, 0.45], [-0.3, -0.45], [0.28, -0.45]]) * [b.length, b.width]
+            R2 = np.array([[c, s], [-s, c]])
+            cab_fp = loc @ R2 + [b.x, b.y] + shift
+            z1 = b.z0 + b.height
+            z2 = z1 + 0.45 * b.height if b.length < 6 else z1 + 0.15
+            cb = np.concatenate([np.concatenate([cab_fp, np.full((4, 1), z1)], 1),
+                                 np.concatenate([cab_fp, np.full((4, 1), z2)], 1)])
+            items.append((d - 1e-3, cb, None))
+    items.sort(key=lambda it: -it[0])
+    Rt = R.T
+    for _, verts, b in items:
+        cam = (verts - t) @ Rt.T  # (8, 3) camera frame
+        if np.all(cam[:, 2] < Z_NEAR):
+            continue
+        base = np.array(b.color if b is not None else (40, 48, 58), np.float32)
+        centre = cam.mean(axis=0)
+        for f in _FACES:
+            pts = cam[list(f)]
+            n = np.cross(pts[1] - pts[0], pts[2] - pts[0])
+            fc = pts.mean(axis=0)
+            if np.dot(n, fc - centre) < 0:
+                n = -n  # outward
+            if np.dot(n, fc) >= 0:  # back face
+                continue
+            poly = clip_polygon_near(pts, Z_NEAR)
+            if len(poly) < 3:
+                continue
+            uvw = poly @ K.T
+            uv = uvw[:, :2] / uvw[:, 2:3]
+            n_ego = R @ (n / (np.linalg.norm(n) + 1e-9))
+            shade = 0.45 + 0.55 * max(0.0, float(np.dot(n_ego, sun)))
+            colr = tuple(int(c) for c in np.clip(base * shade * look["gain"], 0, 255))
+            draw.polygon([tuple(p) for p in uv.tolist()], fill=colr)
+
+
+def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng) -> np.ndarray:
+    """One camera image (H, W, 3) uint8 RGB for a calibration dict {"intrinsics", "sensor2ego"}."""
+    W, H = int(image_size[0]), int(image_size[1])
+    K = np.asarray(cam["intrinsics"], dtype=np.float64)
+    R = quat_to_rot(cam["sensor2ego"]["rotation"])
+    t = np.asarray(cam["sensor2ego"]["translation"], dtype=np.float64)
+    img = _render_ground(K, R, t, W, H, fine, coarse, look)
+    pil = Image.fromarray(np.clip(img, 0, 255).astype(np.uint8))
+    _draw_boxes(pil, boxes, K, R, t, look)
+    arr = np.asarray(pil).astype(np.int16)
+    noise = _sensor_noise()
+    oy, ox = int(rng.integers(0, max(1, noise.shape[0] - H))), int(rng.integers(0, max(1, noise.shape[1] - W)))
+    tile = noise[oy:oy + H, ox:ox + W]
+    if tile.shape[:2] != (H, W):  # image larger than the tile: repeat it
+        tile = np.resize(noise, (H, W, 3))
+    arr += (tile.astype(np.float32) * look["noise"]).astype(np.int16)
+    return np.clip(arr, 0, 255).astype(np.uint8)
+
+
+def render_scene(scene, cameras: dict, image_size, rng) -> list[np.ndarray]:
+    """Render the scene into every camera of `cameras` (dict in CAMERA_ORDER); returns uint8 RGB arrays."""
+    fine, coarse = scene_rasters(scene, rng)
+    look = random_palette(rng, scene)
+    return [render_camera(cam, image_size, fine, coarse, scene.boxes, look, rng) for cam in cameras.values()]
+
+
+__all__ = ["FINE", "COARSE", "Z_NEAR", "render_camera", "render_scene", "scene_rasters"]
