@@ -196,9 +196,7 @@ class Predictor:
         rig = nuscenes_rig()
         calib = Calibration.model_validate({"cameras": rig["cameras"]})
         w, h = rig["image_size"]
-        H, W = self.cfg.image_size
-        images = [np.zeros((H, W, 3), dtype=np.uint8) for _ in CAMERA_ORDER]
-        sample = self.prepare(images, calib, [(w, h)] * len(CAMERA_ORDER))
+        sample = self.prepare(self.warmup_images(), calib, [(w, h)] * len(CAMERA_ORDER))
         sizes = self.batch_sizes(max_batch_size)
         for b in sizes:
             self.run([sample] * b)
@@ -206,6 +204,11 @@ class Predictor:
             torch.cuda.synchronize(self.device)
         self.warm_batch_sizes = sizes
         return sizes
+
+    def warmup_images(self) -> list[np.ndarray]:
+        """Six grey images slightly larger than the input size, so warm-up also runs the resize kernels."""
+        H, W = self.cfg.image_size
+        return [np.full((H + H // 4, W + W // 4, 3), 127, dtype=np.uint8) for _ in CAMERA_ORDER]
 
     def info(self) -> dict:
         cfg = self.cfg

@@ -117,6 +117,7 @@ class Runtime:
 
             info.setdefault("config_sha256", hashlib.sha256(cfg.to_json().encode()).hexdigest())
             self.model_info = info
+            self._warm_decode_threads(predictor)
             self.predictor = predictor
             self.batcher = Batcher(
                 run_batch,
@@ -142,6 +143,29 @@ class Runtime:
             log.exception("model load failed")
             if self.fatal_callback is not None:
                 self.fatal_callback()
+
+    def _warm_decode_threads(self, predictor) -> None:
+        """Run `prepare` once on every decode thread: a thread's first torch op pays for its thread pool
+        and kernel set-up (hundreds of ms), which must not land on the first request."""
+        images = predictor.warmup_images() if hasattr(predictor, "warmup_images") else None
+        if images is None:
+            return
+        from scalablemap.geometry import nuscenes_rig
+        from scalablemap.schema import Calibration
+
+        calib = Calibration.model_validate({"cameras": nuscenes_rig()["cameras"]})
+        n = self.settings.decode_threads
+        barrier = threading.Barrier(n)
+
+        def task():
+            try:
+                barrier.wait(timeout=10)  # one task per thread: the pool grows to n threads
+            except threading.BrokenBarrierError:
+                pass
+            predictor.prepare(images, calib, None)
+
+        for f in [self.decode_pool.submit(task) for _ in range(n)]:
+            f.result()
 
     def _on_batch(self, st: BatchStats) -> None:
         m = self.metrics
