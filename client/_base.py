@@ -389,8 +389,8 @@ class BaseMapClient:
             files.append((cam, (f"{cam}.{ext}", data, ctype)))
         httpx_timeout = self._httpx_timeout(timeout)
         headers = {}
-        if httpx_timeout.read is not None:
-            headers[C.REQUEST_TIMEOUT_HEADER] = str(int(httpx_timeout.read * 1000))
+        if httpx_timeout.read is not None and 0 < httpx_timeout.read * 1000 <= C.MAX_REQUEST_TIMEOUT_MS:
+            headers[C.REQUEST_TIMEOUT_HEADER] = str(max(1, int(httpx_timeout.read * 1000)))
         return PreparedRequest(
             method="POST",
             path="/v1/predict",

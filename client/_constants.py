@@ -41,3 +41,6 @@ JPEG_QUALITY: int = 95
 REQUEST_ID_HEADER: str = "X-Request-Id"
 REQUEST_TIMEOUT_HEADER: str = "X-Request-Timeout-Ms"
 RETRY_COUNT_HEADER: str = "X-Retry-Count"
+# The per-try timeout is sent as X-Request-Timeout-Ms (the server drops the job once it has passed) when it is at
+# most this long (the service's default max_request_timeout_ms).
+MAX_REQUEST_TIMEOUT_MS: int = 600_000

@@ -34,6 +34,7 @@ class PredictedElement(MapElement):
     model_config = ConfigDict(extra="ignore")
 
     query_id: Optional[int] = None
+    id: Optional[Union[int, str]] = None  # the Feature's `id` (the service: rank, 0 = best score)
     properties: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -45,8 +46,11 @@ class ModelInfo(BaseModel):
     name: Optional[str] = None
     version: Optional[str] = None
     preset: Optional[str] = None
-    sha256: Optional[str] = None
-    config_hash: Optional[str] = None
+    checkpoint_sha256: Optional[str] = None
+    config_sha256: Optional[str] = None
+    classes: Optional[list[str]] = None
+    camera_order: Optional[list[str]] = None
+    frame: Optional[dict[str, Any]] = None
     x_range: Optional[tuple[float, float]] = None
     y_range: Optional[tuple[float, float]] = None
 
@@ -202,6 +206,7 @@ def _parse_feature(f: Any, i: int) -> PredictedElement:
             points=pts,
             closed=closed,
             query_id=None if qid is None else int(qid),
+            id=f.get("id") if isinstance(f.get("id"), (int, str)) and not isinstance(f.get("id"), bool) else None,
             properties={k: v for k, v in props.items() if k not in _KNOWN_PROPS},
         )
     except (TypeError, ValueError) as e:
@@ -220,7 +225,11 @@ def _element_feature(e: PredictedElement) -> dict:
     props.update({"category": e.category, "score": float(e.score), "closed": bool(e.closed)})
     if e.query_id is not None:
         props["query_id"] = int(e.query_id)
-    return {"type": "Feature", "geometry": geom, "properties": props}
+    feat: dict[str, Any] = {"type": "Feature"}
+    if e.id is not None:
+        feat["id"] = e.id
+    feat.update({"geometry": geom, "properties": props})
+    return feat
 
 
 # --- timing headers ------------------------------------------------------------------------------------------

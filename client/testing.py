@@ -30,8 +30,8 @@ from pydantic import ValidationError
 from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
 from scalablemap.schema import Calibration
 
-MODEL_INFO = {"name": "stand-in", "version": "0.0", "preset": "none", "sha256": "0" * 64,
-              "config_hash": "stand-in", "x_range": [-60.0, 60.0], "y_range": [-15.0, 15.0]}
+MODEL_INFO = {"name": "stand-in", "version": "0.0", "preset": "none", "checkpoint_sha256": "0" * 64,
+              "config_sha256": "stand-in", "x_range": [-60.0, 60.0], "y_range": [-15.0, 15.0]}
 
 
 def fake_prediction(sample_id: Optional[str], score_threshold: float = 0.0,
