@@ -1,0 +1,514 @@
+"""Chamfer-distance AP, the MapTR / ScalableMap protocol (numpy + shapely, no torch).
+
+Protocol (docs: /work/shared/reference/eval-protocol.md), kept from the official code unless noted:
+
+1. Per class, every GT and prediction polyline is resampled to 100 points evenly spaced by arc length
+   (`resample_polylines`). Predictions with fewer than 2 points are dropped. Closed elements are polylines whose
+   last point equals the first (the first point is appended if a closed element does not repeat it).
+2. Pair scores (`pair_scores`): resampled lines are buffered by 2.0 m (flat caps, mitre joins); a pair is tested only
+   when the buffers intersect (STRtree query); M[p, g] = -CD with CD = 0.5 * (mean_i min_j D_ij + mean_j min_i D_ij)
+   over the Euclidean distances between the 100 + 100 points; untested pairs keep M = -100.
+3. Matching (`greedy_tpfp`), per sample and class: predictions by descending score; best GT = argmax of M computed
+   once per prediction; TP iff M >= -thr and that GT is not yet covered, else FP (no fallback).
+4. AP (`voc_area_ap`): all samples' detections of a class sorted by score, cumulative TP/FP, recall and precision with
+   float32 eps, VOC "area" AP. AP_class = mean over thresholds, mAP = mean over classes.
+
+Deliberate choices, documented:
+- Score ties sort stably (input order: sample order, then the element order within the sample); the official
+  `np.argsort(-s)` is not stable, so tied scores may order differently there.
+- A class without GT has AP NaN (the official value is meaningless); mAP averages the classes that have GT and the
+  result lists them under "classes_without_gt".
+- Curves are computed in float64 by default; `ap_dtype=np.float32` mirrors the official float32 tp/fp arrays.
+- GT is clipped to the evaluation range only where it extends beyond it (converters clip it already): lines and
+  open elements as lines (pieces, line-merged), closed ped crossings as polygons (rings stay closed). Predictions
+  are never clipped to the range (parity: the official range filter always passes).
+- Distance bands (extra metric, not in the papers): band "lo-hi" keeps the parts of GT and predictions with
+  lo <= |x| <= hi (both sides of the ego, every y). Every element, closed or not, is clipped as a line, pieces with
+  fewer than 2 points or zero length are dropped, each piece is its own instance (a prediction's pieces keep its
+  score), then the same protocol runs; the band's mAP is reported.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import shapely
+from shapely import STRtree
+
+from scalablemap.geometry import CLASSES
+
+NUM_SAMPLE_POINTS = 100
+BUFFER_WIDTH = 2.0
+UNTESTED_SCORE = -100.0
+DEFAULT_THRESHOLDS = (0.5, 1.0, 1.5)
+DEFAULT_BANDS = ((0.0, 30.0), (30.0, 60.0))
+_EPS32 = float(np.finfo(np.float32).eps)
+_BIG = 1e6  # half-height of a band region along y: bands restrict x only
+_CHUNK = 256  # pairs per chamfer batch: 256 * 100 * 100 float64 = 20 MB per temporary
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# resampling and chamfer distances
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _resample_batch(P: np.ndarray, n: int) -> np.ndarray:
+    """(K, V, 2) polylines with V >= 2 -> (K, n, 2) points at linspace(0, length, n) along each line.
+
+    Same walk as GEOS's length-indexed interpolation: the point lies on the first segment whose cumulative end
+    length exceeds d (zero-length segments are never chosen), at p0 + frac * (p1 - p0); d >= length gives the end.
+    """
+    K, V, _ = P.shape
+    seg = P[:, 1:] - P[:, :-1]  # (K, V-1, 2)
+    seglen = np.sqrt(seg[..., 0] * seg[..., 0] + seg[..., 1] * seg[..., 1])  # (K, V-1)
+    cum = np.cumsum(seglen, axis=1)  # (K, V-1) cumulative end length of each segment
+    d = np.linspace(0.0, cum[:, -1], n, axis=1)  # (K, n)
+    j = (cum[:, None, :] <= d[:, :, None]).sum(-1)  # (K, n) index of the segment holding d; V-1 = past the end
+    at_end = j >= V - 1
+    jj = np.minimum(j, V - 2)
+    start = np.where(jj > 0, np.take_along_axis(cum, np.maximum(jj - 1, 0), axis=1), 0.0)  # (K, n)
+    L = np.take_along_axis(seglen, jj, axis=1)  # (K, n)
+    frac = (d - start) / np.where(L > 0, L, 1.0)
+    p0 = np.take_along_axis(P, jj[..., None], axis=1)  # (K, n, 2)
+    p1 = np.take_along_axis(P, jj[..., None] + 1, axis=1)  # (K, n, 2)
+    out = p0 + frac[..., None] * (p1 - p0)
+    out = np.where(at_end[..., None], P[:, -1:, :], out)
+    return out
+
+
+def resample_polylines(lines: Sequence[np.ndarray], n: int = NUM_SAMPLE_POINTS) -> np.ndarray:
+    """Resample each (V_i, 2) polyline (V_i >= 2) to n points evenly spaced by arc length -> (K, n, 2) float64."""
+    out = np.empty((len(lines), n, 2), dtype=np.float64)
+    by_len: dict[int, list[int]] = defaultdict(list)
+    for i, line in enumerate(lines):
+        by_len[len(line)].append(i)
+    for V, idx in by_len.items():
+        if V < 2:
+            raise ValueError("cannot resample a polyline with fewer than 2 points")
+        step = max(1, 4_000_000 // (n * V))  # bound the (K, n, V) comparison temporary
+        for s in range(0, len(idx), step):
+            chunk = idx[s : s + step]
+            out[chunk] = _resample_batch(np.stack([np.asarray(lines[i], dtype=np.float64) for i in chunk]), n)
+    return out
+
+
+def chamfer_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Pairwise-aligned chamfer distances: A, B (K, n, 2) -> (K,), 0.5 * (mean min_j |a_i - b_j| + mean min_i ...)."""
+    out = np.empty(A.shape[0], dtype=np.float64)
+    for s in range(0, A.shape[0], _CHUNK):
+        a, b = A[s : s + _CHUNK], B[s : s + _CHUNK]
+        dx = a[:, :, None, 0] - b[:, None, :, 0]  # (k, n, m)
+        d2 = dx * dx
+        dy = a[:, :, None, 1] - b[:, None, :, 1]
+        d2 += dy * dy
+        # sqrt is monotone and correctly rounded, so sqrt(min d^2) == min sqrt(d^2) exactly.
+        ab = np.sqrt(d2.min(axis=2)).mean(axis=1)  # prediction -> GT
+        ba = np.sqrt(d2.min(axis=1)).mean(axis=1)  # GT -> prediction
+        out[s : s + _CHUNK] = (ba + ab) / 2
+    return out
+
+
+def buffer_lines(lines: np.ndarray, width: float = BUFFER_WIDTH) -> np.ndarray:
+    """(K, n, 2) resampled lines -> (K,) shapely polygons: buffers with flat caps and mitre joins (limit 5)."""
+    if len(lines) == 0:
+        return np.empty(0, dtype=object)
+    geoms = shapely.linestrings(lines)
+    return shapely.buffer(geoms, width, cap_style="flat", join_style="mitre")
+
+
+def intersecting_pairs(pred_buffers: np.ndarray, gt_buffers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pred_idx, gt_idx) of the buffer pairs that intersect (STRtree over the prediction buffers)."""
+    if len(pred_buffers) == 0 or len(gt_buffers) == 0:
+        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    tree = STRtree(pred_buffers)
+    gt_idx, pred_idx = tree.query(gt_buffers, predicate="intersects")  # shapely 2: integer index pairs
+    return pred_idx.astype(np.intp), gt_idx.astype(np.intp)
+
+
+def pair_scores(pred_lines: np.ndarray, gt_lines: np.ndarray, width: float = BUFFER_WIDTH) -> np.ndarray:
+    """Score matrix M (P, G) for one sample and class: -CD for buffer-intersecting pairs, -100 elsewhere."""
+    M = np.full((len(pred_lines), len(gt_lines)), UNTESTED_SCORE)
+    p, g = intersecting_pairs(buffer_lines(pred_lines, width), buffer_lines(gt_lines, width))
+    if len(p):
+        M[p, g] = -chamfer_distances(pred_lines[p], gt_lines[g])
+    return M
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# matching and AP
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def greedy_tpfp(M: np.ndarray, scores: np.ndarray, thresholds: Sequence[float]) -> np.ndarray:
+    """TP flags (T, P) for one sample and class; FP = not TP. M (P, G) = -CD or -100, scores (P,)."""
+    P, G = M.shape
+    tp = np.zeros((len(thresholds), P), dtype=bool)
+    if P == 0 or G == 0:
+        return tp
+    best = M.max(axis=1)
+    arg = M.argmax(axis=1)  # computed once per prediction: no fallback to the second-best GT
+    order = np.argsort(-scores, kind="stable")
+    for t, thr in enumerate(thresholds):
+        covered = np.zeros(G, dtype=bool)
+        for i in order:
+            if best[i] >= -thr and not covered[arg[i]]:
+                covered[arg[i]] = True
+                tp[t, i] = True
+    return tp
+
+
+def voc_area_ap(tp: np.ndarray, n_gt: int, dtype=np.float64) -> float:
+    """VOC "area" AP from TP flags already sorted by descending score (FP = not TP). NaN when n_gt == 0."""
+    if n_gt == 0:
+        return math.nan
+    tp_c = np.cumsum(tp.astype(dtype))
+    fp_c = np.cumsum((~tp.astype(bool)).astype(dtype))
+    eps = dtype(_EPS32)
+    recall = tp_c / np.maximum(dtype(n_gt), eps)
+    precision = tp_c / np.maximum(tp_c + fp_c, eps)
+    mrec = np.concatenate([np.zeros(1, dtype), recall, np.ones(1, dtype)])
+    mpre = np.concatenate([np.zeros(1, dtype), precision, np.zeros(1, dtype)])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]  # monotone from the right
+    idx = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1], dtype=dtype))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# element handling
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _get(el: Any, key: str, default=None):
+    if isinstance(el, Mapping):
+        return el.get(key, default)
+    return getattr(el, key, default)
+
+
+def _element_points(el: Any, where: str) -> np.ndarray:
+    pts = np.asarray(_get(el, "points"), dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"{where}: points must have shape (n, 2), got {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError(f"{where}: points contain NaN or infinite values")
+    if _get(el, "closed", False) and len(pts) >= 2 and not np.array_equal(pts[0], pts[-1]):
+        pts = np.concatenate([pts, pts[:1]])  # convention: a closed ring repeats its first point
+    return pts
+
+
+def _category(el: Any, where: str) -> int:
+    c = _get(el, "category")
+    if c not in CLASSES:
+        raise ValueError(f"{where}: unknown category {c!r}; expected one of {list(CLASSES)}")
+    return CLASSES.index(c)
+
+
+def _line_parts(geom) -> list[np.ndarray]:
+    """LineString-like parts of a clip result, as (V, 2) arrays with positive length."""
+    if geom is None or geom.is_empty:
+        return []
+    if geom.geom_type == "MultiLineString":
+        geom = shapely.line_merge(geom)
+    if geom.geom_type == "LineString":
+        parts = [geom]
+    elif geom.geom_type in ("MultiLineString", "GeometryCollection"):
+        parts = [g for g in geom.geoms if g.geom_type == "LineString"]
+    else:  # points from a tangential touch
+        parts = []
+    return [np.asarray(g.coords, dtype=np.float64)[:, :2] for g in parts if len(g.coords) >= 2 and g.length > 0]
+
+
+def _clip_lines(pts: np.ndarray, region) -> list[np.ndarray]:
+    return _line_parts(shapely.intersection(shapely.linestrings(pts), region))
+
+
+def _clip_polygon_ring(pts: np.ndarray, region) -> list[np.ndarray]:
+    poly = shapely.polygons(pts)
+    if not poly.is_valid:
+        poly = shapely.make_valid(poly)
+    inter = shapely.intersection(poly, region)
+    rings = []
+    for g in getattr(inter, "geoms", [inter]):
+        if g.geom_type == "Polygon" and not g.is_empty:
+            rings.append(np.asarray(g.exterior.coords, dtype=np.float64)[:, :2])
+    return rings
+
+
+def _inside(pts: np.ndarray, x_range, y_range) -> bool:
+    return bool(
+        pts[:, 0].min() >= x_range[0]
+        and pts[:, 0].max() <= x_range[1]
+        and pts[:, 1].min() >= y_range[0]
+        and pts[:, 1].max() <= y_range[1]
+    )
+
+
+class _Instances:
+    """All instances of one role (GT or predictions) as flat lists: class, sample index, points, score."""
+
+    def __init__(self):
+        self.cls: list[int] = []
+        self.sample: list[int] = []
+        self.points: list[np.ndarray] = []
+        self.score: list[float] = []
+
+    def add(self, c: int, s: int, pts: np.ndarray, score: float = 0.0):
+        self.cls.append(c)
+        self.sample.append(s)
+        self.points.append(pts)
+        self.score.append(score)
+
+    def clipped_to_band(self, lo: float, hi: float) -> "_Instances":
+        if lo <= 0:
+            region = shapely.box(-hi, -_BIG, hi, _BIG)
+        else:
+            region = shapely.union(shapely.box(lo, -_BIG, hi, _BIG), shapely.box(-hi, -_BIG, -lo, _BIG))
+        out = _Instances()
+        for c, s, pts, sc in zip(self.cls, self.sample, self.points, self.score):
+            ax = np.abs(pts[:, 0])
+            if ax.min() >= lo and ax.max() <= hi and (lo <= 0 or pts[:, 0].min() * pts[:, 0].max() > 0):
+                out.add(c, s, pts, sc)  # entirely in the band: keep the raw coordinates
+                continue
+            for part in _clip_lines(pts, region):
+                out.add(c, s, part, sc)
+        return out
+
+
+def _collect(gts, preds, x_range, y_range) -> tuple[list, _Instances, _Instances]:
+    sample_ids = list(gts.keys())
+    unknown = [k for k in preds.keys() if k not in gts]
+    if unknown:
+        shown = ", ".join(repr(k) for k in unknown[:5])
+        more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        raise ValueError(f"predictions for {len(unknown)} sample id(s) not in the ground truth: {shown}{more}")
+    range_box = shapely.box(x_range[0], y_range[0], x_range[1], y_range[1])
+    ped = CLASSES.index("ped_crossing")
+    G, P = _Instances(), _Instances()
+    for s, sid in enumerate(sample_ids):
+        for e, el in enumerate(gts[sid] or []):
+            where = f"ground truth {sid!r} element {e}"
+            c = _category(el, where)
+            pts = _element_points(el, where)
+            if len(pts) < 2:
+                raise ValueError(f"{where}: a GT element needs at least 2 points")
+            if _inside(pts, x_range, y_range):
+                G.add(c, s, pts)
+                continue
+            closed = bool(_get(el, "closed", False))
+            parts = _clip_polygon_ring(pts, range_box) if closed and c == ped else _clip_lines(pts, range_box)
+            for part in parts:
+                G.add(c, s, part)
+        for e, el in enumerate(preds.get(sid) or []):
+            where = f"prediction {sid!r} element {e}"
+            c = _category(el, where)
+            pts = _element_points(el, where)
+            score = _get(el, "score")
+            try:
+                score = float(score)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: score must be a number, got {score!r}") from None
+            if not math.isfinite(score):
+                raise ValueError(f"{where}: score must be finite")
+            if len(pts) < 2:
+                continue  # official: predictions with fewer than 2 points are dropped
+            P.add(c, s, pts, score)
+    return sample_ids, G, P
+
+
+def _tested_pairs(
+    p_lines: np.ndarray, g_lines: np.ndarray, p_groups: dict, g_groups: dict, max_thr: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs (pred, GT) of the same (class, sample) that can be a TP at some threshold, with their -CD.
+
+    Decision-equivalent shortcut of the full score matrix: a pair with CD > max_thr is never a TP and never changes
+    a prediction's argmax among the pairs that could be (all of them score above it), so it may keep -100. Pairs
+    are therefore gated, cheapest first: bounding-box distance (a lower bound of CD) <= max_thr, then CD <= max_thr,
+    then the official buffer gate (flat caps, mitre joins, `intersects`; buffers built only for the instances
+    involved). `pair_scores` computes the full matrix of one sample with the STRtree, for reference.
+    """
+    cp, cg = [], []
+    for key, pi in p_groups.items():
+        gi = g_groups.get(key)
+        if gi is not None:
+            cp.append(np.repeat(pi, len(gi)))
+            cg.append(np.tile(gi, len(pi)))
+    if not cp:
+        e = np.empty(0, dtype=np.intp)
+        return e, e, np.empty(0)
+    cp, cg = np.concatenate(cp), np.concatenate(cg)
+    p_lo, p_hi = p_lines.min(axis=1), p_lines.max(axis=1)  # (Np, 2)
+    g_lo, g_hi = g_lines.min(axis=1), g_lines.max(axis=1)
+    gap = np.maximum(0.0, np.maximum(p_lo[cp] - g_hi[cg], g_lo[cg] - p_hi[cp]))  # (pairs, 2)
+    slack = 1e-9 * (1.0 + max_thr)  # keep the bound conservative against rounding
+    near = np.hypot(gap[:, 0], gap[:, 1]) <= max_thr + slack
+    cp, cg = cp[near], cg[near]
+    cd = chamfer_distances(p_lines[cp], g_lines[cg])
+    ok = cd <= max_thr
+    cp, cg, cd = cp[ok], cg[ok], cd[ok]
+    if len(cp):
+        up, ip = np.unique(cp, return_inverse=True)
+        ug, ig = np.unique(cg, return_inverse=True)
+        hit = shapely.intersects(buffer_lines(p_lines[up])[ip], buffer_lines(g_lines[ug])[ig])
+        cp, cg, cd = cp[hit], cg[hit], cd[hit]
+    return cp, cg, -cd
+
+
+def _evaluate_instances(
+    n_samples: int, G: _Instances, P: _Instances, thresholds: Sequence[float], ap_dtype
+) -> dict[str, Any]:
+    """Per-class AP at each threshold from flat instance lists (the core of the protocol)."""
+    g_lines = resample_polylines(G.points) if G.points else np.empty((0, NUM_SAMPLE_POINTS, 2))
+    p_lines = resample_polylines(P.points) if P.points else np.empty((0, NUM_SAMPLE_POINTS, 2))
+    g_cls, g_smp = np.asarray(G.cls, dtype=np.intp), np.asarray(G.sample, dtype=np.intp)
+    p_cls, p_smp = np.asarray(P.cls, dtype=np.intp), np.asarray(P.sample, dtype=np.intp)
+    p_score = np.asarray(P.score, dtype=np.float64)
+
+    # Group instance indices by (class, sample), keeping input order inside each group.
+    def groups(cls_arr, smp_arr):
+        out: dict[tuple[int, int], np.ndarray] = {}
+        if len(cls_arr):
+            key = cls_arr * n_samples + smp_arr
+            order = np.argsort(key, kind="stable")
+            uniq, starts = np.unique(key[order], return_index=True)
+            for k, idx in zip(uniq, np.split(order, starts[1:])):
+                out[(int(k) // n_samples, int(k) % n_samples)] = idx
+        return out
+
+    g_groups, p_groups = groups(g_cls, g_smp), groups(p_cls, p_smp)
+
+    tested_p, tested_g, neg_cd = _tested_pairs(p_lines, g_lines, p_groups, g_groups, max(thresholds))
+
+    # Greedy TP/FP per (class, sample) group that has tested pairs. Every other prediction is an FP: its group
+    # has no GT of the class, or none of its pairs can match at any threshold.
+    tp_all = np.zeros((len(thresholds), len(P.cls)), dtype=bool)
+    if len(tested_p):
+        p_local = np.empty(len(P.cls), dtype=np.intp)  # global index -> position in its group
+        g_local = np.empty(len(G.cls), dtype=np.intp)
+        for grp, arr in ((p_groups, p_local), (g_groups, g_local)):
+            for idx in grp.values():
+                arr[idx] = np.arange(len(idx))
+        key = p_cls[tested_p] * n_samples + p_smp[tested_p]
+        order = np.argsort(key, kind="stable")
+        uniq, starts = np.unique(key[order], return_index=True)
+        for k, sel in zip(uniq, np.split(order, starts[1:])):
+            gkey = (int(k) // n_samples, int(k) % n_samples)
+            pi, gi = p_groups[gkey], g_groups[gkey]
+            M = np.full((len(pi), len(gi)), UNTESTED_SCORE)
+            M[p_local[tested_p[sel]], g_local[tested_g[sel]]] = neg_cd[sel]
+            tp_all[:, pi] = greedy_tpfp(M, p_score[pi], thresholds)
+
+    per_class: dict[str, dict[str, Any]] = {}
+    for c, name in enumerate(CLASSES):
+        n_gt = int(np.sum(g_cls == c))
+        sel = np.nonzero(p_cls == c)[0]  # sample order, then element order: the stable tie order
+        order = sel[np.argsort(-p_score[sel], kind="stable")]
+        aps = [voc_area_ap(tp_all[t, order], n_gt, ap_dtype) for t in range(len(thresholds))]
+        per_class[name] = {"num_gt": n_gt, "num_pred": int(len(sel)), "ap": aps}
+    return per_class
+
+
+def _threshold_key(t: float) -> str:
+    return str(float(t))
+
+
+def _band_key(lo: float, hi: float) -> str:
+    return f"{lo:g}-{hi:g}"
+
+
+def _summarise(per_class: dict, thresholds: Sequence[float]) -> tuple[float, dict, list[str]]:
+    ap_out: dict[str, dict[str, float]] = {}
+    means, missing = [], []
+    for name, r in per_class.items():
+        d = {_threshold_key(t): a for t, a in zip(thresholds, r["ap"])}
+        d["mean"] = float(np.mean(r["ap"])) if r["num_gt"] > 0 else math.nan
+        ap_out[name] = d
+        if r["num_gt"] > 0:
+            means.append(d["mean"])
+        else:
+            missing.append(name)
+    mAP = float(np.mean(means)) if means else math.nan
+    return mAP, ap_out, missing
+
+
+def evaluate(
+    gts: Mapping[str, Iterable[Any]],
+    preds: Mapping[str, Iterable[Any]],
+    x_range: Sequence[float] = (-60.0, 60.0),
+    y_range: Sequence[float] = (-15.0, 15.0),
+    thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
+    bands: Sequence[Sequence[float]] = DEFAULT_BANDS,
+    ap_dtype=np.float64,
+) -> dict[str, Any]:
+    """Chamfer AP over a set of samples (ego frame, metres).
+
+    Args:
+        gts: sample_id -> GT elements ({"category", "points" (n, 2), "closed"}, dicts or objects).
+        preds: sample_id -> predicted elements (as GT plus "score"). Missing samples have no predictions;
+            an id that is not in `gts` is an error.
+        x_range, y_range: the evaluation patch (GT is clipped to it where it extends beyond).
+        thresholds: chamfer thresholds in metres.
+        bands: (lo, hi) bands of |x| for the per-band mAP.
+
+    Returns:
+        {"mAP", "AP": {class: {"0.5", "1.0", "1.5", "mean"}}, "bands": {"lo-hi": mAP}, "samples",
+         "band_AP", "num_gt", "num_pred", "classes_without_gt", "thresholds", "x_range", "y_range", "protocol"}.
+        APs are in [0, 1]; NaN for classes without GT (mAP then averages the others; NaN if none has GT).
+    """
+    thresholds = tuple(float(t) for t in thresholds)
+    if not thresholds or any(t <= 0 for t in thresholds):
+        raise ValueError("thresholds must be positive")
+    x_range = (float(x_range[0]), float(x_range[1]))
+    y_range = (float(y_range[0]), float(y_range[1]))
+    if not (x_range[0] < x_range[1] and y_range[0] < y_range[1]):
+        raise ValueError(f"empty evaluation range x {x_range}, y {y_range}")
+    sample_ids, G, P = _collect(gts, preds, x_range, y_range)
+    n = max(len(sample_ids), 1)
+
+    per_class = _evaluate_instances(n, G, P, thresholds, ap_dtype)
+    mAP, ap_out, missing = _summarise(per_class, thresholds)
+
+    band_map, band_ap = {}, {}
+    for lo, hi in bands:
+        lo, hi = float(lo), float(hi)
+        if not 0 <= lo < hi:
+            raise ValueError(f"band ({lo}, {hi}) must satisfy 0 <= lo < hi")
+        pc = _evaluate_instances(n, G.clipped_to_band(lo, hi), P.clipped_to_band(lo, hi), thresholds, ap_dtype)
+        b_map, b_ap, _ = _summarise(pc, thresholds)
+        band_map[_band_key(lo, hi)] = b_map
+        band_ap[_band_key(lo, hi)] = {"mAP": b_map, "AP": b_ap, "num_gt": {k: v["num_gt"] for k, v in pc.items()}}
+
+    return {
+        "mAP": mAP,
+        "AP": ap_out,
+        "bands": band_map,
+        "samples": len(sample_ids),
+        "band_AP": band_ap,
+        "num_gt": {k: v["num_gt"] for k, v in per_class.items()},
+        "num_pred": {k: v["num_pred"] for k, v in per_class.items()},
+        "classes_without_gt": missing,
+        "thresholds": list(thresholds),
+        "x_range": list(x_range),
+        "y_range": list(y_range),
+        "protocol": "MapTR/ScalableMap chamfer AP (100-point resampling, 2 m flat/mitre buffer gate, greedy "
+        "matching, VOC area AP), ego-centred patch"
+        + (f"; mAP averaged over the classes with GT (no GT: {', '.join(missing)})" if missing else ""),
+    }
+
+
+__all__ = [
+    "BUFFER_WIDTH",
+    "DEFAULT_BANDS",
+    "DEFAULT_THRESHOLDS",
+    "NUM_SAMPLE_POINTS",
+    "UNTESTED_SCORE",
+    "buffer_lines",
+    "chamfer_distances",
+    "evaluate",
+    "greedy_tpfp",
+    "intersecting_pairs",
+    "pair_scores",
+    "resample_polylines",
+    "voc_area_ap",
+]

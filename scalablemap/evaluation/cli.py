@@ -1,0 +1,288 @@
+"""`scalablemap eval`: chamfer-distance AP (MapTR / ScalableMap protocol) of a prediction file or a checkpoint.
+
+    scalablemap eval --data DIR --predictions preds.jsonl [--json metrics.json]
+    scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl]
+
+GT comes from DIR/manifest.jsonl (every sample needs `vectors`). The evaluation range is, first found:
+`--range`, DIR/dataset.json (x_range, y_range), the checkpoint's config, the long range (x +-60 m, y +-15 m).
+Torch is imported only for `--checkpoint`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from scalablemap.geometry import CLASSES, EGO_FRAME
+
+RANGES = {
+    "long": ((-60.0, 60.0), (-15.0, 15.0)),
+    "regular": ((-30.0, 30.0), (-15.0, 15.0)),
+}
+
+
+class EvalError(RuntimeError):
+    """A problem with the eval inputs, reported without a traceback."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# inputs
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _manifest_samples(root: Path):
+    """(line_no, ManifestSample) of DIR/manifest.jsonl, through scalablemap.data.manifest when available."""
+    try:
+        from scalablemap.data.manifest import read_manifest
+    except ImportError:  # the data package is optional here: parse the lines ourselves
+        return _read_manifest_fallback(root / "manifest.jsonl")
+    return read_manifest(root)
+
+
+def _read_manifest_fallback(path: Path):
+    from pydantic import ValidationError
+
+    from scalablemap.schema import ManifestSample
+
+    if not path.is_file():
+        raise EvalError(f"{path}: manifest file not found")
+    with path.open("r", encoding="utf-8") as fh:
+        for line_no, text in enumerate(fh, start=1):
+            if not text.strip():
+                continue
+            try:
+                yield line_no, ManifestSample.model_validate_json(text)
+            except ValidationError as e:
+                err = e.errors()[0]
+                field = ".".join(str(p) for p in err.get("loc", ()))
+                raise EvalError(f"{path}:{line_no}: {field}: {err.get('msg', 'invalid value')}") from None
+
+
+def load_ground_truth(root) -> dict[str, list[dict]]:
+    """sample_id -> GT elements ({category, points, closed}) from a dataset folder's manifest."""
+    root = Path(root)
+    gts: dict[str, list[dict]] = {}
+    for line_no, s in _manifest_samples(root):
+        if s.vectors is None:
+            raise EvalError(f"{root / 'manifest.jsonl'}:{line_no}: vectors: sample {s.sample_id!r} has no GT vectors")
+        if s.sample_id in gts:
+            raise EvalError(f"{root / 'manifest.jsonl'}:{line_no}: sample_id: duplicate {s.sample_id!r}")
+        gts[s.sample_id] = [{"category": v.category, "points": v.points, "closed": v.closed} for v in s.vectors]
+    if not gts:
+        raise EvalError(f"{root / 'manifest.jsonl'}: no samples")
+    return gts
+
+
+def _dataset_range(root: Path):
+    path = root / "dataset.json"
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise EvalError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
+    if not isinstance(info, dict):
+        raise EvalError(f"{path}: expected a JSON object")
+    if "x_range" not in info and "y_range" not in info:
+        name = info.get("range")
+        return RANGES[name] if name in RANGES else None
+    out = []
+    for key in ("x_range", "y_range"):
+        v = info.get(key, RANGES["long"][0 if key == "x_range" else 1])
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(c, (int, float)) for c in v) and v[0] < v[1]):
+            raise EvalError(f"{path}: {key}: must be [min, max] with min < max, got {v!r}")
+        out.append((float(v[0]), float(v[1])))
+    return tuple(out)
+
+
+def parse_range(text: str):
+    """'long' | 'regular' | 'x0,x1,y0,y1' -> ((x0, x1), (y0, y1))."""
+    if text in RANGES:
+        return RANGES[text]
+    try:
+        x0, x1, y0, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise EvalError(f"--range: expected long, regular or x0,x1,y0,y1, got {text!r}") from None
+    if not (x0 < x1 and y0 < y1):
+        raise EvalError(f"--range: empty range {text!r}")
+    return (x0, x1), (y0, y1)
+
+
+def resolve_range(args, root: Path, cfg=None):
+    """(x_range, y_range, source) by precedence: --range, dataset.json, checkpoint config, long range."""
+    if getattr(args, "range", None):
+        xr, yr = parse_range(args.range)
+        return xr, yr, "--range"
+    ds = _dataset_range(root)
+    if ds is not None:
+        return ds[0], ds[1], "dataset.json"
+    if cfg is not None:
+        return tuple(map(float, cfg.x_range)), tuple(map(float, cfg.y_range)), "checkpoint config"
+    xr, yr = RANGES["long"]
+    return xr, yr, "default (long range)"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# running a checkpoint
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size: int, score_threshold=None):
+    """Run a checkpoint over the dataset: (cfg, {sample_id: elements}). Post-processing as the official eval:
+    the config's score threshold (unless given) with the 0.9 decay when nothing passes."""
+    import torch
+
+    from scalablemap.data.dataset import MapDataset, collate_fn
+    from scalablemap.model.checkpoint import load_checkpoint
+    from scalablemap.model.postprocess import PostProcess
+
+    model, cfg, _meta = load_checkpoint(checkpoint, map_location=device)
+    model = model.to(device).eval()
+    post = PostProcess(cfg)
+    thr = cfg.score_threshold if score_threshold is None else float(score_threshold)
+    ds = MapDataset(root, cfg, augment=False)
+    preds: dict[str, list[dict]] = {}
+    with torch.no_grad():
+        for start in range(0, len(ds), batch_size):
+            batch = collate_fn([ds[i] for i in range(start, min(start + batch_size, len(ds)))])
+            out = model(batch["images"].to(device), batch["ego2img"].to(device))
+            dets = post(out, score_threshold=thr, decay=True)
+            for sid, els in zip(batch["sample_id"], dets):
+                preds[sid] = [
+                    {
+                        "category": e["category"],
+                        "score": float(e["score"]),
+                        "points": e["points"],
+                        "closed": bool(e.get("closed", False)),
+                        "query_id": e.get("query_id"),
+                    }
+                    for e in els
+                ]
+    return cfg, preds
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# output
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _nan_to_none(obj: Any):
+    if isinstance(obj, float) and math.isnan(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nan_to_none(v) for v in obj]
+    return obj
+
+
+def _fmt(v: float) -> str:
+    return "   n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:6.2f}"
+
+
+def format_table(result: dict) -> str:
+    """Human-readable summary: AP (%) per class and threshold, mAP, band mAPs, the frame."""
+    thr_keys = [str(float(t)) for t in result["thresholds"]]
+    head = f"{'class':14s}" + "".join(f"  AP@{k:<4s}" for k in thr_keys) + "    mean     #gt   #pred"
+    lines = [
+        "chamfer-distance AP, ScalableMap/MapTR protocol, ego-centred patch",
+        f"frame: {EGO_FRAME['name']} ({EGO_FRAME['axes']['x']} x, {EGO_FRAME['axes']['y']} y, "
+        f"{EGO_FRAME['units']}); x {result['x_range']} m, y {result['y_range']} m; {result['samples']} samples",
+        head,
+        "-" * len(head),
+    ]
+    for name in CLASSES:
+        ap = result["AP"][name]
+        lines.append(
+            f"{name:14s}"
+            + "".join(f"  {_fmt(ap[k]):>8s}" for k in thr_keys)
+            + f"  {_fmt(ap['mean']):>6s}  {result['num_gt'][name]:6d}  {result['num_pred'][name]:6d}"
+        )
+    lines.append("-" * len(head))
+    lines.append(f"{'mAP':14s}" + " " * (10 * len(thr_keys)) + f"  {_fmt(result['mAP']):>6s}")
+    if result["classes_without_gt"]:
+        lines.append(f"note: no GT for {', '.join(result['classes_without_gt'])}: AP n/a, mAP averages the others")
+    for band, v in result["bands"].items():
+        lines.append(f"band |x| {band} m: mAP {_fmt(v).strip()}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# command
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--data", required=True, help="dataset folder with manifest.jsonl (GT vectors)")
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="run this checkpoint (.safetensors) over the dataset (needs torch)")
+    src.add_argument("--predictions", help="JSONL predictions: elements lines or the service's FeatureCollections")
+    parser.add_argument("--json", dest="json_out", help="write the metrics as JSON to this file")
+    parser.add_argument(
+        "--range",
+        help="evaluation patch: long (x +-60 m), regular (x +-30 m) or x0,x1,y0,y1 "
+        "(default: dataset.json, then the checkpoint's config, then long)",
+    )
+    parser.add_argument("--batch-size", type=int, default=1, help="--checkpoint: batch size (default 1)")
+    parser.add_argument("--device", default="cpu", help="--checkpoint: torch device (default cpu)")
+    parser.add_argument("--score-threshold", type=float, help="--checkpoint: override the config's score threshold")
+    parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
+
+
+def run(args) -> dict:
+    """Evaluate as the command does and return the metrics dict (raises EvalError / ValueError)."""
+    from scalablemap.evaluation.chamfer import evaluate
+    from scalablemap.evaluation.predictions import read_predictions, write_predictions
+
+    root = Path(args.data)
+    if not root.is_dir():
+        raise EvalError(f"--data: {root} is not a folder")
+    gts = load_ground_truth(root)
+    cfg = None
+    if args.checkpoint:
+        if args.batch_size < 1:
+            raise EvalError("--batch-size must be >= 1")
+        cfg, preds = predict_with_checkpoint(root, args.checkpoint, args.device, args.batch_size, args.score_threshold)
+        if args.save_predictions:
+            write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
+    else:
+        if args.save_predictions:
+            raise EvalError("--save-predictions needs --checkpoint")
+        preds = read_predictions(args.predictions)
+        unknown = [sid for sid in preds if sid not in gts]
+        if unknown:
+            raise EvalError(
+                f"{args.predictions}: {len(unknown)} sample id(s) not in {root / 'manifest.jsonl'}, "
+                f"e.g. {unknown[0]!r}"
+            )
+    x_range, y_range, source = resolve_range(args, root, cfg)
+    result = evaluate(gts, preds, x_range=x_range, y_range=y_range)
+    result["range_source"] = source
+    result["samples_without_predictions"] = sum(1 for sid in gts if sid not in preds)
+    result["frame"] = EGO_FRAME
+    return result
+
+
+def main(args) -> int:
+    try:
+        result = run(args)
+    except (EvalError, ValueError, FileNotFoundError) as e:
+        sys.stderr.write(f"scalablemap eval: {e}\n")
+        return 2
+    sys.stdout.write(format_table(result) + "\n")
+    if args.json_out:
+        out = {
+            "mAP": result["mAP"],
+            "AP": result["AP"],
+            "bands": result["bands"],
+            "samples": result["samples"],
+            **{k: v for k, v in result.items() if k not in ("mAP", "AP", "bands", "samples")},
+        }
+        Path(args.json_out).write_text(json.dumps(_nan_to_none(out), indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+__all__ = ["EvalError", "add_arguments", "format_table", "load_ground_truth", "main", "parse_range", "run"]
