@@ -199,6 +199,36 @@ class _HTTPServer(ThreadingHTTPServer):
     allow_reuse_address = True
     state: _State
 
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self._socks: set = set()
+        self._socks_lock = threading.Lock()
+
+    def process_request(self, request, client_address):
+        with self._socks_lock:
+            self._socks.add(request)
+        super().process_request(request, client_address)
+
+    def shutdown_request(self, request):
+        with self._socks_lock:
+            self._socks.discard(request)
+        super().shutdown_request(request)
+
+    def handle_error(self, request, client_address) -> None:  # a reset connection is expected here
+        pass
+
+    def kill_connections(self) -> None:
+        """Reset every open connection (in-flight and idle keep-alive), as a crashed server would."""
+        import socket
+
+        with self._socks_lock:
+            socks = list(self._socks)
+        for s in socks:
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
 
 class StandInServer:
     """A stand-in service on 127.0.0.1 in a background thread. `fail_next(503, 503)` injects statuses;
@@ -233,8 +263,10 @@ class StandInServer:
         return self
 
     def stop(self) -> None:
+        """Stop like a crashed server: close the listening socket and reset every open connection."""
         self._httpd.shutdown()
         self._httpd.server_close()
+        self._httpd.kill_connections()
         if self._thread is not None:
             self._thread.join(timeout=5)
 
