@@ -38,6 +38,8 @@ def _to_chw_float(image) -> torch.Tensor:
         a = np.asarray(image)
         if a.ndim != 3 or a.shape[2] != 3:
             raise ValueError(f"image array must be (H, W, 3) RGB, got shape {a.shape}")
+        if not a.flags.writeable:  # e.g. np.asarray(PIL image): torch wants writable memory
+            a = a.copy()
         t = torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)  # (3, H, W)
     if t.shape[0] != 3:
         raise ValueError(f"image must have 3 channels, got shape {tuple(t.shape)}")

@@ -35,66 +35,52 @@ def load_image(path, target_hw: tuple[int, int] | None = None) -> tuple[np.ndarr
         src = im.size  # (W, H)
         if target_hw is not None and im.format == "JPEG":
             im.draft("RGB", (int(target_hw[1]), int(target_hw[0])))
-        arr = np.asarray(im.convert("RGB"))
+        arr = np.array(im.convert("RGB"))  # writable copy
     return arr, (int(src[0]), int(src[1]))
 
 
 # ---------------------------------------------------------------- photometric augmentation
 
-
-def _rgb_to_hsv(x: torch.Tensor) -> torch.Tensor:
-    """(3, H, W) RGB in [0, 1] -> HSV in [0, 1]."""
-    r, g, b = x[0], x[1], x[2]
-    maxc, _ = x.max(dim=0)
-    minc, _ = x.min(dim=0)
-    v = maxc
-    delta = maxc - minc
-    s = torch.where(maxc > 0, delta / maxc.clamp_min(1e-8), torch.zeros_like(maxc))
-    dc = delta.clamp_min(1e-8)
-    rc, gc, bc = (maxc - r) / dc, (maxc - g) / dc, (maxc - b) / dc
-    h = torch.where(maxc == r, bc - gc, torch.where(maxc == g, 2.0 + rc - bc, 4.0 + gc - rc))
-    h = torch.where(delta > 0, (h / 6.0) % 1.0, torch.zeros_like(h))
-    return torch.stack([h, s, v])
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+# RGB <-> YIQ: a hue shift is a rotation of the (I, Q) chroma plane around the luma (gray) axis
+_RGB2YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], np.float64)
+_YIQ2RGB = np.linalg.inv(_RGB2YIQ)
 
 
-def _hsv_to_rgb(x: torch.Tensor) -> torch.Tensor:
-    h, s, v = x[0], x[1], x[2]
-    i = torch.floor(h * 6.0)
-    f = h * 6.0 - i
-    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
-    i = i.long() % 6
-    r = torch.stack([v, q, p, p, t, v])
-    g = torch.stack([t, v, v, q, p, p])
-    b = torch.stack([p, p, t, v, v, q])
-    idx = i.unsqueeze(0)
-    return torch.stack([r.gather(0, idx)[0], g.gather(0, idx)[0], b.gather(0, idx)[0]])
+def _hue_matrix(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    return (_YIQ2RGB @ rot @ _RGB2YIQ).astype(np.float32)
 
 
 def photometric_jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Brightness +-32, contrast 0.5-1.5, saturation 0.5-1.5, hue +-18 deg, each with p = 0.5 (official order).
+    """Brightness +-32, contrast 0.5-1.5, saturation 0.5-1.5, hue +-18 deg, each with p = 0.5 (official order:
+    contrast before or after the colour steps, at random). Colour steps act in RGB: saturation blends with the
+    luma, hue rotates the YIQ chroma plane (a cheap stand-in for the HSV hue shift).
 
-    img: uint8 (H, W, 3) RGB; returns float32 (H, W, 3) on the 0-255 scale (not rounded).
+    img: uint8 (H, W, 3) RGB; returns float32 (H, W, 3) on the 0-255 scale. Random draws are made in a fixed
+    order, so the result depends only on the generator state.
     """
-    x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float()  # (3, H, W)
-    if rng.random() < 0.5:
-        x = x + float(rng.uniform(-32, 32))
+    x = np.asarray(img, dtype=np.float32)
+    do_b, delta = rng.random() < 0.5, float(rng.uniform(-32, 32))
     contrast_first = rng.random() < 0.5
-    do_contrast = rng.random() < 0.5
-    alpha = float(rng.uniform(0.5, 1.5))
-    if contrast_first and do_contrast:
-        x = x * alpha
-    do_sat, sat = rng.random() < 0.5, float(rng.uniform(0.5, 1.5))
-    do_hue, hue = rng.random() < 0.5, float(rng.uniform(-18, 18))
-    if do_sat or do_hue:
-        hsv = _rgb_to_hsv(x.clamp(0, 255) / 255.0)
-        if do_sat:
-            hsv[1] = (hsv[1] * sat).clamp(0, 1)
-        if do_hue:
-            hsv[0] = (hsv[0] + hue / 360.0) % 1.0
-        x = _hsv_to_rgb(hsv) * 255.0
-    if not contrast_first and do_contrast:
-        x = x * alpha
-    return x.clamp(0, 255).permute(1, 2, 0).numpy()
+    do_c, alpha = rng.random() < 0.5, float(rng.uniform(0.5, 1.5))
+    do_s, sat = rng.random() < 0.5, float(rng.uniform(0.5, 1.5))
+    do_h, hue = rng.random() < 0.5, float(rng.uniform(-18, 18))
+    if do_b:
+        x = np.clip(x + delta, 0, 255)
+    if do_c and contrast_first:
+        x = np.clip(x * alpha, 0, 255)
+    if do_s or do_h:
+        M = np.eye(3, dtype=np.float32)
+        if do_s:  # x' = gray + sat * (x - gray)
+            M = sat * M + (1 - sat) * np.outer(np.ones(3, np.float32), _LUMA)
+        if do_h:
+            M = _hue_matrix(hue) @ M
+        x = np.clip(x @ M.T, 0, 255)
+    if do_c and not contrast_first:
+        x = np.clip(x * alpha, 0, 255)
+    return x
 
 
 # ---------------------------------------------------------------- dataset
