@@ -4,7 +4,7 @@ Names (the HPA uses `scalablemap_queue_depth`):
 - scalablemap_http_requests_total{route, method, status}
 - scalablemap_http_request_duration_seconds{route} (histogram)
 - scalablemap_stage_duration_seconds{stage} (histogram): parse, decode, preprocess, queue_wait, inference,
-  serialise, render
+  serialise
 - scalablemap_batch_size (histogram), scalablemap_batch_exec_seconds (histogram)
 - scalablemap_queue_depth, scalablemap_inflight_requests, scalablemap_ready (gauges)
 - scalablemap_rejected_total{reason}: queue_full, deadline_unmeetable, deadline, cancelled, not_ready,
@@ -17,6 +17,9 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
 
+STAGES = ("parse", "decode", "preprocess", "queue_wait", "inference", "serialise")
+REJECT_REASONS = ("queue_full", "deadline_unmeetable", "deadline", "cancelled", "not_ready", "draining",
+                  "unauthorized", "invalid_input", "too_large", "backend_error")
 _LAT_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
 
@@ -56,6 +59,14 @@ class Metrics:
             "scalablemap_model_info", "Loaded model (value 1)",
             ["preset", "checkpoint_sha256", "device", "batch_mode"], registry=r,
         )
+
+        # Create every label set up front: series exist (at 0) before the first request.
+        for st in STAGES:
+            self.stage.labels(st)
+        for reason in REJECT_REASONS:
+            self.rejected.labels(reason)
+        for route in ("/v1/predict",):
+            self.request_latency.labels(route)
 
     def observe_stages(self, **seconds: float) -> None:
         for k, v in seconds.items():
