@@ -55,11 +55,10 @@ class DecoderLayer(nn.Module):
         self.self_attn = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
         self.drop = nn.Dropout(dropout)
         self.norm1 = nn.LayerNorm(embed_dims)
-        self.cross_attn = MSDeformableAttention(embed_dims, num_heads, 1, num_points, dropout)
+        self.cross_attn = MSDeformableAttention(embed_dims, num_heads, [tuple(bev_size)], num_points, dropout)
         self.norm2 = nn.LayerNorm(embed_dims)
         self.ffn = FFN(embed_dims, ffn_dims, dropout)
         self.norm3 = nn.LayerNorm(embed_dims)
-        self.bev_size = tuple(bev_size)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, memory: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
         """
@@ -70,7 +69,7 @@ class DecoderLayer(nn.Module):
         """
         q = x + pos
         x = self.norm1(x + self.drop(self.self_attn(q, q, x, need_weights=False)[0]))
-        x = self.norm2(self.cross_attn(x, memory, ref.flip(-1), [self.bev_size], pos))  # (v, u) for grid_sample
+        x = self.norm2(self.cross_attn(x, memory, ref.flip(-1), pos))  # (v, u): grid_sample order
         return self.norm3(self.ffn(x))
 
 

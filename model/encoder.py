@@ -48,27 +48,36 @@ def bev_ref_2d(cfg: ModelConfig) -> torch.Tensor:
     return torch.stack([(c + 0.5) / W, (r + 0.5) / H], -1).view(H * W, 2)
 
 
-def project_anchors(anchors: torch.Tensor, ego2img: torch.Tensor, padded_size: tuple[int, int]):
+def image_scale(padded_size: tuple[int, int]) -> torch.Tensor:
+    """(4, 4) diag(1 / W_p, 1 / H_p, 1, 1): pixel -> normalised image coordinates."""
+    hp, wp = padded_size
+    return torch.diag(torch.tensor([1.0 / wp, 1.0 / hp, 1.0, 1.0]))
+
+
+def project_anchors(anchors: torch.Tensor, ego2img: torch.Tensor, padded_size: tuple[int, int],
+                    img_scale: torch.Tensor | None = None):
     """Project the BEV anchors into every camera of every sample (fp32, outside autocast).
 
     Args:
         anchors: (Q, Z, 4) homogeneous ego points.
         ego2img: (B, N, 4, 4) image-from-ego of the padded (resized) image.
         padded_size: (H_p, W_p) the normalisation size.
+        img_scale: optional precomputed diag(1 / W_p, 1 / H_p, 1, 1) on the device (avoids a host tensor).
 
     Returns:
         ref: (B, N, Q, Z, 2) normalised (u / W_p, v / H_p); anchors behind a camera are sent far outside.
         mask: (B, N, Q, Z) bool, visible: d > 1e-5 and 0 < u < 1 and 0 < v < 1.
     """
     with torch.autocast(device_type=ego2img.device.type, enabled=False):
-        cam = torch.einsum("bnij,qzj->bnqzi", ego2img.float(), anchors.float())  # (B, N, Q, Z, 4)
+        if img_scale is None:
+            img_scale = image_scale(padded_size).to(ego2img.device)
+        mats = img_scale.float() @ ego2img.float()  # (B, N, 4, 4): rows u / W_p, v / H_p, d, 1
+        cam = torch.einsum("bnij,qzj->bnqzi", mats, anchors.float())  # (B, N, Q, Z, 4)
         d = cam[..., 2:3]
-        uv = cam[..., :2] / d.clamp(min=DEPTH_EPS)
-        hp, wp = padded_size
-        uv = uv / uv.new_tensor([wp, hp])
+        uv = cam[..., :2] / d.clamp(min=DEPTH_EPS)  # normalised by the padded size
         front = d > DEPTH_EPS
         mask = front[..., 0] & (uv > 0).all(-1) & (uv < 1).all(-1)
-        ref = torch.where(front, uv.clamp(_FAR, -_FAR), uv.new_full((), _FAR))
+        ref = torch.where(front, uv.clamp(_FAR, -_FAR), _FAR)
     return ref, mask
 
 
@@ -82,7 +91,8 @@ class SpatialCrossAttention(nn.Module):
     (point p belongs to anchor p % Z) and divided by the feature map's (W_f, H_f).
     """
 
-    def __init__(self, embed_dims: int, num_heads: int, num_points: int, num_anchors: int, dropout: float):
+    def __init__(self, embed_dims: int, num_heads: int, num_points: int, num_anchors: int, dropout: float,
+                 feat_shape: tuple[int, int]):
         super().__init__()
         if num_points % num_anchors:
             raise ValueError(f"num_points {num_points} must be a multiple of num_anchors {num_anchors}")
@@ -92,19 +102,20 @@ class SpatialCrossAttention(nn.Module):
         self.value_proj = nn.Linear(embed_dims, embed_dims)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
+        self.feat_shape = (int(feat_shape[0]), int(feat_shape[1]))
+        self.register_buffer("offset_normalizer", torch.tensor([feat_shape[1], feat_shape[0]], dtype=torch.float32),
+                             persistent=False)  # (W_f, H_f)
         deformable_init(self.sampling_offsets, self.attention_weights, num_heads, 1, num_points)
         xavier_linear_(self.value_proj)
         xavier_linear_(self.output_proj)
 
-    def forward(self, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor,
-                feat_shape: tuple[int, int]) -> torch.Tensor:
+    def forward(self, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """
         Args:
             query: (B, Q, C) BEV queries.
             value: (B, N, S, C) image tokens per camera, S = H_f * W_f.
             ref: (B, N, Q, Z, 2) normalised image reference points per anchor.
             mask: (B, N, Q, Z) anchor visibility.
-            feat_shape: (H_f, W_f).
 
         Returns:
             (B, Q, C) = query + dropout(output_proj(mean over hit cameras)).
@@ -112,10 +123,11 @@ class SpatialCrossAttention(nn.Module):
         B, Q, C = query.shape
         N, S = value.shape[1:3]
         M, P, Z = self.num_heads, self.num_points, self.num_anchors
-        hf, wf = feat_shape
+        hf, wf = self.feat_shape
+        assert S == hf * wf, (value.shape, self.feat_shape)
         v = self.value_proj(value).view(B * N, S, M, C // M)  # (B*N, S, M, D)
         offsets = self.sampling_offsets(query).view(B, 1, Q, M, P // Z, Z, 2)
-        offsets = offsets / offsets.new_tensor([wf, hf])
+        offsets = offsets / self.offset_normalizer.to(offsets.dtype)
         locs = ref[:, :, :, None, None, :, :] + offsets  # (B, N, Q, M, P/Z, Z, 2)
         locs = locs.reshape(B * N, Q, M, 1, P, 2)
         weights = self.attention_weights(query).view(B, Q, M, P).softmax(-1)  # (B, Q, M, P)
@@ -147,18 +159,20 @@ class EncoderLayer(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         C = cfg.embed_dims
-        self.cross_attn = SpatialCrossAttention(C, cfg.num_heads, cfg.sca_points, cfg.num_z_anchors, cfg.dropout)
+        self.cross_attn = SpatialCrossAttention(C, cfg.num_heads, cfg.sca_points, cfg.num_z_anchors, cfg.dropout,
+                                                cfg.feat_size)
         self.norm1 = nn.LayerNorm(C)
-        self.self_attn = MSDeformableAttention(C, cfg.num_heads, 1, cfg.bev_sa_points, cfg.dropout)
+        self.self_attn = MSDeformableAttention(C, cfg.num_heads, [tuple(cfg.bev_size)], cfg.bev_sa_points, cfg.dropout)
         self.norm2 = nn.LayerNorm(C)
         self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
         self.norm3 = nn.LayerNorm(C)
-        self.bev_shape = tuple(cfg.bev_size)
 
-    def forward(self, query, pos, value, ref_cam, mask, ref_2d, feat_shape):
+    def forward(self, query, pos, value, ref_cam, mask, ref_2d):
+        """query (B, HW, C), pos (1, HW, C), value (B, N, S, C), ref_cam (B, N, HW, Z, 2), mask (B, N, HW, Z),
+        ref_2d (1, HW, 2) -> (B, HW, C)."""
         B = query.shape[0]
-        query = self.norm1(self.cross_attn(query, value, ref_cam, mask, feat_shape))
-        query = self.norm2(self.self_attn(query, query, ref_2d.expand(B, -1, -1), [self.bev_shape], pos))
+        query = self.norm1(self.cross_attn(query, value, ref_cam, mask))
+        query = self.norm2(self.self_attn(query, query, ref_2d.expand(B, -1, -1), pos))
         return self.norm3(self.ffn(query))
 
 
@@ -183,6 +197,7 @@ class PositionEncoder(nn.Module):
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.num_encoder_layers))
         self.register_buffer("anchors", bev_anchor_points(cfg), persistent=False)  # (HW, Z, 4)
         self.register_buffer("ref_2d", bev_ref_2d(cfg)[None], persistent=False)  # (1, HW, 2)
+        self.register_buffer("img_scale", image_scale(cfg.padded_size), persistent=False)  # (4, 4)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -217,11 +232,11 @@ class PositionEncoder(nn.Module):
         H, W = self.bev_shape
         value = feats.flatten(3).transpose(2, 3)  # (B, N, S, C)
         value = value + self.cams_embeds[None, :, None, :] + self.level_embeds[None, None]
-        ref_cam, mask = project_anchors(self.anchors, ego2img, self.padded_size)  # (B, N, HW, Z, 2), (B, N, HW, Z)
+        ref_cam, mask = project_anchors(self.anchors, ego2img, self.padded_size, self.img_scale)  # (B, N, HW, Z, 2), (B, N, HW, Z)
         query = self.bev_embedding.weight[None].expand(B, -1, -1)  # (B, HW, C)
         pos = self.positional_encoding()  # (1, HW, C)
         for layer in self.layers:
-            query = layer(query, pos, value, ref_cam, mask, self.ref_2d, (hf, wf))
+            query = layer(query, pos, value, ref_cam, mask, self.ref_2d)
         return query.transpose(1, 2).reshape(B, C, H, W)  # (B, C, H, W)
 
 

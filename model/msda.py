@@ -141,16 +141,22 @@ class MSDeformableAttention(nn.Module):
     decoder's cross-attention).
     """
 
-    def __init__(self, embed_dims: int, num_heads: int, num_levels: int = 1, num_points: int = 4, dropout: float = 0.1):
+    def __init__(self, embed_dims: int, num_heads: int, spatial_shapes: SpatialShapes, num_points: int = 4,
+                 dropout: float = 0.1):
         super().__init__()
         if embed_dims % num_heads:
             raise ValueError(f"embed_dims {embed_dims} not divisible by num_heads {num_heads}")
+        num_levels = len(spatial_shapes)
         self.embed_dims, self.num_heads, self.num_levels, self.num_points = embed_dims, num_heads, num_levels, num_points
+        self.spatial_shapes = [(int(h), int(w)) for h, w in spatial_shapes]
         self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_levels * num_points * 2)
         self.attention_weights = nn.Linear(embed_dims, num_heads * num_levels * num_points)
         self.value_proj = nn.Linear(embed_dims, embed_dims)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
+        # (L, 2) per level (W_l, H_l), a buffer so that forward creates no host tensors (no H2D copy / sync)
+        norm = torch.tensor([[w, h] for h, w in self.spatial_shapes], dtype=torch.float32)
+        self.register_buffer("offset_normalizer", norm, persistent=False)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -163,15 +169,13 @@ class MSDeformableAttention(nn.Module):
         query: torch.Tensor,
         value: torch.Tensor,
         reference_points: torch.Tensor,
-        spatial_shapes: SpatialShapes,
         query_pos: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """
         Args:
             query: (B, Q, C).
-            value: (B, S, C), S = sum_l H_l * W_l.
+            value: (B, S, C), S = sum_l H_l * W_l over the construction-time spatial shapes.
             reference_points: (B, Q, 2) or (B, Q, L, 2), normalised (x along W, y along H) in [0, 1].
-            spatial_shapes: per level (H_l, W_l).
             query_pos: (B, Q, C) or (1, Q, C), added to the query for offsets and weights.
 
         Returns:
@@ -186,7 +190,7 @@ class MSDeformableAttention(nn.Module):
         weights = self.attention_weights(q).view(B, Q, M, L * P).softmax(-1).view(B, Q, M, L, P)
         if reference_points.dim() == 3:
             reference_points = reference_points.unsqueeze(2).expand(B, Q, L, 2)  # (B, Q, L, 2)
-        norm = offsets.new_tensor([[w, h] for h, w in spatial_shapes])  # (L, 2)
-        locs = reference_points[:, :, None, :, None, :] + offsets / norm[:, None, :]  # (B, Q, M, L, P, 2)
-        out = ms_deform_attn(v, spatial_shapes, locs, weights)  # (B, Q, C)
+        norm = self.offset_normalizer.to(offsets.dtype)[:, None, :]  # (L, 1, 2)
+        locs = reference_points[:, :, None, :, None, :] + offsets / norm  # (B, Q, M, L, P, 2)
+        out = ms_deform_attn(v, self.spatial_shapes, locs, weights)  # (B, Q, C)
         return query + self.dropout(self.output_proj(out))

@@ -66,7 +66,7 @@ def test_gradients_match_reference():
 
 
 def test_module_init_and_shapes():
-    attn = MSDeformableAttention(embed_dims=16, num_heads=4, num_levels=1, num_points=3, dropout=0.0)
+    attn = MSDeformableAttention(embed_dims=16, num_heads=4, spatial_shapes=[(5, 4)], num_points=3, dropout=0.0)
     assert torch.count_nonzero(attn.sampling_offsets.weight) == 0
     assert torch.count_nonzero(attn.attention_weights.weight) == 0
     bias = attn.sampling_offsets.bias.view(4, 1, 3, 2)
@@ -75,7 +75,7 @@ def test_module_init_and_shapes():
     assert bias.abs().amax().item() == pytest.approx(3.0)
     q, v = torch.randn(2, 7, 16), torch.randn(2, 5 * 4, 16)
     ref = torch.rand(2, 7, 2)
-    out = attn(q, v, ref, [(5, 4)], query_pos=torch.randn(1, 7, 16))
+    out = attn(q, v, ref, query_pos=torch.randn(1, 7, 16))
     assert out.shape == (2, 7, 16) and torch.isfinite(out).all()
 
 
@@ -83,7 +83,7 @@ def test_module_matches_manual_computation():
     """The module = residual + output_proj(core(value_proj(v), ref + offsets / (W, H), softmax(weights)))."""
     torch.manual_seed(0)
     C, M, P, (H, W) = 8, 2, 2, (3, 4)
-    attn = MSDeformableAttention(C, M, 1, P, dropout=0.0).double()
+    attn = MSDeformableAttention(C, M, [(H, W)], P, dropout=0.0).double()
     with torch.no_grad():
         attn.sampling_offsets.weight.normal_()
         attn.attention_weights.weight.normal_()
@@ -92,7 +92,7 @@ def test_module_matches_manual_computation():
     aw = attn.attention_weights(q).view(1, 5, M, P).softmax(-1).view(1, 5, M, 1, P)
     core = ms_deform_attn_reference(attn.value_proj(v).view(1, H * W, M, C // M), [(H, W)],
                                     ref[:, :, None, None, None, :] + off, aw)
-    torch.testing.assert_close(attn(q, v, ref, [(H, W)]), q + attn.output_proj(core), rtol=0, atol=1e-10)
+    torch.testing.assert_close(attn(q, v, ref), q + attn.output_proj(core), rtol=0, atol=1e-10)
 
 
 def test_low_precision_values_sample_in_location_precision():

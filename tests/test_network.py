@@ -138,14 +138,14 @@ def test_sca_dense_matches_naive_per_camera():
     """The folded dense SCA equals: per sample and camera, MSDA over the hit queries only, averaged over hits."""
     torch.manual_seed(0)
     B, N, Q, C, M, P, Z, (hf, wf) = 2, 3, 5, 8, 2, 4, 2, (3, 4)
-    sca = SpatialCrossAttention(C, M, P, Z, dropout=0.0).double()
+    sca = SpatialCrossAttention(C, M, P, Z, dropout=0.0, feat_shape=(hf, wf)).double()
     with torch.no_grad():
         sca.sampling_offsets.weight.normal_(std=0.3)
         sca.attention_weights.weight.normal_()
     query, value = torch.randn(B, Q, C).double(), torch.randn(B, N, hf * wf, C).double()
     ref = torch.rand(B, N, Q, Z, 2).double()
     mask = torch.rand(B, N, Q, Z) > 0.6
-    out = sca(query, value, ref, mask, (hf, wf))
+    out = sca(query, value, ref, mask)
 
     off = sca.sampling_offsets(query).view(B, Q, M, P // Z, Z, 2) / torch.tensor([wf, hf]).double()
     aw = sca.attention_weights(query).view(B, Q, M, P).softmax(-1)

@@ -1,0 +1,117 @@
+"""`scalablemap info`: a model summary of a preset (and optionally a checkpoint).
+
+The model is built on the `meta` device to count parameters, so no weights are allocated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from scalablemap.geometry import EGO_FRAME
+from scalablemap.model.config import PRESETS, ModelConfig, get_preset
+
+
+def _count(module) -> int:
+    return 0 if module is None else sum(p.numel() for p in module.parameters())
+
+
+def summarize(cfg: ModelConfig) -> dict:
+    """The info dict of a config (parameters counted on the meta device)."""
+    import torch
+
+    from scalablemap.model.network import ScalableMap
+
+    with torch.device("meta"):
+        model = ScalableMap(cfg)
+    total = _count(model)
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    components = {
+        "backbone": _count(model.backbone),
+        "neck": _count(model.neck),
+        "encoder": _count(model.encoder),
+        "instance_branch": _count(model.instance),
+        "fusion": _count(model.fusion),
+        "decoder": _count(model.decoder),
+    }
+    if model.instance is not None:
+        components["instance_global_linear"] = _count(model.instance.global_linear)
+    assert sum(v for k, v in components.items() if k != "instance_global_linear") == total
+    return {
+        "preset": cfg.name,
+        "parameters": total,
+        "trainable_parameters": trainable,
+        "components": components,
+        "bev_shape": list(cfg.bev_size),
+        "vertex_schedule": list(cfg.points_schedule),
+        "effective_schedule": list(cfg.effective_schedule),
+        "num_instances": cfg.num_instances,
+        "x_range": list(cfg.x_range),
+        "y_range": list(cfg.y_range),
+        "z_range": list(cfg.z_range),
+        "input_size": list(cfg.padded_size),
+        "image_size": list(cfg.image_size),
+        "feature_size": list(cfg.feat_size),
+        "backbone": cfg.backbone,
+        "embed_dims": cfg.embed_dims,
+        "decoder_layers": cfg.num_decoder_layers,
+        "classes": list(cfg.classes),
+        "cameras": list(cfg.cameras),
+        "ablation": {"hsmr": cfg.use_hsmr, "sqg": cfg.use_sqg, "sgff": cfg.use_sgff},
+        "frame": EGO_FRAME,
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=sorted(PRESETS), help="model preset (default: the checkpoint's config)")
+    parser.add_argument("--checkpoint", help="a .safetensors checkpoint: load it and report its sha256")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _table(info: dict) -> str:
+    rows = [
+        ("preset", info["preset"]),
+        ("parameters", f"{info['parameters']:,} ({info['parameters'] / 1e6:.2f} M, "
+                       f"{info['trainable_parameters']:,} trainable)"),
+    ]
+    rows += [(f"  {k}", f"{v:,}") for k, v in info["components"].items()]
+    rows += [
+        ("bev_shape [H, W]", info["bev_shape"]),
+        ("x_range (m, forward)", info["x_range"]),
+        ("y_range (m, left)", info["y_range"]),
+        ("input_size [H, W] (padded)", info["input_size"]),
+        ("feature_size [H, W]", info["feature_size"]),
+        ("backbone", info["backbone"]),
+        ("vertex_schedule", info["vertex_schedule"]),
+        ("num_instances", info["num_instances"]),
+        ("classes", ", ".join(info["classes"])),
+        ("frame", "ego: x forward, y left, z up, metres, origin rear axle on the ground"),
+    ]
+    for k in ("checkpoint", "sha256", "checkpoint_meta"):
+        if k in info:
+            rows.append((k, info[k]))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.preset is None and args.checkpoint is None:
+        print("scalablemap info: give --preset NAME and/or --checkpoint PATH", file=sys.stderr)
+        return 2
+    extra = {}
+    if args.checkpoint:
+        from scalablemap.model.checkpoint import CheckpointError, file_sha256, load_checkpoint
+
+        cfg = get_preset(args.preset) if args.preset else None
+        try:
+            _, cfg, meta = load_checkpoint(args.checkpoint, cfg=cfg)
+        except CheckpointError as e:
+            print(f"scalablemap info: {e}", file=sys.stderr)
+            return 1
+        extra = {"checkpoint": str(args.checkpoint), "sha256": file_sha256(args.checkpoint), "checkpoint_meta": meta}
+    else:
+        cfg = get_preset(args.preset)
+    info = {**summarize(cfg), **extra}
+    print(json.dumps(info) if args.json else _table(info))
+    return 0
