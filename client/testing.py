@@ -18,6 +18,7 @@ import argparse
 import email.parser
 import email.policy
 import hashlib
+import io
 import json
 import threading
 import time
@@ -25,6 +26,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Optional
 from urllib.parse import parse_qs, urlsplit
 
+from PIL import Image
 from pydantic import ValidationError
 
 from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
@@ -148,6 +150,12 @@ class _Handler(BaseHTTPRequestHandler):
             data = parts.get(cam, (None, b""))[1]
             if cam in parts and not (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n"):
                 errors.append({"loc": ["body", cam], "msg": "not a JPEG or PNG image"})
+            elif cam in parts:
+                try:
+                    with Image.open(io.BytesIO(data)) as im:
+                        im.load()
+                except (OSError, ValueError) as e:
+                    errors.append({"loc": ["body", cam], "msg": f"undecodable image: {e}"})
         sample_id = None
         try:
             calib = Calibration.model_validate_json(parts["calibration"][1])
