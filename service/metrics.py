@@ -7,8 +7,9 @@ Names (the HPA uses `scalablemap_queue_depth`):
   serialise
 - scalablemap_batch_size (histogram), scalablemap_batch_exec_seconds (histogram)
 - scalablemap_queue_depth, scalablemap_inflight_requests, scalablemap_ready (gauges)
-- scalablemap_rejected_total{reason}: queue_full, deadline_unmeetable, deadline, cancelled, not_ready,
-  draining, unauthorized, invalid_input, too_large, backend_error
+- scalablemap_rejected_total{reason}: queue_full, deadline_unmeetable, deadline (expired in the queue),
+  cancelled (skipped by the batcher), client_disconnected, not_ready, draining, unauthorized, invalid_input,
+  too_large, backend_error
 - scalablemap_model_info{preset, checkpoint_sha256, device, batch_mode} = 1
 """
 
@@ -18,7 +19,8 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disa
 from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
 
 STAGES = ("parse", "decode", "preprocess", "queue_wait", "inference", "serialise")
-REJECT_REASONS = ("queue_full", "deadline_unmeetable", "deadline", "cancelled", "not_ready", "draining",
+REJECT_REASONS = ("queue_full", "deadline_unmeetable", "deadline", "cancelled", "client_disconnected", "not_ready",
+                  "draining",
                   "unauthorized", "invalid_input", "too_large", "backend_error")
 _LAT_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 

@@ -235,8 +235,8 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         if not watcher.done():
             watcher.cancel()
     if job.future not in done:  # the client went away: skip (the worker drops done futures)
-        job.future.cancel()
-        metrics.rejected.labels("cancelled").inc()
+        job.future.cancel()  # counted as "cancelled" by the batcher when it skips the job
+        metrics.rejected.labels("client_disconnected").inc()
         log.info("client disconnected before inference finished; request dropped")
         return Response(status_code=499)
     try:

@@ -462,6 +462,7 @@ def test_client_disconnect_drops_the_request_before_inference(sample):
         assert slow.batches == [1]  # only the busy request ran; the abandoned one was skipped
         metrics = httpx.get(st.url + "/metrics").text
         assert 'scalablemap_rejected_total{reason="cancelled"} 1.0' in metrics
+        assert 'scalablemap_rejected_total{reason="client_disconnected"} 1.0' in metrics
 
 
 def test_api_keys(sample):
