@@ -132,6 +132,19 @@ def _zebra(poly, tangent, style: str, rng_bar: float, rng_gap: float):
     return rotate(paint, ang, origin=c)
 
 
+def _marking_lines(paint):
+    """(painted centre line, width, label) of every dash / solid line. Dash patterns restart at the start of
+    every piece (a cut at a junction or crossing), so even a short divider piece starts with paint."""
+    out = []
+    for line, stripe in paint:
+        label = YELLOW if stripe.color == "yellow" else WHITE
+        for part in getattr(line, "geoms", [line]):
+            if part.geom_type != "LineString" or part.is_empty:
+                continue
+            out.extend((d, stripe.width, label) for d in _dashes(part, stripe.dash, 0.0))
+    return out
+
+
 def scene_rasters(scene, rng) -> tuple[np.ndarray, np.ndarray]:
     """(fine, coarse) uint8 label rasters of the scene's ground."""
     from shapely.geometry import Polygon
@@ -147,9 +160,9 @@ def scene_rasters(scene, rng) -> tuple[np.ndarray, np.ndarray]:
     bar, gap = float(rng.uniform(0.4, 0.6)), float(rng.uniform(0.45, 0.8))
     style = scene.style
     zebras = [_zebra(p, d, style["crossing_style"], bar, gap) for p, d in zip(scene.crossings, scene.crossing_dirs)]
+    marks = _marking_lines(scene.paint)
     for spec in (FINE, COARSE):
         cv = _Canvas(spec)
-        minw = spec["res"] * 1.01
         full = scene.area if islands is None else scene.area.union(islands)
         if style["surround"] == "sidewalk":
             cv.fill(full.buffer(style["sidewalk_width"], quad_segs=4), SIDEWALK)
@@ -160,16 +173,10 @@ def scene_rasters(scene, rng) -> tuple[np.ndarray, np.ndarray]:
             cv.fill(islands.buffer(-0.25), ISLAND)
         for p in patches:
             cv.fill(p, PATCH)
-        for line, stripe in scene.paint:
-            line = line.intersection(cv.bounds)
-            if line.is_empty:
-                continue
-            label = YELLOW if stripe.color == "yellow" else WHITE
-            for part in getattr(line, "geoms", [line]):
-                if part.geom_type != "LineString":
-                    continue
-                for d in _dashes(part, stripe.dash, stripe.phase):
-                    cv.fill(d.buffer(max(stripe.width, minw) / 2, cap_style="flat"), label, clip=False)
+        minw = spec["res"] * 1.01  # keep thin lines visible on the coarse raster
+        for line, width, label in marks:
+            if line.intersects(cv.bounds):
+                cv.fill(line.buffer(max(width, minw) / 2, cap_style="flat"), label)
         for z in zebras:
             cv.fill(z, WHITE)
         for b in scene.boxes:
