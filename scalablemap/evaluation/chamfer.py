@@ -46,7 +46,6 @@ UNTESTED_SCORE = -100.0
 DEFAULT_THRESHOLDS = (0.5, 1.0, 1.5)
 DEFAULT_BANDS = ((0.0, 30.0), (30.0, 60.0))
 _EPS32 = float(np.finfo(np.float32).eps)
-_BIG = 1e6  # half-height of a band region along y: bands restrict x only
 _CHUNK = 256  # pairs per chamfer batch: 256 * 100 * 100 float64 = 20 MB per temporary
 
 
@@ -253,27 +252,69 @@ class _Instances:
         self.sample: list[int] = []
         self.points: list[np.ndarray] = []
         self.score: list[float] = []
+        self.closed: list[bool] = []
 
-    def add(self, c: int, s: int, pts: np.ndarray, score: float = 0.0):
+    def add(self, c: int, s: int, pts: np.ndarray, score: float = 0.0, closed: bool = False):
         self.cls.append(c)
         self.sample.append(s)
         self.points.append(pts)
         self.score.append(score)
+        self.closed.append(closed)
 
     def clipped_to_band(self, lo: float, hi: float) -> "_Instances":
-        if lo <= 0:
-            region = shapely.box(-hi, -_BIG, hi, _BIG)
-        else:
-            region = shapely.union(shapely.box(lo, -_BIG, hi, _BIG), shapely.box(-hi, -_BIG, -lo, _BIG))
         out = _Instances()
-        for c, s, pts, sc in zip(self.cls, self.sample, self.points, self.score):
-            ax = np.abs(pts[:, 0])
-            if ax.min() >= lo and ax.max() <= hi and (lo <= 0 or pts[:, 0].min() * pts[:, 0].max() > 0):
-                out.add(c, s, pts, sc)  # entirely in the band: keep the raw coordinates
-                continue
-            for part in _clip_lines(pts, region):
+        for c, s, pts, sc, ring in zip(self.cls, self.sample, self.points, self.score, self.closed):
+            for part in clip_to_x_band(pts, lo, hi, closed=ring):
                 out.add(c, s, part, sc)
         return out
+
+
+def clip_to_x_band(pts: np.ndarray, lo: float, hi: float, closed: bool = False) -> list[np.ndarray]:
+    """The pieces of a polyline with lo <= |x| <= hi, in line order, as (V, 2) arrays of positive length.
+
+    Segments are split exactly where they cross x = +-lo, +-hi (the crossing point gets x = the cut), each
+    sub-segment is kept when its midpoint is in the band, and consecutive kept sub-segments form one piece. For a
+    closed ring the pieces through its first point are joined. No noding: self-crossings do not split pieces.
+    """
+    pts = np.asarray(pts, dtype=np.float64)
+    mn, mx = float(pts[:, 0].min()), float(pts[:, 0].max())
+    if (lo <= mn and mx <= hi) or (-hi <= mn and mx <= -lo) or (lo <= 0 and -hi <= mn and mx <= hi):
+        return [pts] if _length(pts) > 0 else []  # entirely in the band: the raw coordinates
+    if mx < -hi or mn > hi or (-lo < mn and mx < lo):
+        return []  # entirely outside
+    cuts = sorted({-hi, -lo, lo, hi}) if lo > 0 else [-hi, hi]
+    pieces: list[list[np.ndarray]] = []
+    cur: list[np.ndarray] = []
+    starts_at_first = False
+    for k in range(len(pts) - 1):
+        p, q = pts[k], pts[k + 1]
+        splits = [(0.0, p)]
+        dx = q[0] - p[0]
+        for c in cuts if dx > 0 else reversed(cuts):
+            if (p[0] - c) * (q[0] - c) < 0:
+                t = (c - p[0]) / dx
+                splits.append((t, np.array([c, p[1] + t * (q[1] - p[1])])))
+        splits.append((1.0, q))
+        for (_, a), (_, b) in zip(splits[:-1], splits[1:]):
+            if lo <= abs(0.5 * (a[0] + b[0])) <= hi:
+                if not cur:
+                    cur = [a]
+                    starts_at_first = starts_at_first or (k == 0 and a is p)
+                cur.append(b)
+            elif cur:
+                pieces.append(cur)
+                cur = []
+    ends_at_last = bool(cur)
+    if cur:
+        pieces.append(cur)
+    if closed and len(pieces) >= 2 and starts_at_first and ends_at_last:
+        pieces = [pieces[-1] + pieces[0][1:]] + pieces[1:-1]  # the ring's start is not a real end
+    out = [np.array(piece) for piece in pieces]
+    return [piece for piece in out if len(piece) >= 2 and _length(piece) > 0]
+
+
+def _length(pts: np.ndarray) -> float:
+    return float(np.sum(np.hypot(*np.diff(pts, axis=0).T)))
 
 
 def _collect(gts, preds, x_range, y_range) -> tuple[list, _Instances, _Instances]:
@@ -293,13 +334,15 @@ def _collect(gts, preds, x_range, y_range) -> tuple[list, _Instances, _Instances
             pts = _element_points(el, where)
             if len(pts) < 2:
                 raise ValueError(f"{where}: a GT element needs at least 2 points")
-            if _inside(pts, x_range, y_range):
-                G.add(c, s, pts)
-                continue
             closed = bool(_get(el, "closed", False))
-            parts = _clip_polygon_ring(pts, range_box) if closed and c == ped else _clip_lines(pts, range_box)
-            for part in parts:
-                G.add(c, s, part)
+            if _inside(pts, x_range, y_range):
+                G.add(c, s, pts, closed=closed)
+            elif closed and c == ped:
+                for ring in _clip_polygon_ring(pts, range_box):
+                    G.add(c, s, ring, closed=True)
+            else:
+                for part in _clip_lines(pts, range_box):
+                    G.add(c, s, part)
         for e, el in enumerate(preds.get(sid) or []):
             where = f"prediction {sid!r} element {e}"
             c = _category(el, where)
@@ -313,8 +356,22 @@ def _collect(gts, preds, x_range, y_range) -> tuple[list, _Instances, _Instances
                 raise ValueError(f"{where}: score must be finite")
             if len(pts) < 2:
                 continue  # official: predictions with fewer than 2 points are dropped
-            P.add(c, s, pts, score)
+            P.add(c, s, pts, score, closed=bool(_get(el, "closed", False)))
     return sample_ids, G, P
+
+
+def _chamfer_lower_bound(p_lines, g_lines, p_lo, p_hi, g_lo, g_hi, cp, cg, chunk: int = 4096) -> np.ndarray:
+    """Lower bound of CD per pair: each point's distance to the other line's bounding box instead of its points."""
+    out = np.empty(len(cp), dtype=np.float64)
+
+    def to_box(pts, lo, hi):  # (k, n, 2), (k, 2), (k, 2) -> mean distance of the points to the box, (k,)
+        d = np.maximum(0.0, np.maximum(lo[:, None, :] - pts, pts - hi[:, None, :]))
+        return np.hypot(d[..., 0], d[..., 1]).mean(axis=1)
+
+    for s in range(0, len(cp), chunk):
+        a, b = cp[s : s + chunk], cg[s : s + chunk]
+        out[s : s + chunk] = 0.5 * (to_box(p_lines[a], g_lo[b], g_hi[b]) + to_box(g_lines[b], p_lo[a], p_hi[a]))
+    return out
 
 
 def _tested_pairs(
@@ -343,6 +400,8 @@ def _tested_pairs(
     gap = np.maximum(0.0, np.maximum(p_lo[cp] - g_hi[cg], g_lo[cg] - p_hi[cp]))  # (pairs, 2)
     slack = 1e-9 * (1.0 + max_thr)  # keep the bound conservative against rounding
     near = np.hypot(gap[:, 0], gap[:, 1]) <= max_thr + slack
+    cp, cg = cp[near], cg[near]
+    near = _chamfer_lower_bound(p_lines, g_lines, p_lo, p_hi, g_lo, g_hi, cp, cg) <= max_thr + slack
     cp, cg = cp[near], cg[near]
     cd = chamfer_distances(p_lines[cp], g_lines[cg])
     ok = cd <= max_thr
