@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import Iterable
 
 import numpy as np
-from PIL import Image, ImageDraw
+import shapely
 from shapely.geometry import LineString, box
 from shapely.ops import linemerge, unary_union
 
@@ -115,28 +115,21 @@ def extract_vectors(
 def rasterize_polygons_png(polygons: Iterable, x_range, y_range, resolution: float = 0.15) -> np.ndarray:
     """Fill ego-frame polygons into a drivable PNG array (uint8 0/255, row 0 at x = x1, column 0 at y = y1).
 
-    Holes are cut out. The image covers exactly x_range x y_range at `resolution` metres per pixel.
+    A pixel is drivable iff its centre lies strictly inside the union of the polygons (holes excluded); the
+    image covers exactly x_range x y_range at `resolution` metres per pixel.
     """
     rows = int(round((x_range[1] - x_range[0]) / resolution))
     cols = int(round((y_range[1] - y_range[0]) / resolution))
-    img = Image.new("L", (cols, rows), 0)
-    draw = ImageDraw.Draw(img)
-    sx = cols / (y_range[1] - y_range[0])
-    sy = rows / (x_range[1] - x_range[0])
-
-    def px(coords):
-        c = np.asarray(coords, dtype=np.float64)
-        # PIL pixel (i, j) has its centre at integer coordinates
-        return [((y_range[1] - y) * sx - 0.5, (x_range[1] - x) * sy - 0.5) for x, y in c[:, :2]]
-
-    for poly in polygons:
-        for p in _parts(poly):
-            if p.geom_type != "Polygon" or p.is_empty:
-                continue
-            draw.polygon(px(p.exterior.coords), fill=255)
-            for hole in p.interiors:
-                draw.polygon(px(hole.coords), fill=0)
-    return np.asarray(img)
+    geoms = [p for p in polygons if p is not None and not p.is_empty]
+    if not geoms:
+        return np.zeros((rows, cols), np.uint8)
+    area = unary_union(geoms)
+    shapely.prepare(area)
+    xs = x_range[1] - (np.arange(rows) + 0.5) * (x_range[1] - x_range[0]) / rows
+    ys = y_range[1] - (np.arange(cols) + 0.5) * (y_range[1] - y_range[0]) / cols
+    X, Y = np.meshgrid(xs, ys, indexing="ij")  # (rows, cols)
+    inside = shapely.contains_xy(area, X.ravel(), Y.ravel()).reshape(rows, cols)
+    return np.where(inside, 255, 0).astype(np.uint8)
 
 
 __all__ = ["MARGIN", "extract_vectors", "rasterize_polygons_png"]

@@ -176,16 +176,21 @@ def drivable_png_to_bev(array, bev_size: tuple[int, int]) -> np.ndarray:
     """Drivable PNG (rows from the front, columns from the left) -> (H, W) uint8 {0, 1} in the BEV layout.
 
     BEV layout: row r along x from x_range[0] (rear), column c along y from y_range[0] (right). The PNG may
-    have any resolution (it covers the same range); it is resampled at cell centres (nearest).
+    have any resolution (it covers the same range): an integer multiple of bev_size is averaged per cell
+    (drivable if >= half the cell), other sizes are sampled at cell centres (nearest).
     """
     a = np.asarray(array)
     if a.ndim == 3:
         a = a[..., 0]
     if a.ndim != 2:
         raise ValueError(f"drivable mask must be 2-D grayscale, got shape {a.shape}")
-    bev = a[::-1, ::-1]  # row 0 = rear, column 0 = right
-    bev = _resize_nearest(bev, (int(bev_size[0]), int(bev_size[1])))
-    return (bev >= 128).astype(np.uint8)
+    bev = (a[::-1, ::-1] >= 128).astype(np.float32)  # row 0 = rear, column 0 = right
+    H, W = int(bev_size[0]), int(bev_size[1])
+    h, w = bev.shape
+    if h % H == 0 and w % W == 0:  # integer factor: a cell is drivable if at least half its area is
+        bev = bev.reshape(H, h // H, W, w // W).mean(axis=(1, 3))
+        return (bev >= 0.5).astype(np.uint8)
+    return (_resize_nearest(bev, (H, W)) >= 0.5).astype(np.uint8)
 
 
 def bev_to_drivable_png(bev) -> np.ndarray:
