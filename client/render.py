@@ -7,7 +7,8 @@ red, ped crossings blue.
 
 - `render_bev(prediction, ground_truth=None, ...) -> PIL.Image` (prediction and ground truth side by side);
 - `render_cameras(prediction, images, calibration) -> PIL.Image`: the elements drawn on the ground plane (z = 0)
-  of each camera, clipped at a near plane before the perspective division (nothing behind a camera is drawn),
+  of each camera, clipped at a near plane before the perspective division (nothing behind a camera is drawn;
+  the clipping is `scalablemap.data.draw`'s, numpy only),
   arranged like the nuScenes display (FRONT_LEFT, FRONT, FRONT_RIGHT on top; BACK_LEFT, BACK, BACK_RIGHT below);
 - `render_figure(...)`: cameras and BEV in one picture;
 - `render_bev_png(geojson_dict, **kw) -> bytes`: what the service returns for `Accept: image/png` (stable).
@@ -22,7 +23,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from scalablemap.geometry import pose_matrix
+from scalablemap.geometry import ego_to_image
 
 COLOURS: dict[str, tuple[int, int, int]] = {
     "boundary": (0, 160, 60),
@@ -287,80 +288,21 @@ def render_bev(
 
 
 # --- cameras -------------------------------------------------------------------------------------------------------
-def densify(points: np.ndarray, step: float = 0.5) -> np.ndarray:
-    """Insert points so that consecutive points are at most `step` metres apart (endpoints kept)."""
-    pts = np.asarray(points, dtype=np.float64)
-    out = [pts[:1]]
-    for a, b in zip(pts[:-1], pts[1:]):
-        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
-        t = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
-        out.append(a + t * (b - a))
-    return np.concatenate(out)
-
-
-def _clip_near(a: np.ndarray, b: np.ndarray, z_near: float):
-    """Clip the camera-frame segment a-b to z >= z_near; None if wholly behind."""
-    za, zb = a[2], b[2]
-    if za < z_near and zb < z_near:
-        return None
-    if za < z_near:
-        a = a + (z_near - za) / (zb - za) * (b - a)
-    elif zb < z_near:
-        b = a + (z_near - za) / (zb - za) * (b - a)
-    return a, b
-
-
-def _clip_rect(p, q, w: float, h: float):
-    """Liang-Barsky clip of the 2-D segment p-q to [0, w] x [0, h]; None if outside."""
-    x0, y0 = p
-    dx, dy = q[0] - x0, q[1] - y0
-    t0, t1 = 0.0, 1.0
-    for pk, qk in ((-dx, x0), (dx, w - x0), (-dy, y0), (dy, h - y0)):
-        if pk == 0:
-            if qk < 0:
-                return None
-            continue
-        t = qk / pk
-        if pk < 0:
-            if t > t1:
-                return None
-            t0 = max(t0, t)
-        else:
-            if t < t0:
-                return None
-            t1 = min(t1, t)
-    return (x0 + t0 * dx, y0 + t0 * dy), (x0 + t1 * dx, y0 + t1 * dy)
-
-
 def project_polyline(points_xy: np.ndarray, intrinsics, sensor2ego, image_size: tuple[int, int], *,
-                     z_near: float = 0.3, step: float = 0.5) -> list[tuple[tuple[float, float], tuple[float, float]]]:
-    """Pixel segments of a ground polyline (ego metres, z = 0) seen by one camera.
+                     z_near: float = 0.3) -> list[np.ndarray]:
+    """Visible pieces ((K, 2) pixel arrays) of a ground polyline (ego metres, z = 0) seen by one camera.
 
-    The polyline is densified (`step` m), moved to the camera frame, each segment clipped at z_cam >= z_near
-    *before* dividing by depth (points behind the camera are never drawn, and no pixel explodes near depth 0),
-    projected with K, then clipped to the image rectangle (W, H).
+    Delegates to `scalablemap.data.draw.project_polyline_to_image` (torch-free): segments are clipped at camera
+    depth >= z_near in 3-D *before* the perspective division (points behind the camera are never drawn and no
+    pixel explodes near depth 0), then to the image rectangle (W, H).
     """
-    K = np.asarray(intrinsics, dtype=np.float64)
+    from scalablemap.data.draw import project_polyline_to_image
+
     t = sensor2ego.translation if hasattr(sensor2ego, "translation") else sensor2ego["translation"]
     q = sensor2ego.rotation if hasattr(sensor2ego, "rotation") else sensor2ego["rotation"]
-    T_cam_ego = np.linalg.inv(pose_matrix(t, q))
-    pts = densify(np.asarray(points_xy, dtype=np.float64).reshape(-1, 2), step)
-    P = np.concatenate([pts, np.zeros((len(pts), 1)), np.ones((len(pts), 1))], axis=1) @ T_cam_ego.T
-    cam = P[:, :3]
-    W, H = image_size
-    segs = []
-    for a, b in zip(cam[:-1], cam[1:]):
-        c = _clip_near(a, b, z_near)
-        if c is None:
-            continue
-        uv = []
-        for p in c:
-            hp = K @ p
-            uv.append((hp[0] / hp[2], hp[1] / hp[2]))
-        r = _clip_rect(uv[0], uv[1], float(W), float(H))
-        if r is not None:
-            segs.append(r)
-    return segs
+    M = ego_to_image(intrinsics, t, q)
+    return project_polyline_to_image(np.asarray(points_xy, dtype=np.float64).reshape(-1, 2), M, image_size,
+                                     z=0.0, z_near=z_near)
 
 
 def _load_image(img: Any) -> Image.Image:
@@ -406,9 +348,9 @@ def render_cameras(
             d = ImageDraw.Draw(tile)
             cc = calib.cameras[cam]
             for cat, pts, _, _ in elements:
-                for p, q in project_polyline(pts, cc.intrinsics, cc.sensor2ego, (W, H), z_near=z_near):
-                    d.line([(p[0] * s, p[1] * s), (q[0] * s, q[1] * s)], fill=COLOURS[cat],
-                           width=max(1, int(round(line_width))))
+                for piece in project_polyline(pts, cc.intrinsics, cc.sensor2ego, (W, H), z_near=z_near):
+                    d.line([(u * s, v * s) for u, v in piece.tolist()], fill=COLOURS[cat],
+                           width=max(1, int(round(line_width))), joint="curve")
             d.rectangle((0, 0, d.textlength(cam, font=f) + 8, 20), fill=(0, 0, 0))
             d.text((4, 2), cam, fill=(255, 255, 255), font=f)
             tiles.append(tile)
@@ -456,5 +398,5 @@ def render_bev_png(geojson_dict: Mapping, **kw) -> bytes:
     return to_png(render_bev(dict(geojson_dict), **kw))
 
 
-__all__ = ["COLOURS", "DISPLAY_GRID", "auto_ranges", "densify", "project_polyline", "render_bev",
+__all__ = ["COLOURS", "DISPLAY_GRID", "auto_ranges", "project_polyline", "render_bev",
            "render_bev_png", "render_cameras", "render_figure", "to_png"]

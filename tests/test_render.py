@@ -18,7 +18,6 @@ from scalablemap.client._manifest import find_sample, resolve_image_paths
 from scalablemap.client.render import (
     COLOURS,
     auto_ranges,
-    densify,
     project_polyline,
     render_bev,
     render_bev_png,
@@ -120,10 +119,9 @@ FRONT = RIG["cameras"]["CAM_FRONT"]
 
 
 def test_projection_matches_reference_pixel():
-    segs = project_polyline(np.array([[10.0, 0.0], [10.0, 0.001]]), FRONT["intrinsics"], FRONT["sensor2ego"],
-                            (1600, 900), step=10)
-    (p, _), = segs
-    assert p == pytest.approx((825.70, 714.71), abs=0.05)
+    (piece,) = project_polyline(np.array([[10.0, 0.0], [10.0, 0.001]]), FRONT["intrinsics"], FRONT["sensor2ego"],
+                                (1600, 900))
+    assert tuple(piece[0]) == pytest.approx((825.70, 714.71), abs=0.05)
 
 
 def test_points_behind_the_camera_are_never_drawn():
@@ -134,7 +132,7 @@ def test_points_behind_the_camera_are_never_drawn():
     segs = project_polyline(np.array([[-30.0, 0.5], [30.0, 0.5]]), FRONT["intrinsics"], FRONT["sensor2ego"],
                             (1600, 900))
     assert segs
-    pts = np.array([p for s in segs for p in s])
+    pts = np.concatenate(segs)
     assert np.isfinite(pts).all()
     assert (pts[:, 0] >= -1e-6).all() and (pts[:, 0] <= 1600 + 1e-6).all()
     assert (pts[:, 1] >= -1e-6).all() and (pts[:, 1] <= 900 + 1e-6).all()
@@ -142,12 +140,6 @@ def test_points_behind_the_camera_are_never_drawn():
     behind = project_polyline(np.array([[-10.0, 0.0], [-10.5, 0.0]]), FRONT["intrinsics"], FRONT["sensor2ego"],
                               (1600, 900))
     assert behind == []
-
-
-def test_densify():
-    d = densify(np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]]), step=0.5)
-    assert len(d) == 7 and d[0].tolist() == [0, 0] and d[-1].tolist() == [2, 1]
-    assert np.linalg.norm(np.diff(d, axis=0), axis=1).max() <= 0.5 + 1e-9
 
 
 def test_render_cameras_layout_and_overlay(tmp_path):
@@ -216,7 +208,11 @@ def test_render_cli_bad_prediction(tmp_path, capsys):
 
 
 def test_rendering_does_not_need_matplotlib():
-    code = ("import sys; from scalablemap.client.render import render_bev_png; "
-            "from scalablemap.client.testing import fake_prediction; render_bev_png(fake_prediction('a')); "
+    code = ("import sys, tempfile; from scalablemap.client.render import render_bev_png, render_cameras; "
+            "from scalablemap.client.testing import fake_prediction, write_synthetic_manifest; "
+            "from scalablemap.client._manifest import find_sample, resolve_image_paths; "
+            "render_bev_png(fake_prediction('a')); m = write_synthetic_manifest(tempfile.mkdtemp(), 1); "
+            "s = find_sample(m, line_no=1); render_cameras(fake_prediction('a'), resolve_image_paths(s, m), "
+            "s.calibration()); "
             "assert 'matplotlib' not in sys.modules and 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
