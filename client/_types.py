@@ -218,7 +218,8 @@ def _element_feature(e: PredictedElement) -> dict:
     if e.closed:
         if pts[0] != pts[-1]:
             pts.append(pts[0])
-        geom = {"type": "Polygon", "coordinates": [pts]} if len(pts) >= 4 else {"type": "LineString", "coordinates": pts}
+        geom = ({"type": "Polygon", "coordinates": [pts]} if len(pts) >= 4
+                else {"type": "LineString", "coordinates": pts})
     else:
         geom = {"type": "LineString", "coordinates": pts}
     props: dict[str, Any] = dict(e.properties)

@@ -38,7 +38,7 @@ from typing import Optional, Sequence, TextIO
 from scalablemap.client import _constants as C
 from scalablemap.client._async import AsyncMapClient
 from scalablemap.client._errors import APIStatusError, MapClientError
-from scalablemap.client._manifest import ManifestError, count_manifest_lines, iter_manifest_lines, resolve_image_paths
+from scalablemap.client._manifest import count_manifest_lines, iter_manifest_lines, resolve_image_paths
 
 INDEX_NAME = "index.jsonl"
 FAILURES_NAME = "failures.jsonl"
@@ -57,8 +57,8 @@ _HASH_SEP = "~"  # never produced by the sanitiser, so a name with it always car
 def safe_name(sample_id: str) -> str:
     """A file stem for a sample id that cannot escape the output folder and stays readable.
 
-    Keeps [A-Za-z0-9._-]; accents are dropped; everything else (path separators, '..' runs, control characters, spaces, non-ASCII)
-    becomes '_'; no leading '.' or '-', no Windows reserved names, at most 120 characters. When this changed the
+    Keeps [A-Za-z0-9._-]; accents are dropped; everything else (path separators, '..' runs, control characters,
+    spaces, non-ASCII) becomes '_'; no leading '.' or '-', no Windows reserved names, at most 120 characters. When this changed the
     id, or the id has upper-case letters (case-insensitive file systems), `~` + 12 hex digits of the id's sha256
     are appended, so distinct ids give distinct names (ids that need no change have no '~').
     """
