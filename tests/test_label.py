@@ -266,3 +266,24 @@ def test_sigkill_midway_then_rerun_exactly_once(tmp_path):
         assert "temp files removed" in rerun.stderr
         assert a.state.predictions + b.state.predictions < len(ids) + 8  # finished ones were not redone
     _check_exactly_once(out, ids)
+
+
+def test_sigterm_finishes_in_flight_then_exits_1(tmp_path):
+    ids = [f"t{i:03d}" for i in range(40)]
+    m = write_synthetic_manifest(tmp_path / "ds", len(ids), ids=ids)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "scalablemap.cli", "label", "--manifest", str(m), "--out", str(out),
+           "--concurrency", "3", "--quiet"]
+    with StandInServer(delay=0.05) as srv:
+        proc = subprocess.Popen(cmd + ["--server", srv.url], stderr=subprocess.PIPE, text=True)
+        idx = out / INDEX_NAME
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60 and not (idx.exists() and len(idx.read_bytes().splitlines()) >= 5):
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "INTERRUPTED" in err
+    files = {p.name for p in out.iterdir() if p.suffix == ".geojson"}
+    indexed = {json.loads(x)["file"] for x in idx.read_text().splitlines()}
+    assert files == indexed and 5 <= len(files) < len(ids)  # in-flight samples finished and indexed
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
