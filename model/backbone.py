@@ -172,6 +172,20 @@ class FPNNeck(nn.Module):
         return self.fpn_conv(self.lateral_conv(x))
 
 
+def load_torchvision_weights(backbone: ResNet, state_dict: dict) -> None:
+    """Load a torchvision ResNet state dict (e.g. from `torch.load(path, weights_only=True)`) into `backbone`.
+
+    Drops `fc.*` and the stages that `backbone` does not build; everything else must match (strict).
+    """
+    built = {f"layer{i}." for i in range(backbone.out_stage + 1, 5)}
+    sd = {k: v for k, v in state_dict.items() if not k.startswith("fc.") and not any(k.startswith(p) for p in built)}
+    expected = backbone.state_dict()
+    bad = sorted(k for k in sd.keys() & expected.keys() if tuple(sd[k].shape) != tuple(expected[k].shape))
+    if bad:
+        raise ValueError(f"torchvision weights do not fit the backbone: shape mismatches in {bad[:10]}")
+    backbone.load_state_dict(sd, strict=True)
+
+
 def build_backbone(cfg: ModelConfig) -> tuple[ResNet, FPNNeck]:
     backbone = ResNet(cfg.backbone, cfg.backbone_width, cfg.backbone_out_stage, cfg.frozen_stages, cfg.freeze_bn)
     assert backbone.stride == cfg.stride, (backbone.stride, cfg.stride)

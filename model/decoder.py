@@ -156,17 +156,17 @@ class MapDecoder(nn.Module):
         N = self.num_instances
         pos, x = self.initial_queries(B)
         pos, x = pos.to(memory.dtype), x.to(memory.dtype)
-        ref = self.reference_points(pos).sigmoid()  # (B, T, 2)
+        ref = self.reference_points(pos).float().sigmoid()  # (B, T, 2), fp32 also under autocast
         outputs = []
         for lid, layer in enumerate(self.layers):
             assert x.shape[1] == N * self.schedule[lid], (x.shape, self.schedule[lid])
             x = layer(x, pos, memory, ref)  # (B, T, C)
-            delta = self.reg_branches[lid](x)  # (B, T, 2)
+            delta = self.reg_branches[lid](x).float()  # (B, T, 2); refinement kept in fp32
             new_ref = (delta + inverse_sigmoid(ref)).sigmoid().detach()
             base = new_ref if self.double_offset else ref
             points = (inverse_sigmoid(base) + delta).sigmoid()
             P = self.schedule[lid]
-            logits = self.cls_branches[lid](x.view(B, N, P, C).mean(2))  # (B, N, num_classes)
+            logits = self.cls_branches[lid](x.view(B, N, P, C).mean(2)).float()  # (B, N, num_classes)
             outputs.append({"pred_logits": logits, "pred_points": points.view(B, N, P, 2)})
             ref = new_ref
             if lid < len(self.inserts) and self.inserts[lid]:

@@ -28,6 +28,9 @@ class ScalableMap(nn.Module):
         self.cfg = cfg
         self.num_cams = len(cfg.cameras)
         self.padded_size = tuple(cfg.padded_size)
+        hp, wp = self.padded_size
+        if hp % cfg.stride or wp % cfg.stride:
+            raise ValueError(f"padded size {self.padded_size} must be a multiple of the backbone stride {cfg.stride}")
         self.backbone, self.neck = build_backbone(cfg)
         self.encoder = build_encoder(cfg)
         self.instance = build_instance_branch(cfg) if cfg.use_sgff else None

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from scalablemap.geometry import CAMERA_ORDER, ego_to_image, nuscenes_rig
-from scalablemap.model.backbone import ResNet
+from scalablemap.model.backbone import ResNet, load_torchvision_weights
 from scalablemap.model.config import PRESETS, get_preset
 from scalablemap.model.decoder import insert_midpoints, insertion_steps, inverse_sigmoid
 from scalablemap.model.encoder import SpatialCrossAttention, bev_cell_centres, project_anchors
@@ -71,6 +71,18 @@ def test_torchvision_names_and_count_resnet50():
     assert len(sd) == 320 - 2  # torchvision resnet50 state_dict minus fc.weight / fc.bias
     n = sum(p.numel() for p in ResNet("resnet50").parameters())
     assert n == 23_508_032  # torchvision resnet50 without fc
+
+
+def test_load_torchvision_state_dict():
+    """A torchvision-style state dict (with fc) loads strictly; stages that are not built are dropped."""
+    full = ResNet("resnet18", 64, 4, frozen_stages=0, freeze_bn=False)
+    sd = {k: torch.randn_like(v.float()).to(v.dtype) for k, v in full.state_dict().items()}
+    sd["fc.weight"], sd["fc.bias"] = torch.zeros(1000, 512), torch.zeros(1000)
+    c4 = ResNet("resnet18", 64, 3)
+    load_torchvision_weights(c4, sd)
+    assert torch.equal(c4.layer3[1].conv2.weight, sd["layer3.1.conv2.weight"])
+    with pytest.raises(ValueError, match="shape mismatches"):
+        load_torchvision_weights(ResNet("resnet18", 32, 3), sd)
 
 
 @pytest.mark.parametrize("arch,count", [("resnet18", 11_689_512 - 513_000), ("resnet34", 21_797_672 - 513_000)])
@@ -302,3 +314,27 @@ def test_preset_paper_forward_backward(name):
     model = _forward_backward(cfg, B=1)
     assert 180e6 < sum(p.numel() for p in model.parameters()) < 200e6
     assert model.backbone.layer1[0].conv1.weight.grad is None  # frozen stage 1
+
+
+def test_autocast_keeps_points_fp32_and_two_encoder_layers():
+    cfg = small_cfg(num_encoder_layers=2)
+    model = ScalableMap(cfg).eval()
+    assert len(model.encoder.layers) == 2
+    x, e2i = torch.randn(1, 6, 3, *cfg.padded_size), rig_ego2img(cfg)
+    with torch.no_grad():
+        ref = model(x, e2i)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(x, e2i)
+    assert out["pred_points"].dtype == torch.float32 and out["pred_logits"].dtype == torch.float32
+    assert (out["pred_points"] - ref["pred_points"]).abs().max() < 0.05
+
+
+def test_torch_export_static_shapes():
+    """No data-dependent shapes: the model exports with torch.export and the export reproduces eager."""
+    cfg = small_cfg()
+    model = ScalableMap(cfg).eval()
+    x, e2i = torch.randn(2, 6, 3, *cfg.padded_size), rig_ego2img(cfg, B=2)
+    exported = torch.export.export(model, (x, e2i))
+    with torch.no_grad():
+        a, b = model(x, e2i), exported.module()(x, e2i)
+    torch.testing.assert_close(a["pred_points"], b["pred_points"])
