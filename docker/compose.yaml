@@ -1,0 +1,44 @@
+# Several replicas of the CPU service behind nginx (least-connections, retries on 503 / connection errors).
+#   docker compose -f docker/compose.yaml up --build      -> http://127.0.0.1:8080/v1/predict
+# Each replica: one uvicorn process, one model copy; scale with `--scale scalablemap=N` or `deploy.replicas`.
+name: scalablemap
+
+services:
+  scalablemap:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile.cpu
+    image: scalablemap-serve:cpu
+    deploy:
+      replicas: 3
+      resources:
+        limits:
+          cpus: "2"
+          memory: 2g
+    environment:
+      SCALABLEMAP_HOST: 0.0.0.0
+      SCALABLEMAP_PORT: "8000"
+      SCALABLEMAP_MAX_QUEUE: "32"
+      SCALABLEMAP_DRAIN_DELAY_S: "2"
+      SCALABLEMAP_DRAIN_TIMEOUT_S: "30"
+      SCALABLEMAP_TORCH_THREADS: "2"
+    expose:
+      - "8000"
+    read_only: true
+    tmpfs:
+      - /tmp
+    # >= drain delay + drain timeout + margin: SIGKILL only after every admitted request is answered
+    stop_grace_period: 40s
+    stop_signal: SIGTERM
+    restart: unless-stopped
+
+  lb:
+    image: nginx:1.27.5-alpine  # >= 1.27.3 for `server ... resolve`
+    ports:
+      - "8080:8080"
+    volumes:
+      - ./nginx.conf:/etc/nginx/nginx.conf:ro
+    depends_on:
+      scalablemap:
+        condition: service_healthy
+    restart: unless-stopped
