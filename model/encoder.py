@@ -96,7 +96,8 @@ class SpatialCrossAttention(nn.Module):
         super().__init__()
         if num_points % num_anchors:
             raise ValueError(f"num_points {num_points} must be a multiple of num_anchors {num_anchors}")
-        self.embed_dims, self.num_heads, self.num_points, self.num_anchors = embed_dims, num_heads, num_points, num_anchors
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.num_points, self.num_anchors = num_points, num_anchors
         self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_points * 2)
         self.attention_weights = nn.Linear(embed_dims, num_heads * num_points)
         self.value_proj = nn.Linear(embed_dims, embed_dims)
@@ -232,7 +233,8 @@ class PositionEncoder(nn.Module):
         H, W = self.bev_shape
         value = feats.flatten(3).transpose(2, 3)  # (B, N, S, C)
         value = value + self.cams_embeds[None, :, None, :] + self.level_embeds[None, None]
-        ref_cam, mask = project_anchors(self.anchors, ego2img, self.padded_size, self.img_scale)  # (B, N, HW, Z, 2), (B, N, HW, Z)
+        # (B, N, HW, Z, 2), (B, N, HW, Z)
+        ref_cam, mask = project_anchors(self.anchors, ego2img, self.padded_size, self.img_scale)
         query = self.bev_embedding.weight[None].expand(B, -1, -1)  # (B, HW, C)
         pos = self.positional_encoding()  # (1, HW, C)
         for layer in self.layers:

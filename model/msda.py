@@ -147,7 +147,8 @@ class MSDeformableAttention(nn.Module):
         if embed_dims % num_heads:
             raise ValueError(f"embed_dims {embed_dims} not divisible by num_heads {num_heads}")
         num_levels = len(spatial_shapes)
-        self.embed_dims, self.num_heads, self.num_levels, self.num_points = embed_dims, num_heads, num_levels, num_points
+        self.embed_dims, self.num_heads = embed_dims, num_heads
+        self.num_levels, self.num_points = num_levels, num_points
         self.spatial_shapes = [(int(h), int(w)) for h, w in spatial_shapes]
         self.sampling_offsets = nn.Linear(embed_dims, num_heads * num_levels * num_points * 2)
         self.attention_weights = nn.Linear(embed_dims, num_heads * num_levels * num_points)
