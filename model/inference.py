@@ -35,6 +35,18 @@ log = logging.getLogger("scalablemap.model.inference")
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
 
 BATCH_MODES = ("auto", "batched", "sequential")
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def _as_float32(v):
+    """Autocast outputs (nested dicts / lists of tensors) back to float32 for post-processing."""
+    if torch.is_tensor(v):
+        return v.float() if v.is_floating_point() else v
+    if isinstance(v, list):
+        return [_as_float32(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _as_float32(x) for k, x in v.items()}
+    return v
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -69,6 +81,9 @@ class Predictor:
         checkpoint_sha256: sha256 of the weights file, None for an untrained random init.
         postprocess: a PostProcess; default `PostProcess(cfg)`.
         batch_mode: "auto" | "batched" | "sequential".
+        dtype: "float32" (default), "bfloat16" or "float16": the forward runs under `torch.autocast` with this
+            compute dtype (the model keeps its reference-point refinement and heads in float32); outputs are
+            cast back to float32 before post-processing.
     """
 
     def __init__(
@@ -80,6 +95,7 @@ class Predictor:
         postprocess=None,
         batch_mode: str = "auto",
         weights: str = "checkpoint",
+        dtype: str = "float32",
     ):
         from scalablemap.model.postprocess import PostProcess
 
@@ -90,6 +106,9 @@ class Predictor:
         self.batch_mode = resolve_batch_mode(batch_mode, self.device)
         self.checkpoint_sha256 = checkpoint_sha256
         self.weights = weights  # "checkpoint" | "untrained"
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        self.dtype = dtype
         self.warm_batch_sizes: tuple[int, ...] = ()
         self._lock = threading.Lock()  # forward passes are serialised (the service has one worker anyway)
 
@@ -103,6 +122,7 @@ class Predictor:
         batch_mode: str = "auto",
         seed: int = 0,
         use_default_checkpoint: bool = True,
+        dtype: str = "float32",
     ) -> "Predictor":
         """A checkpoint (its own config wins), else the embedded default for `nano`, else an untrained model
         (random init with `seed`, logged as a WARNING)."""
@@ -120,7 +140,7 @@ class Predictor:
             model, cfg, _meta = ckpt.load_checkpoint(path, map_location="cpu")
             sha = ckpt.file_sha256(path)
             log.info("loaded checkpoint", extra={"checkpoint": str(path), "sha256": sha, "preset": cfg.name})
-            return cls(cfg, model, dev, sha, batch_mode=batch_mode)
+            return cls(cfg, model, dev, sha, batch_mode=batch_mode, dtype=dtype)
         from scalablemap.model.network import build_model
 
         cfg = get_preset(preset)
@@ -132,7 +152,7 @@ class Predictor:
             preset,
             seed,
         )
-        return cls(cfg, model, dev, None, postprocess, batch_mode=batch_mode, weights="untrained")
+        return cls(cfg, model, dev, None, postprocess, batch_mode=batch_mode, weights="untrained", dtype=dtype)
 
     # ------------------------------------------------------------------ stages
     def prepare(self, images: Sequence, calibration: Calibration, source_sizes=None):
@@ -163,15 +183,22 @@ class Predictor:
         with self._lock, torch.inference_mode():
             if self.batch_mode == "batched":
                 imgs, ego2img = collate(prepared)
-                out = self.model(imgs.to(self.device, non_blocking=True), ego2img.to(self.device))
+                out = self._forward(imgs.to(self.device, non_blocking=True), ego2img.to(self.device))
                 elems = self.postprocess(out, score_threshold=low, max_elements=k, decay=False)
             else:
                 elems = []
                 for imgs, ego2img in prepared:
-                    out = self.model(imgs.unsqueeze(0).to(self.device), ego2img.unsqueeze(0).to(self.device))
+                    out = self._forward(imgs.unsqueeze(0).to(self.device), ego2img.unsqueeze(0).to(self.device))
                     elems.extend(self.postprocess(out, score_threshold=low, max_elements=k, decay=False))
         assert len(elems) == n
         return [_filter(e, t, c) for e, t, c in zip(elems, thr, cap)]
+
+    def _forward(self, imgs: torch.Tensor, ego2img: torch.Tensor) -> dict:
+        if self.dtype == "float32":
+            return self.model(imgs, ego2img)
+        with torch.autocast(device_type=self.device.type, dtype=DTYPES[self.dtype]):
+            out = self.model(imgs, ego2img)
+        return _as_float32(out)
 
     def predict(self, batch: Sequence, score_threshold=None, max_elements=None) -> list[list[dict]]:
         """list of (images, calibration, source_sizes) -> list of element lists (ego metres)."""
@@ -218,6 +245,7 @@ class Predictor:
             "weights": self.weights,
             "device": str(self.device),
             "batch_mode": self.batch_mode,
+            "dtype": self.dtype,
             "classes": list(cfg.classes),
             "camera_order": list(cfg.cameras),
             "x_range": list(cfg.x_range),
@@ -233,4 +261,4 @@ class Predictor:
         }
 
 
-__all__ = ["BATCH_MODES", "Predictor", "resolve_batch_mode", "resolve_device"]
+__all__ = ["BATCH_MODES", "DTYPES", "Predictor", "resolve_batch_mode", "resolve_device"]

@@ -20,6 +20,7 @@ _FLAGS = {
     "max_wait_ms": ("--max-wait-ms", float, "longest wait for a batch to fill (default auto: 0 on CPU, 5 on GPU)"),
     "max_queue": ("--max-queue", int, "most queued requests before 503 + Retry-After (default 32)"),
     "batch_mode": ("--batch-mode", str, "auto | batched | sequential (default auto)"),
+    "dtype": ("--dtype", str, "float32 | bfloat16 | float16: autocast compute dtype on CUDA (default float32)"),
     "drain_timeout_s": ("--drain-timeout", float, "seconds to finish admitted requests after SIGTERM (default 30)"),
     "log_level": ("--log-level", str, "DEBUG | INFO | WARNING (default INFO)"),
 }
@@ -30,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         kw = {"choices": ["auto", "cpu", "cuda"]} if field == "device" else {}
         if field == "batch_mode":
             kw = {"choices": ["auto", "batched", "sequential"]}
+        if field == "dtype":
+            kw = {"choices": ["float32", "bfloat16", "float16"]}
         parser.add_argument(flag, dest=field, type=typ, default=None, help=help_text + f" [env SCALABLEMAP_{field.upper()}]", **kw)
 
 

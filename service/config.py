@@ -20,6 +20,7 @@ class Settings(BaseSettings):
     checkpoint: Optional[Path] = None  # None = the embedded default (nano) when it exists
     device: Literal["auto", "cpu", "cuda"] = "auto"
     batch_mode: Literal["auto", "batched", "sequential"] = "auto"  # auto: CUDA batched, CPU sequential
+    dtype: Literal["float32", "bfloat16", "float16"] = "float32"  # autocast compute dtype (heads stay fp32)
     seed: int = 0  # random-init seed when no weights exist (untrained model, WARNING logged)
     torch_threads: Optional[int] = Field(default=None, ge=1)  # torch.set_num_threads; None = torch default
 

@@ -48,6 +48,7 @@ def default_predictor_factory(settings: Settings):
         device=settings.device,
         batch_mode=settings.batch_mode,
         seed=settings.seed,
+        dtype=settings.dtype,
     )
 
 
