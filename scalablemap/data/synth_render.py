@@ -49,9 +49,9 @@ def _texture_tile() -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _sensor_noise() -> np.ndarray:
-    """(1100, 1800, 3) int8 Gaussian-ish sensor noise (sigma 16), cropped at random offsets per image."""
+    """(1100, 1800, 3) float32 Gaussian sensor noise (sigma 3), cropped at random offsets per image."""
     rng = np.random.default_rng(77)
-    return np.clip(rng.normal(0, 16, (1100, 1800, 3)), -127, 127).astype(np.int8)
+    return rng.standard_normal((1100, 1800, 3), dtype=np.float32) * np.float32(3.0)
 
 
 # ---------------------------------------------------------------- label rasters
@@ -225,7 +225,6 @@ def random_palette(rng, scene) -> dict:
         "skyline_color": (rng.uniform(40, 110, 3) * gain).astype(np.float32),
         "haze_dist": float(rng.uniform(120, 400)),
         "far": float(rng.uniform(150, 260)),
-        "noise": float(rng.uniform(0.1, 0.6)),
         "sun": np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.8, 1.5)]),
         "gain": gain,
     }
@@ -242,18 +241,33 @@ def _sky(rx, ry, rz, look) -> np.ndarray:
     return np.where(sil, look["skyline_color"] * shade, col).astype(np.float32)
 
 
-def _lookup(raster: np.ndarray, spec, x, y, inv_res):
-    """Labels of `raster` at ego (x, y); (labels, inside mask, fine row, fine col)."""
-    i = np.floor((spec["x"][1] - x) * inv_res).astype(np.int32)
-    j = np.floor((spec["y"][1] - y) * inv_res).astype(np.int32)
-    H, W = raster.shape
+def colorize(labels: np.ndarray, look) -> np.ndarray:
+    """Label raster (H, W) -> textured colour raster (H, W, 3) uint8 (texture anchored to raster pixels)."""
+    H, W = labels.shape
+    tile = _texture_tile()
+    tex = np.tile(tile, (-(-H // TEX), -(-W // TEX)))[:H, :W]
+    col = look["pal"].take(labels, axis=0)
+    col += (look["amp"].take(labels) * tex)[..., None]
+    np.clip(col, 0, 255, out=col)
+    return col.astype(np.uint8)
+
+
+def _lookup(raster_rgb: np.ndarray, spec, x, y):
+    """Colours (h, W, 3) uint8 of a colour raster at ego (x, y), and the inside mask."""
+    inv = 1.0 / spec["res"]
+    i = np.floor((spec["x"][1] - x) * inv).astype(np.int32)
+    j = np.floor((spec["y"][1] - y) * inv).astype(np.int32)
+    H, W = raster_rgb.shape[:2]
     inside = (i.view(np.uint32) < H) & (j.view(np.uint32) < W)  # negative indices wrap to huge values
-    lab = raster.ravel().take(np.where(inside, i * W + j, 0))
-    return lab, inside, i, j
+    rgb = raster_rgb.reshape(-1, 3).take(np.where(inside, i * W + j, 0), axis=0)
+    return rgb, inside
 
 
-def _render_ground(K, R, t, W, H, fine, coarse, look) -> np.ndarray:
-    """(H, W, 3) float32 ground + sky image of one camera (ground hits only where camera depth >= Z_NEAR)."""
+def _render_ground(K, R, t, W, H, fine_rgb, coarse_rgb, look) -> np.ndarray:
+    """(H, W, 3) float32 ground + sky image of one camera (ground hits only where camera depth >= Z_NEAR).
+
+    fine_rgb / coarse_rgb: colour rasters (colorize) of the FINE / COARSE label rasters.
+    """
     M = (R @ np.linalg.inv(K)).astype(np.float32)  # pixel (u, v, 1) -> ego ray direction (camera depth 1)
     u = np.arange(W, dtype=np.float32)
     v = np.arange(H, dtype=np.float32)[:, None]
@@ -282,11 +296,12 @@ def _render_ground(K, R, t, W, H, fine, coarse, look) -> np.ndarray:
     x, y = dx + tx, dy + ty
     dist = np.sqrt(dx * dx + dy * dy)
     ground = (lam >= Z_NEAR) & (dist < far)
-    lab, inf, fi, fj = _lookup(fine, FINE, x, y, 1.0 / FINE["res"])
-    lab_c, inc, _, _ = _lookup(coarse, COARSE, x, y, 1.0 / COARSE["res"])
-    lab = np.where(inf, lab, np.where(inc, lab_c, BG))
-    tex = _texture_tile().ravel().take((fi & (TEX - 1)) * TEX + (fj & (TEX - 1)))
-    col = look["pal"].take(lab, axis=0) + (look["amp"].take(lab) * tex)[..., None]  # (h, W, 3)
+    rgb, inf = _lookup(fine_rgb, FINE, x, y)
+    if not inf.all():
+        rgb_c, inc = _lookup(coarse_rgb, COARSE, x, y)
+        bg = np.clip(look["pal"][BG], 0, 255).astype(np.uint8)
+        rgb = np.where(inf[..., None], rgb, np.where(inc[..., None], rgb_c, bg))
+    col = rgb.astype(np.float32)  # (h, W, 3)
     haze = (1.0 - np.exp(dist * (-1.0 / look["haze_dist"])))[..., None]
     col += (look["sky_low"] - col) * haze
     block = img[r0:]
@@ -364,22 +379,23 @@ def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng) -> np.n
     R = quat_to_rot(cam["sensor2ego"]["rotation"])
     t = np.asarray(cam["sensor2ego"]["translation"], dtype=np.float64)
     img = _render_ground(K, R, t, W, H, fine, coarse, look)
-    pil = Image.fromarray(np.clip(img, 0, 255).astype(np.uint8))
-    _draw_boxes(pil, boxes, K, R, t, look)
-    arr = np.asarray(pil).astype(np.int16)
     noise = _sensor_noise()
-    oy, ox = int(rng.integers(0, max(1, noise.shape[0] - H))), int(rng.integers(0, max(1, noise.shape[1] - W)))
-    tile = noise[oy:oy + H, ox:ox + W]
-    if tile.shape[:2] != (H, W):  # image larger than the tile: repeat it
-        tile = np.resize(noise, (H, W, 3))
-    arr += (tile.astype(np.float32) * look["noise"]).astype(np.int16)
-    return np.clip(arr, 0, 255).astype(np.uint8)
+    if H <= noise.shape[0] and W <= noise.shape[1]:
+        oy, ox = int(rng.integers(0, noise.shape[0] - H + 1)), int(rng.integers(0, noise.shape[1] - W + 1))
+        img += noise[oy:oy + H, ox:ox + W]
+    else:  # larger than the tile: repeat it
+        img += np.resize(noise, (H, W, 3))
+    np.clip(img, 0, 255, out=img)
+    pil = Image.fromarray(img.astype(np.uint8))
+    _draw_boxes(pil, boxes, K, R, t, look)
+    return np.asarray(pil)
 
 
 def render_scene(scene, cameras: dict, image_size, rng) -> list[np.ndarray]:
     """Render the scene into every camera of `cameras` (dict in CAMERA_ORDER); returns uint8 RGB arrays."""
     fine, coarse = scene_rasters(scene, rng)
     look = random_palette(rng, scene)
+    fine, coarse = colorize(fine, look), colorize(coarse, look)
     return [render_camera(cam, image_size, fine, coarse, scene.boxes, look, rng) for cam in cameras.values()]
 
 
