@@ -96,18 +96,71 @@ def resample_polylines(lines: Sequence[np.ndarray], n: int = NUM_SAMPLE_POINTS) 
 
 def chamfer_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Pairwise-aligned chamfer distances: A, B (K, n, 2) -> (K,), 0.5 * (mean min_j |a_i - b_j| + mean min_i ...)."""
-    out = np.empty(A.shape[0], dtype=np.float64)
-    for s in range(0, A.shape[0], _CHUNK):
+    return _chamfer(A, B)[0]
+
+
+def _chamfer(A: np.ndarray, B: np.ndarray, first: np.ndarray | None = None):
+    """Chamfer distances (K,) and, when `first` (K,) is given, a witness pair per row: wi = the point of A closest to
+    B among indices first..n-1-first (-1 if none), wj = the point of B closest to A[wi]."""
+    K, n = A.shape[0], A.shape[1]
+    out = np.empty(K, dtype=np.float64)
+    wi = np.full(K, -1, dtype=np.intp)
+    wj = np.zeros(K, dtype=np.intp)
+    idx = np.arange(n)
+    for s in range(0, K, _CHUNK):
         a, b = A[s : s + _CHUNK], B[s : s + _CHUNK]
         dx = a[:, :, None, 0] - b[:, None, :, 0]  # (k, n, m)
         d2 = dx * dx
         dy = a[:, :, None, 1] - b[:, None, :, 1]
         d2 += dy * dy
+        row = d2.min(axis=2)  # (k, n)
         # sqrt is monotone and correctly rounded, so sqrt(min d^2) == min sqrt(d^2) exactly.
-        ab = np.sqrt(d2.min(axis=2)).mean(axis=1)  # prediction -> GT
+        ab = np.sqrt(row).mean(axis=1)  # prediction -> GT
         ba = np.sqrt(d2.min(axis=1)).mean(axis=1)  # GT -> prediction
         out[s : s + _CHUNK] = (ba + ab) / 2
-    return out
+        if first is not None:
+            f = first[s : s + _CHUNK, None]
+            allowed = (idx[None, :] >= f) & (idx[None, :] <= n - 1 - f)  # (k, n)
+            i = np.where(allowed, row, np.inf).argmin(axis=1)  # (k,)
+            k = np.arange(len(i))
+            wi[s : s + _CHUNK] = np.where(allowed[k, i], i, -1)
+            wj[s : s + _CHUNK] = d2[k, i].argmin(axis=1)
+    return out, wi, wj
+
+
+def _polyline_lengths(lines: np.ndarray) -> np.ndarray:
+    seg = np.diff(lines, axis=1)  # (K, n-1, 2)
+    return np.hypot(seg[..., 0], seg[..., 1]).sum(axis=1)
+
+
+def _surely_intersecting(A, B, wi, wj, len_a, len_b, width: float = BUFFER_WIDTH, margin: float = 0.1):
+    """A sufficient test that the buffers of A[k] and B[k] intersect, skipping GEOS where it is certain.
+
+    The flat-capped buffer of a polyline contains every segment's rectangle (half-width `width`). The witness
+    A[k, wi] lies on A at least `margin` from its ends, so it is inside A's buffer; if it projects onto a segment of B
+    that is at least `margin` from B's ends, at perpendicular distance <= width - margin, it is inside B's buffer too.
+    The margin (10 cm) covers GEOS's buffer input simplification (1 % of the width) and rounding. Pairs that fail
+    this test go to GEOS.
+    """
+    K, n = A.shape[0], A.shape[1]
+    ok = np.zeros(K, dtype=bool)
+    k = np.arange(K)
+    has = wi >= 0
+    a = A[k, np.maximum(wi, 0)]  # (K, 2)
+    step = len_b / (n - 1)  # arc length between resampled points (chord sums: a lower bound)
+    for s in (wj - 1, wj):
+        valid = has & (s >= 0) & (s <= n - 2)
+        s = np.clip(s, 0, n - 2)
+        b0, b1 = B[k, s], B[k, s + 1]
+        seg = b1 - b0
+        L2 = seg[:, 0] ** 2 + seg[:, 1] ** 2
+        rel = a - b0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (rel[:, 0] * seg[:, 0] + rel[:, 1] * seg[:, 1]) / L2
+            perp = np.abs(seg[:, 0] * rel[:, 1] - seg[:, 1] * rel[:, 0]) / np.sqrt(L2)
+        away = (s * step >= margin) & ((n - 2 - s) * step >= margin)
+        ok |= valid & (L2 > 0) & (t >= 0) & (t <= 1) & (perp <= width - margin) & away
+    return ok
 
 
 def buffer_lines(lines: np.ndarray, width: float = BUFFER_WIDTH) -> np.ndarray:
@@ -382,8 +435,9 @@ def _tested_pairs(
     Decision-equivalent shortcut of the full score matrix: a pair with CD > max_thr is never a TP and never changes
     a prediction's argmax among the pairs that could be (all of them score above it), so it may keep -100. Pairs
     are therefore gated, cheapest first: bounding-box distance (a lower bound of CD) <= max_thr, then CD <= max_thr,
-    then the official buffer gate (flat caps, mitre joins, `intersects`; buffers built only for the instances
-    involved). `pair_scores` computes the full matrix of one sample with the STRtree, for reference.
+    then the official buffer gate (flat caps, mitre joins, `intersects`), decided without GEOS where a witness point
+    proves the intersection (`_surely_intersecting`), else with buffers built only for the instances involved.
+    `pair_scores` computes the full matrix of one sample with the STRtree, for reference.
     """
     cp, cg = [], []
     for key, pi in p_groups.items():
@@ -403,15 +457,23 @@ def _tested_pairs(
     cp, cg = cp[near], cg[near]
     near = _chamfer_lower_bound(p_lines, g_lines, p_lo, p_hi, g_lo, g_hi, cp, cg) <= max_thr + slack
     cp, cg = cp[near], cg[near]
-    cd = chamfer_distances(p_lines[cp], g_lines[cg])
+    n = p_lines.shape[1]
+    p_len, g_len = _polyline_lengths(p_lines), _polyline_lengths(g_lines)
+    margin = 0.1
+    with np.errstate(divide="ignore"):
+        first = np.ceil(margin * (n - 1) / p_len[cp])  # witness indices at least `margin` from the ends
+    first = np.where(np.isfinite(first), first, n).astype(np.intp)
+    cd, wi, wj = _chamfer(p_lines[cp], g_lines[cg], first)
     ok = cd <= max_thr
-    cp, cg, cd = cp[ok], cg[ok], cd[ok]
-    if len(cp):
-        up, ip = np.unique(cp, return_inverse=True)
-        ug, ig = np.unique(cg, return_inverse=True)
-        hit = shapely.intersects(buffer_lines(p_lines[up])[ip], buffer_lines(g_lines[ug])[ig])
-        cp, cg, cd = cp[hit], cg[hit], cd[hit]
-    return cp, cg, -cd
+    cp, cg, cd, wi, wj = cp[ok], cg[ok], cd[ok], wi[ok], wj[ok]
+    sure = _surely_intersecting(p_lines[cp], g_lines[cg], wi, wj, p_len[cp], g_len[cg], margin=margin)
+    hit = sure.copy()
+    rest = np.nonzero(~sure)[0]
+    if len(rest):
+        up, ip = np.unique(cp[rest], return_inverse=True)
+        ug, ig = np.unique(cg[rest], return_inverse=True)
+        hit[rest] = shapely.intersects(buffer_lines(p_lines[up])[ip], buffer_lines(g_lines[ug])[ig])
+    return cp[hit], cg[hit], -cd[hit]
 
 
 def _evaluate_instances(
