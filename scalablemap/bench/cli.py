@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--open-loop-duration", type=float, default=20.0)
     s.add_argument("--model-repeats", type=int, default=10)
     s.add_argument("--workdir", help="where to keep the sample and server logs")
+    s.add_argument("--device", default="cpu", help="device for the server and the model-forward baseline")
+    s.add_argument("--server-arg", action="append", default=[], help="extra argument passed to `scalablemap serve`")
     s.add_argument("--json", help="write the results here")
 
 
@@ -61,7 +63,8 @@ def main(args) -> int:
         out = bench_serve(args.preset, args.checkpoint, tuple(args.concurrency), args.max_batch_size,
                           args.max_wait_ms, args.requests_per_worker, open_loop_rates=tuple(args.open_loop),
                           open_loop_duration=args.open_loop_duration, model_repeats=args.model_repeats,
-                          workdir=args.workdir, log=log)
+                          workdir=args.workdir, device=args.device, extra_server_args=tuple(args.server_arg),
+                          log=log)
         print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain")}, indent=2))
     if args.json:
         with open(args.json, "w") as f:

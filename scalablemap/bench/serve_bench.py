@@ -101,14 +101,15 @@ def drive(url: str, sample: Path, mode: str, concurrency: int = 1, requests: int
 def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, concurrency=(1, 8),
                 batched_max_batch_size: int = 8, max_wait_ms: float = 10.0, requests_per_worker: int = 6,
                 min_requests: int = 12, open_loop_rates=(), open_loop_duration: float = 20.0,
-                model_repeats: int = 10, workdir: Optional[str] = None, log=print) -> dict:
+                model_repeats: int = 10, workdir: Optional[str] = None, device: str = "cpu",
+                extra_server_args: tuple = (), log=print) -> dict:
     from scalablemap.bench.model_bench import bench_model
     from scalablemap.model.checkpoint import default_checkpoint_path
 
     tmp = Path(workdir or tempfile.mkdtemp(prefix="smbench-"))
     tmp.mkdir(parents=True, exist_ok=True)
     sample = make_sample(tmp / "sample")
-    server_args: list[str] = []
+    server_args: list[str] = ["--device", device, *extra_server_args]
     if preset:
         server_args += ["--preset", preset]
     if checkpoint:
@@ -117,8 +118,7 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
     ckpt = str(ckpt) if ckpt else None
 
     def model_forward():
-        r = bench_model(preset or "nano", 1, "cpu", repeats=model_repeats, warmup=2,
-                        checkpoint=ckpt)
+        r = bench_model(preset or "nano", 1, device, repeats=model_repeats, warmup=2, checkpoint=ckpt)
         log(f"model forward batch 1: p50 {r['latency_ms']['p50']:.1f} ms")
         return r
 
@@ -153,7 +153,7 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
     return {
         "preset": preset or "nano",
         "checkpoint": ckpt,
-        "machine": machine_info("cpu"),
+        "machine": machine_info(device),
         "model_forward_ms": {"before": fwd_before["latency_ms"], "after": fwd_after["latency_ms"], "p50": fwd_p50},
         "settings": {k: {"max_batch_size": v, "max_wait_ms": max_wait_ms} for k, v in settings.items()},
         "results": results,

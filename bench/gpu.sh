@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# GPU benchmark of paper-r50-long on one CUDA card (reference: H100), in one run well under 10 minutes.
+#   bash bench/gpu.sh [OUT_DIR]
+# Measures: model-only fp32 and bf16, batch 1 and batch 8, eager and torch.compile; then through HTTP
+# (real server, six 1600x900 JPEGs per request) at concurrency 1 and 16 with max_batch_size 1 and 8.
+# Prints a short table and writes JSON files into OUT_DIR (default bench-out/).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-bench-out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+python - <<'PY'
+import torch, sys
+assert torch.cuda.is_available(), "no CUDA device"
+print("torch", torch.__version__, "on", torch.cuda.get_device_name(0))
+PY
+# The project itself, without touching the preinstalled torch.
+python -m pip install -q --no-deps -e . >/dev/null 2>&1 || true
+python -c "import scalablemap.model, fastapi, uvicorn, safetensors" || {
+  echo "missing packages: pip install -c constraints.txt '.[serve]' (without torch) first"; exit 2; }
+
+P=paper-r50-long
+timeout 240 scalablemap bench model --preset $P --device cuda --batch-size 1 --batch-size 8 --dtype float32 \
+  --repeats 30 --warmup 5 --json "$OUT/model_fp32.json"
+timeout 240 scalablemap bench model --preset $P --device cuda --batch-size 1 --batch-size 8 --dtype bfloat16 \
+  --repeats 30 --warmup 5 --json "$OUT/model_bf16.json"
+timeout 300 scalablemap bench model --preset $P --device cuda --batch-size 1 --batch-size 8 --dtype bfloat16 \
+  --compile --repeats 30 --warmup 5 --json "$OUT/model_bf16_compile.json" || echo "compile run failed or timed out"
+timeout 300 scalablemap bench serve --preset $P --device cuda --concurrency 1 16 --max-batch-size 8 \
+  --max-wait-ms 5 --requests-per-worker 8 --server-arg=--dtype=bfloat16 --workdir "$OUT/serve" \
+  --json "$OUT/serve_bf16.json" || echo "HTTP run failed or timed out"
+
+python - "$OUT" <<'PY'
+import json, sys, pathlib
+out = pathlib.Path(sys.argv[1])
+print(f"\n{'setting':34s} {'B':>3s} {'p50 ms':>9s} {'samples/s':>10s}")
+for name in ("model_fp32", "model_bf16", "model_bf16_compile"):
+    f = out / f"{name}.json"
+    if not f.exists():
+        continue
+    for r in json.loads(f.read_text())["results"]:
+        print(f"{name:34s} {r['batch_size']:>3d} {r['latency_ms']['p50']:9.2f} {r['samples_per_s']:10.1f}")
+f = out / "serve_bf16.json"
+if f.exists():
+    s = json.loads(f.read_text())
+    for setting, res in s["results"].items():
+        for c, r in res.items():
+            print(f"{'http ' + setting + ' c=' + c:34s} {'':>3s} {r['latency_ms'].get('p50', float('nan')):9.2f} "
+                  f"{r['samples_per_s']:10.1f}")
+    print("overhead_ratio", s["overhead_ratio"], "batching_gain", s["batching_gain"])
+PY
