@@ -1,0 +1,98 @@
+"""Training: LR schedule, exact resume on CPU, outputs (metrics, loss curve, checkpoints)."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from scalablemap.training.schedule import lr_factor
+
+
+def test_lr_schedule_warmup_and_cosine():
+    # warm-up starts at warmup_ratio and rises linearly
+    assert lr_factor(0, 1000, 100, 1 / 3, 1e-3) == pytest.approx(1 / 3 * (0.5 * (1 + 1)) * 1.0, rel=1e-6)
+    mid_warm = lr_factor(50, 1000, 100, 1 / 3, 1e-3)
+    assert 1 / 3 < mid_warm < 1.0
+    # after warm-up: cosine, monotone decreasing to min_lr_ratio
+    vals = [lr_factor(s, 1000, 100, 1 / 3, 1e-3) for s in range(100, 1001, 50)]
+    assert all(a >= b for a, b in zip(vals, vals[1:]))
+    assert lr_factor(1000, 1000, 100, 1 / 3, 1e-3) == pytest.approx(1e-3)
+    assert lr_factor(500, 1000, 0, 1 / 3, 0.0) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.5)))
+
+
+def tiny_cfg():
+    from scalablemap.model.config import get_preset
+
+    return get_preset("nano").replace(
+        name="tiny", image_size=(64, 128), crop_top=16, bev_size=(16, 8), embed_dims=32, ffn_dims=64, num_heads=4,
+        mlp_topview=16, num_instances=6, backbone_width=8,
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    subprocess.run([sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(out), "--samples", "4",
+                    "--seed", "3", "--image-size", "320x180", "--workers", "1"], check=True,
+                   stdout=subprocess.DEVNULL)
+    return out
+
+
+def _state(path):
+    from safetensors.torch import load_file
+
+    return load_file(str(path))
+
+
+def test_resume_matches_uninterrupted(tiny_data, tmp_path):
+    from scalablemap.training.loop import TrainOptions, train
+
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    cfg = tiny_cfg()
+    common = dict(data=str(tiny_data), batch_size=2, seed=5, progress=False, log_every=1)
+    full = tmp_path / "full"
+    train(cfg, TrainOptions(out=str(full), steps=4, ckpt_every=100, **common))
+    part2 = tmp_path / "part2"
+    opts = TrainOptions(out=str(part2), steps=4, ckpt_every=2, **common)
+    _train_until(cfg, opts, stop_after=2)
+    train(cfg, TrainOptions(out=str(part2), steps=4, ckpt_every=2, resume=True, **common))
+    a = _state(full / "model_final.safetensors")
+    b = _state(part2 / "model_final.safetensors")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # and the weights did change during training (vs. the seed's initialisation)
+    from scalablemap.model.network import build_model
+
+    torch.manual_seed(5)
+    init = build_model(cfg)[0].state_dict()
+    assert any(not torch.equal(a[k], init[k].to(a[k].dtype)) for k in a if a[k].is_floating_point())
+    lines = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4]
+    assert all(math.isfinite(r["loss"]) for r in lines)
+    assert (full / "loss_curve.png").stat().st_size > 1000
+
+
+def _train_until(cfg, opts, stop_after):
+    """Run `train` but interrupt it (as a crash would) after `stop_after` steps, once its checkpoint is written."""
+    from scalablemap.training import loop
+
+    class Stop(Exception):
+        pass
+
+    orig = loop.save_train_state
+
+    def save_then_stop(path, model, optimizer, step, *a, **kw):
+        orig(path, model, optimizer, step, *a, **kw)
+        if step >= stop_after:
+            raise Stop
+
+    loop.save_train_state = save_then_stop
+    try:
+        with pytest.raises(Stop):
+            loop.train(cfg, opts)
+    finally:
+        loop.save_train_state = orig
