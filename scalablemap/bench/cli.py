@@ -35,12 +35,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--device", default="cpu", help="device for the server and the model-forward baseline")
     s.add_argument("--server-arg", action="append", default=[], help="extra argument passed to `scalablemap serve`")
     s.add_argument("--json", help="write the results here")
+    s.add_argument("--plot", help="also write a latency-vs-throughput PNG here")
+
+    pl = sub.add_parser("plot", help="latency-vs-throughput PNG from `bench serve --json` files")
+    pl.add_argument("json_files", nargs="+")
+    pl.add_argument("--out", required=True)
+    pl.add_argument("--title")
 
 
 def main(args) -> int:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    if args.what == "plot":
+        from scalablemap.bench.plot import plot_serve
+
+        print(plot_serve(args.json_files, args.out, args.title))
+        return 0
     if args.what == "model":
         from scalablemap.bench.model_bench import bench_model, format_table
         from scalablemap.model.config import PRESETS
@@ -69,4 +80,15 @@ def main(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
+    if getattr(args, "plot", None):
+        import tempfile
+
+        from scalablemap.bench.plot import plot_serve
+
+        src = args.json
+        if not src:
+            src = tempfile.mkstemp(suffix=".json")[1]
+            with open(src, "w") as f:
+                json.dump(out, f)
+        plot_serve([src], args.plot)
     return 0

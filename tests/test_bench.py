@@ -1,0 +1,58 @@
+"""Benchmark tooling: per-stage model timing and the latency-vs-throughput plot (no timing assertions)."""
+
+import json
+
+import numpy as np
+import pytest
+
+
+def test_bench_model_reports_every_stage():
+    from scalablemap.bench.model_bench import STAGES, bench_model, format_table
+
+    r = bench_model("nano", batch_size=2, device="cpu", repeats=2, warmup=1)
+    assert set(r["stages_ms"]) == set(STAGES)
+    assert all(v > 0 for v in r["stages_ms"].values())
+    assert r["batch_size"] == 2 and r["preset"] == "nano"
+    assert r["samples_per_s"] == pytest.approx(2 / (r["latency_ms"]["p50"] / 1e3))
+    # the stage medians add up to about the total (each repeat's total is the sum of its stages)
+    assert sum(r["stages_ms"].values()) == pytest.approx(r["latency_ms"]["p50"], rel=0.5)
+    assert r["peak_memory_mb"] > 0 and r["machine"]["cpu_count"] >= 1
+    table = format_table([r])
+    assert "nano" in table and "backbone" in table
+
+
+def _fake_serve(path, scale):
+    def run(c, sps, p50):
+        return {"ok": 10, "errors": 0, "status": {"200": 10}, "samples_per_s": sps,
+                "latency_ms": {"p50": p50, "p95": p50 * 1.2, "p99": p50 * 1.5}}
+
+    doc = {"preset": "nano", "machine": {"cpu": "test cpu", "device": "cpu"},
+           "results": {"max_batch_size_1": {"1": run(1, 5 * scale, 200), "8": run(8, 6 * scale, 1300)},
+                       "batched": {"1": run(1, 5 * scale, 205), "8": run(8, 6.5 * scale, 1200),
+                                   "open@3.0": run(0, 3.0, 260)}},
+           "overhead_ratio": 1.05, "batching_gain": 1.08}
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_plot_serve_draws_every_setting(tmp_path):
+    from PIL import Image
+
+    from scalablemap.bench.plot import plot_serve
+
+    a = _fake_serve(tmp_path / "a.json", 1.0)
+    b = _fake_serve(tmp_path / "b.json", 2.0)
+    out = plot_serve([a, b], tmp_path / "p.png")
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    assert img.shape[0] > 300 and img.shape[1] > 500
+    # four coloured series (2 files x 2 settings): the default cycle's blue, orange, green and red all appear
+    for rgb in [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40)]:
+        assert (np.abs(img - np.array(rgb)).sum(axis=2) < 40).sum() > 50, rgb
+
+
+def test_bench_plot_cli(tmp_path):
+    from scalablemap.cli import main
+
+    a = _fake_serve(tmp_path / "a.json", 1.0)
+    assert main(["bench", "plot", str(a), "--out", str(tmp_path / "x.png")]) == 0
+    assert (tmp_path / "x.png").stat().st_size > 5000
