@@ -416,8 +416,39 @@ def test_eval_module_does_not_import_torch():
     assert out.stdout.strip() == "False"
 
 
-def test_cli_checkpoint_runs_the_model(tmp_path):
-    pytest.importorskip("torch")
-    pytest.importorskip("scalablemap.model.checkpoint")
-    pytest.importorskip("scalablemap.model.postprocess")
-    pytest.skip("needs a small checkpoint and a dataset with images; see test_cli_checkpoint_end_to_end")
+def test_cli_checkpoint_runs_the_model(tmp_path, capsys):
+    """--checkpoint runs the model over the dataset; its saved predictions scored with --predictions give the
+    same metrics (one scoring path), and the model's own config supplies the range."""
+    torch = pytest.importorskip("torch")
+    from scalablemap.model.checkpoint import save_checkpoint
+    from scalablemap.model.config import get_preset
+    from scalablemap.model.network import build_model
+
+    data = tmp_path / "data"
+    subprocess.run([sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(data), "--samples", "2",
+                    "--seed", "8", "--image-size", "320x180"], check=True, stdout=subprocess.DEVNULL)
+    cfg = get_preset("nano").replace(name="tiny-eval", image_size=(64, 128), crop_top=16, bev_size=(16, 8),
+                                     embed_dims=32, ffn_dims=64, mlp_topview=16, num_instances=6, backbone_width=8)
+    torch.manual_seed(0)
+    model = build_model(cfg)[0]
+    ckpt = tmp_path / "tiny.safetensors"
+    save_checkpoint(ckpt, model, cfg)
+    saved = tmp_path / "preds.jsonl"
+    out_a = tmp_path / "a.json"
+    assert run_cli(["--data", str(data), "--checkpoint", str(ckpt), "--score-threshold", "0.0",
+                    "--save-predictions", str(saved), "--json", str(out_a)]) == 0
+    a = json.loads(out_a.read_text())
+    assert a["samples"] == 2 and 0.0 <= a["mAP"] <= 1.0
+    lines = [json.loads(x) for x in saved.read_text().splitlines()]
+    assert len(lines) == 2 and all(len(x["elements"]) > 0 for x in lines)  # threshold 0: every top-k element
+    for x in lines:
+        for e in x["elements"]:
+            pts = np.asarray(e["points"])
+            assert pts.shape == (cfg.num_points, 2)
+            assert (np.abs(pts[:, 0]) <= 60.0 + 1e-6).all() and (np.abs(pts[:, 1]) <= 15.0 + 1e-6).all()
+    out_b = tmp_path / "b.json"
+    assert run_cli(["--data", str(data), "--predictions", str(saved), "--json", str(out_b)]) == 0
+    b = json.loads(out_b.read_text())
+    assert b["mAP"] == pytest.approx(a["mAP"], abs=1e-12)
+    assert b["AP"] == a["AP"] and b["bands"] == a["bands"]
+    assert "mAP" in capsys.readouterr().out
