@@ -1,0 +1,86 @@
+"""Predictor fast paths against their references: batched == sequential execution, reduced-precision autocast
+close to float32, thresholds and caps applied per request."""
+
+import numpy as np
+import pytest
+import torch
+
+from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
+from scalablemap.schema import Calibration
+
+
+def tiny_predictor(batch_mode="sequential", dtype="float32"):
+    from scalablemap.model.config import get_preset
+    from scalablemap.model.inference import Predictor
+    from scalablemap.model.network import build_model
+
+    cfg = get_preset("nano").replace(name="tiny-infer", image_size=(64, 128), crop_top=16, bev_size=(16, 8),
+                                     embed_dims=32, ffn_dims=64, mlp_topview=16, num_instances=6,
+                                     backbone_width=8)
+    torch.manual_seed(0)
+    model, _, post = build_model(cfg)
+    return Predictor(cfg, model, "cpu", None, post, batch_mode=batch_mode, dtype=dtype)
+
+
+def samples(n):
+    rig = nuscenes_rig()
+    calib = Calibration.model_validate({"cameras": rig["cameras"]})
+    rng = np.random.default_rng(0)
+    return [([rng.integers(0, 255, (90, 160, 3), dtype=np.uint8) for _ in CAMERA_ORDER], calib,
+             [tuple(rig["image_size"])] * 6) for _ in range(n)]
+
+
+def _flat(elements):
+    return [(e["category"], e["query_id"], e["score"], np.asarray(e["points"])) for e in elements]
+
+
+def test_batched_equals_sequential():
+    seq = tiny_predictor("sequential")
+    bat = tiny_predictor("batched")
+    bat.model.load_state_dict(seq.model.state_dict())
+    batch = samples(3)
+    a = seq.predict(batch, score_threshold=0.0, max_elements=10)
+    b = bat.predict(batch, score_threshold=0.0, max_elements=10)
+    assert len(a) == len(b) == 3
+    for ea, eb in zip(a, b):
+        assert len(ea) == len(eb) == 10
+        for (ca, qa, sa, pa), (cb, qb, sb, pb) in zip(_flat(ea), _flat(eb)):
+            assert (ca, qa) == (cb, qb)
+            assert sa == pytest.approx(sb, abs=1e-5)
+            np.testing.assert_allclose(pa, pb, atol=1e-4)
+
+
+def test_per_request_threshold_and_cap():
+    p = tiny_predictor()
+    batch = samples(2)
+    full = p.predict(batch, score_threshold=0.0, max_elements=18)
+    capped = p.predict(batch, score_threshold=[0.0, None], max_elements=[3, 18])
+    assert _flat(capped[0])[0][:3] == _flat(full[0])[0][:3]
+    assert len(capped[0]) == 3
+    thr = p.cfg.score_threshold
+    assert [e["query_id"] for e in capped[1]] == [e["query_id"] for e in full[1] if e["score"] > thr]
+    scores = [e["score"] for e in full[0]]
+    assert scores == sorted(scores, reverse=True)
+
+
+def test_bfloat16_autocast_close_to_float32():
+    ref = tiny_predictor(dtype="float32")
+    low = tiny_predictor(dtype="bfloat16")
+    low.model.load_state_dict(ref.model.state_dict())
+    batch = samples(1)
+    a = ref.predict(batch, score_threshold=0.0, max_elements=18)[0]
+    b = low.predict(batch, score_threshold=0.0, max_elements=18)[0]
+    sa = {(e["category"], e["query_id"]): e for e in a}
+    sb = {(e["category"], e["query_id"]): e for e in b}
+    common = set(sa) & set(sb)
+    assert len(common) >= 12  # the ranking may swap a few near-ties
+    for k in common:
+        assert isinstance(sb[k]["score"], float)
+        assert sb[k]["score"] == pytest.approx(sa[k]["score"], abs=0.05)
+        np.testing.assert_allclose(np.asarray(sb[k]["points"]), np.asarray(sa[k]["points"]), atol=1.5)
+    assert low.info()["dtype"] == "bfloat16"
+
+
+def test_unknown_dtype_rejected():
+    with pytest.raises(ValueError, match="dtype"):
+        tiny_predictor(dtype="int8")
