@@ -8,8 +8,9 @@ y left), rounded to `decimals` (3 = millimetres) so identical predictions serial
 - properties: {category, score, query_id}; `id` = rank (0 = best score);
 - foreign members: `frame` (EGO_FRAME), `model`, `sample_id`; with an ego pose also `global_frame` and
   `global_features` (the same features in the global frame, [x, y, z] metres).
-Per-request timings are deliberately NOT in the body (they would break byte-identity); the service sends
-them in the `Server-Timing` and `X-Timing` headers.
+The service appends a `timing` member last (queue, inference, total ms, ...) unless the request says
+`timing=false`; everything before it is byte-identical for identical requests, and with `timing=false` the
+whole body is. The same timings are in the `Server-Timing` and `X-Timing` headers.
 """
 
 from __future__ import annotations

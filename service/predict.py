@@ -1,6 +1,7 @@
 """POST /v1/predict: six camera images + calibration (multipart) -> map elements (FeatureCollection or PNG).
 
-Stages (each timed, reported in `Server-Timing` / `X-Timing` headers and the stage histograms):
+Stages (each timed, reported in the body's `timing` member, the `Server-Timing` / `X-Timing` headers and the
+stage histograms):
 parse (stream the multipart body with limits) -> decode (six images in parallel threads, reduced-scale JPEG)
 -> preprocess (resize/normalise, in a thread) -> queue wait -> inference (the batch) -> serialise.
 """
@@ -54,8 +55,8 @@ _OPENAPI_BODY = {
     "responses": {
         "200": {
             "description": "FeatureCollection in the ego frame (metres), or a PNG with Accept: image/png. "
-            "Timings are in the Server-Timing and X-Timing headers (not the body, which is byte-identical for "
-            "identical requests).",
+            "Timings are in the `timing` member (the last one; omitted with timing=false, which makes the body "
+            "byte-identical for identical requests) and in the Server-Timing and X-Timing headers.",
             "content": {"application/json": {}, "image/png": {}},
         },
         "401": {"description": "missing/invalid API key", "content": {"application/problem+json": {}}},
@@ -137,6 +138,8 @@ async def predict(
     predictor: PredictorDep,
     score_threshold: Optional[float] = Query(None, ge=0.0, le=1.0, description="default: the model's"),
     max_elements: Optional[int] = Query(None, ge=0, le=1000, description="default: the model's max_dets"),
+    timing: bool = Query(True, description="include the `timing` member; false gives byte-identical bodies "
+                         "for identical requests"),
 ) -> Response:
     settings = runtime.settings
     metrics = runtime.metrics
@@ -151,12 +154,13 @@ async def predict(
                            headers={"Retry-After": "1", "Connection": "close"})
     runtime.admit()
     try:
-        return await _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements)
+        return await _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements, timing)
     finally:
         runtime.release()
 
 
-async def _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements) -> Response:
+async def _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements,
+                   with_timing: bool = True) -> Response:
     settings, metrics = runtime.settings, runtime.metrics
     loop = asyncio.get_running_loop()
     limits: Limits = request.app.state.limits
@@ -249,6 +253,7 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         log.error("inference failed: %s", e)
         raise ProblemError(500, "inference-failed", f"inference failed: {type(e).__name__}") from None
     t4 = time.perf_counter()
+    queue_s = max(0.0, job.started - job.enqueued)
 
     # --- serialise
     doc = feature_collection(
@@ -257,6 +262,16 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         sample_id=calib.sample_id,
         ego_pose=calib.ego_pose,
     )
+    if with_timing:  # last member: the bytes before it are identical for identical requests
+        doc["timing"] = {
+            "queue_ms": round(queue_s * 1e3, 3),
+            "inference_ms": round(job.exec_s * 1e3, 3),
+            "total_ms": round((t4 - t_start) * 1e3, 3),  # request start -> inference done (serialisation excluded)
+            "parse_ms": round((t1 - t0) * 1e3, 3),
+            "decode_ms": round((t2 - t1) * 1e3, 3),
+            "preprocess_ms": round((t3 - t2) * 1e3, 3),
+            "batch_size": job.batch_size,
+        }
     if media == "image/png":
         body = await _render_png(loop, pool, doc)
         media_type = "image/png"
@@ -265,7 +280,6 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         media_type = "application/json"
     t5 = time.perf_counter()
 
-    queue_s = max(0.0, job.started - job.enqueued)
     timing = {
         "parse_ms": (t1 - t0) * 1e3,
         "decode_ms": (t2 - t1) * 1e3,

@@ -120,7 +120,8 @@ def test_prediction_is_a_feature_collection_in_the_ego_frame(client, sample, fak
     assert doc["type"] == "FeatureCollection" and doc["frame"] == EGO_FRAME
     assert doc["sample_id"] == "synthetic-0"
     assert doc["model"]["preset"] == "nano" and doc["model"]["checkpoint_sha256"] == "fake" * 16
-    assert "timing" not in doc
+    t = doc["timing"]
+    assert set(t) >= {"queue_ms", "inference_ms", "total_ms"} and t["total_ms"] >= t["queue_ms"] >= 0
     cats = set()
     for i, f in enumerate(doc["features"]):
         assert f["type"] == "Feature" and f["id"] == i
@@ -155,7 +156,20 @@ def test_prediction_is_a_feature_collection_in_the_ego_frame(client, sample, fak
 
 def test_timings_in_headers_and_identical_bytes(client, sample):
     r1, r2 = post(client, *sample), post(client, *sample)
-    assert r1.content == r2.content
+    d1, d2 = r1.json(), r2.json()
+    assert list(d1)[-1] == "timing"  # the last member: the bytes before it match
+    for k in ("queue_ms", "inference_ms", "total_ms"):
+        assert d1["timing"][k] >= 0
+    assert d1["timing"]["total_ms"] >= d1["timing"]["inference_ms"]
+    cut = r1.content.index(b',"timing":')
+    assert r1.content[:cut] == r2.content[:r2.content.index(b',"timing":')]
+    d1.pop("timing"), d2.pop("timing")
+    assert d1 == d2
+    q1 = post(client, *sample, params={"timing": "false"})
+    q2 = post(client, *sample, params={"timing": "false"})
+    assert q1.status_code == 200 and "timing" not in q1.json()
+    assert q1.content == q2.content  # identical requests, identical bytes
+    assert q1.content == r1.content[:cut] + b"}"
     st = r1.headers["server-timing"]
     for stage in ("parse", "decode", "preprocess", "queue", "inference", "serialise", "total"):
         assert f"{stage};dur=" in st

@@ -112,9 +112,12 @@ def test_prediction_with_the_real_model(served, sample):
             assert coords[0] == coords[-1]
         for x, y in coords:
             assert x0 - 1e-3 <= x <= x1 + 1e-3 and y0 - 1e-3 <= y <= y1 + 1e-3
-    r2 = httpx.post(url + "/v1/predict", files=multipart_files(*sample), params={"score_threshold": 0.0, "max_elements": 1000},
-                    timeout=60)
-    assert r2.content == r.content  # deterministic bytes
+    assert set(doc["timing"]) >= {"queue_ms", "inference_ms", "total_ms"}
+    params = {"score_threshold": 0.0, "max_elements": 1000, "timing": "false"}
+    r2 = httpx.post(url + "/v1/predict", files=multipart_files(*sample), params=params, timeout=60)
+    r3 = httpx.post(url + "/v1/predict", files=multipart_files(*sample), params=params, timeout=60)
+    assert r2.content == r3.content  # deterministic bytes
+    assert r2.json()["features"] == doc["features"]
     assert "inference;dur=" in r2.headers["server-timing"]
 
 
