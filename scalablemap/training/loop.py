@@ -157,7 +157,13 @@ def plot_loss_curve(metrics_path: Path, out_png: Path) -> None:
     if not steps:
         return
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
-    ax.plot(steps, losses, lw=1.2, color="tab:blue")
+    ax.plot(steps, losses, lw=0.8, color="tab:blue", alpha=0.35, label="logged steps")
+    if len(losses) >= 5:  # moving average over ~1/20 of the run (at least 5 logged points)
+        k = max(5, len(losses) // 20)
+        avg = [sum(losses[max(0, i - k + 1): i + 1]) / len(losses[max(0, i - k + 1): i + 1])
+               for i in range(len(losses))]
+        ax.plot(steps, avg, lw=1.8, color="tab:blue", label=f"moving average ({k} points)")
+    ax.legend(loc="upper right", fontsize=8)
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("total loss", color="tab:blue")
