@@ -50,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         print(__version__)
         return 0
     name, rest = argv[0], argv[1:]
+    if name in ("serve", "train", "eval", "bench", "info"):  # torch commands: allocator tuning before torch runs
+        from scalablemap._malloc import tune_malloc
+
+        tune_malloc()
     if name not in COMMANDS:
         top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
     module_name, help_text = COMMANDS[name]
