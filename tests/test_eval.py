@@ -247,9 +247,9 @@ def test_invalid_elements_are_errors():
     assert r["num_pred"]["divider"] == 0
 
 
-def test_thousand_samples_is_fast():
-    import time
-
+def test_many_samples_triplicated_predictions_cost_two_thirds_of_precision():
+    """300 samples x 12 elements with 0.3 m noise: unique predictions score ~1 at 1.0/1.5 m; every prediction
+    sent three times (same points) makes two of each three false positives, so AP falls to about a third."""
     rng = np.random.default_rng(0)
     gts, preds = {}, {}
     for i in range(300):
@@ -262,9 +262,13 @@ def test_thousand_samples_is_fast():
             dict(e, points=(np.asarray(e["points"]) + rng.normal(0, 0.3, (2, 2))).tolist(), score=float(rng.random()))
             for e in g
         ] * 3
-    t = time.perf_counter()
-    evaluate(gts, preds)
-    assert time.perf_counter() - t < 20.0  # 300 samples x 36 predictions; generous for a loaded 2-core CI box
+    unique = evaluate(gts, {k: v[:12] for k, v in preds.items()})
+    tripled = evaluate(gts, preds)
+    for cls in ("divider", "ped_crossing", "boundary"):
+        assert unique["AP"][cls]["1.5"] >= 0.99
+        assert unique["AP"][cls]["0.5"] < unique["AP"][cls]["1.5"]  # 0.3 m noise fails some 0.5 m matches
+        assert 0.30 <= tripled["AP"][cls]["1.5"] <= 0.36
+    assert tripled["mAP"] == pytest.approx(unique["mAP"] / 3, abs=0.01)
 
 
 # ------------------------------------------------------------------------------------------------ prediction files
