@@ -38,14 +38,14 @@ BATCH_MODES = ("auto", "batched", "sequential")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
-def _as_float32(v):
+def as_float32(v):
     """Autocast outputs (nested dicts / lists of tensors) back to float32 for post-processing."""
     if torch.is_tensor(v):
         return v.float() if v.is_floating_point() else v
     if isinstance(v, list):
-        return [_as_float32(x) for x in v]
+        return [as_float32(x) for x in v]
     if isinstance(v, dict):
-        return {k: _as_float32(x) for k, x in v.items()}
+        return {k: as_float32(x) for k, x in v.items()}
     return v
 
 
@@ -198,7 +198,7 @@ class Predictor:
             return self.model(imgs, ego2img)
         with torch.autocast(device_type=self.device.type, dtype=DTYPES[self.dtype]):
             out = self.model(imgs, ego2img)
-        return _as_float32(out)
+        return as_float32(out)
 
     def predict(self, batch: Sequence, score_threshold=None, max_elements=None) -> list[list[dict]]:
         """list of (images, calibration, source_sizes) -> list of element lists (ego metres)."""
@@ -261,4 +261,4 @@ class Predictor:
         }
 
 
-__all__ = ["BATCH_MODES", "DTYPES", "Predictor", "resolve_batch_mode", "resolve_device"]
+__all__ = ["BATCH_MODES", "DTYPES", "as_float32", "Predictor", "resolve_batch_mode", "resolve_device"]

@@ -424,13 +424,13 @@ def test_cli_checkpoint_runs_the_model(tmp_path, capsys):
     """--checkpoint runs the model over the dataset; its saved predictions scored with --predictions give the
     same metrics (one scoring path), and the model's own config supplies the range."""
     torch = pytest.importorskip("torch")
+    from synth_util import make_synth
     from scalablemap.model.checkpoint import save_checkpoint
     from scalablemap.model.config import get_preset
     from scalablemap.model.network import build_model
 
     data = tmp_path / "data"
-    subprocess.run([sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(data), "--samples", "2",
-                    "--seed", "8", "--image-size", "320x180"], check=True, stdout=subprocess.DEVNULL)
+    make_synth(data, 2, 8)
     cfg = get_preset("nano").replace(name="tiny-eval", image_size=(64, 128), crop_top=16, bev_size=(16, 8),
                                      embed_dims=32, ffn_dims=64, mlp_topview=16, num_instances=6, backbone_width=8)
     torch.manual_seed(0)

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 import pytest
+from synth_util import make_synth
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -46,8 +47,7 @@ def test_client_only_install_labels_against_a_live_server(tmp_path):
     assert "site-packages" in out.stdout  # the installed copy, not the checkout
 
     data = tmp_path / "data"
-    subprocess.run([sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(data), "--samples", "3",
-                    "--seed", "21", "--image-size", "320x180"], check=True, stdout=subprocess.DEVNULL)
+    make_synth(data, 3, 21)
     with StandInServer() as srv:
         res = subprocess.run([str(bindir / "scalablemap"), "label", "--manifest", str(data / "manifest.jsonl"),
                               "--server", srv.url, "--out", str(tmp_path / "labels"), "--concurrency", "2"],

@@ -5,11 +5,9 @@ instance branch, SGFF, progressive decoder with query insertion) into a total lo
 bounded number of steps. It uses the real synthetic renderer (small images) and the real dataset path.
 """
 
-import subprocess
-import sys
-
 import pytest
 import torch
+from synth_util import make_synth
 
 STEPS = 200
 
@@ -17,9 +15,7 @@ STEPS = 200
 @pytest.fixture(scope="module")
 def two_samples(tmp_path_factory):
     out = tmp_path_factory.mktemp("overfit")
-    subprocess.run([sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(out), "--samples", "2",
-                    "--seed", "11", "--image-size", "400x225", "--workers", "1"], check=True,
-                   stdout=subprocess.DEVNULL)
+    make_synth(out, 2, 11, "400x225")
     return out
 
 

@@ -2,11 +2,10 @@
 
 import json
 import math
-import subprocess
-import sys
 
 import pytest
 import torch
+from synth_util import make_synth
 
 from scalablemap.training.schedule import lr_factor
 
@@ -35,9 +34,7 @@ def tiny_cfg():
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    subprocess.run([sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(out), "--samples", "4",
-                    "--seed", "3", "--image-size", "320x180", "--workers", "1"], check=True,
-                   stdout=subprocess.DEVNULL)
+    make_synth(out, 4, 3)
     return out
 
 

@@ -81,14 +81,7 @@ def main(args) -> int:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
     if getattr(args, "plot", None):
-        import tempfile
-
         from scalablemap.bench.plot import plot_serve
 
-        src = args.json
-        if not src:
-            src = tempfile.mkstemp(suffix=".json")[1]
-            with open(src, "w") as f:
-                json.dump(out, f)
-        plot_serve([src], args.plot)
+        plot_serve([out], args.plot)
     return 0

@@ -29,6 +29,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from scalablemap.model.config import ModelConfig
+from scalablemap.model.inference import as_float32
 from scalablemap.training.schedule import lr_factor
 
 STATE_FILE = "train_state.safetensors"
@@ -262,7 +263,7 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
             drivable = drivable.to(device) if drivable is not None else None
             with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=use_amp):
                 outputs = model(images, ego2img)
-            outputs = _to_float(outputs)
+            outputs = as_float32(outputs)
             loss, terms = criterion(outputs, targets, drivable)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -299,16 +300,3 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
                     **({"dtype": dtype} if dtype is not None else {}))
     plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
     return {"steps": step, "final_loss": last_loss, "out": str(out)}
-
-
-def _to_float(outputs: dict) -> dict:
-    """Heads in fp32: cast autocast outputs back to float32 before the loss."""
-    def cast(v):
-        if torch.is_tensor(v):
-            return v.float()
-        if isinstance(v, list):
-            return [cast(x) for x in v]
-        if isinstance(v, dict):
-            return {k: cast(x) for k, x in v.items()}
-        return v
-    return cast(outputs)
