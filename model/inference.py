@@ -3,8 +3,11 @@
 Output frame: nuScenes ego frame (x forward, y left, z up, metres, origin at the rear axle on the ground).
 
 `predict(list of (images, calibration, source_sizes))` runs `prepare` (resize/normalise/pad and the ego->image
-matrices) then `run` (forward under `torch.inference_mode` and post-processing WITHOUT threshold decay). The
-service calls `prepare` in its decode threads and `run` on its single inference thread.
+matrices, the PyTorch reference path) then `run` (forward under `torch.inference_mode` and post-processing
+WITHOUT threshold decay). The service instead builds its input camera by camera with `begin_prepare()`: each
+decode thread resizes and normalises its own image straight into the shared input buffer (the NumPy fast path
+of `scalablemap.model.preprocess`, equal to the reference up to float rounding), then `finish` adds the
+matrices; `run` executes on the service's single inference thread.
 
 Batch execution (`batch_mode`): "batched" stacks the batch into one forward (the right choice on CUDA);
 "sequential" loops over batch-1 forwards (on a few CPU cores a batched convolution is slower per sample
@@ -25,7 +28,7 @@ import torch
 
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
 from scalablemap.model.config import ModelConfig, get_preset
-from scalablemap.model.preprocess import collate, preprocess_sample
+from scalablemap.model.preprocess import collate, ego2img_matrices, prepare_image_into, preprocess_sample
 from scalablemap.schema import Calibration
 
 log = logging.getLogger("scalablemap.model.inference")
@@ -69,6 +72,35 @@ def _filter(elements: list[dict], score_threshold: float, max_elements: int) -> 
     """Per-request threshold (strict, as PostProcess) and cap on an already score-sorted list."""
     out = [e for e in elements if e["score"] > score_threshold]
     return out[:max_elements]
+
+
+class InputBuilder:
+    """One sample's network input, filled camera by camera (each camera from its own thread).
+
+    `add(i, image, source_size)` resizes/normalises camera i (CAMERA_ORDER index) into the (6, 3, Hp, Wp)
+    buffer; `finish(calibration)` returns (imgs, ego2img) exactly as `Predictor.prepare` does (up to float
+    rounding). Distinct cameras may be added concurrently; each writes only its own slice.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        self.cfg = cfg
+        hp, wp = (int(v) for v in cfg.padded_size)
+        self.buffer = np.zeros((len(CAMERA_ORDER), 3, hp, wp), dtype=np.float32)
+        self.image_sizes: list = [None] * len(CAMERA_ORDER)
+        self.source_sizes: list = [None] * len(CAMERA_ORDER)
+
+    def add(self, i: int, image, source_size=None) -> None:
+        a = np.asarray(image)
+        prepare_image_into(a, self.cfg, self.buffer[i])
+        self.image_sizes[i] = (a.shape[1], a.shape[0])
+        self.source_sizes[i] = tuple(source_size) if source_size is not None else None
+
+    def finish(self, calibration: Calibration) -> tuple[torch.Tensor, torch.Tensor]:
+        missing = [CAMERA_ORDER[i] for i, s in enumerate(self.image_sizes) if s is None]
+        if missing:
+            raise ValueError(f"images missing for {', '.join(missing)}")
+        return torch.from_numpy(self.buffer), ego2img_matrices(calibration, self.cfg, self.image_sizes,
+                                                               self.source_sizes)
 
 
 class Predictor:
@@ -156,8 +188,13 @@ class Predictor:
 
     # ------------------------------------------------------------------ stages
     def prepare(self, images: Sequence, calibration: Calibration, source_sizes=None):
-        """Six images (CAMERA_ORDER) -> (imgs (6,3,Hp,Wp), ego2img (6,4,4)) float32 CPU tensors."""
+        """Six images (CAMERA_ORDER) -> (imgs (6,3,Hp,Wp), ego2img (6,4,4)) float32 CPU tensors (the PyTorch
+        reference path, as training and evaluation)."""
         return preprocess_sample(images, calibration, self.cfg, source_sizes)
+
+    def begin_prepare(self) -> InputBuilder:
+        """A per-camera input builder (the service's fast path; see InputBuilder)."""
+        return InputBuilder(self.cfg)
 
     def run(
         self,
@@ -261,4 +298,4 @@ class Predictor:
         }
 
 
-__all__ = ["BATCH_MODES", "DTYPES", "as_float32", "Predictor", "resolve_batch_mode", "resolve_device"]
+__all__ = ["BATCH_MODES", "DTYPES", "InputBuilder", "as_float32", "Predictor", "resolve_batch_mode", "resolve_device"]

@@ -6,6 +6,15 @@ resized images (ego frame: x forward, y left, z up, metres, origin at the rear a
 
 Resizing and the per-channel affine normalisation commute (bilinear weights sum to 1), so we resize first
 and normalise the smaller image: cheaper, and identical up to float rounding.
+
+Two implementations of the same function:
+- `preprocess_sample`: the PyTorch reference (F.interpolate, bilinear, align_corners=False, no antialias);
+  training and evaluation use it.
+- `ImagePlan` / `prepare_image_into` / `preprocess_sample_fast`: the service's fast path, per camera, in
+  NumPy (no intra-op threads, so it runs inside the per-image decode threads without competing with the
+  model's thread pool). It samples exactly the reference's bilinear taps, computes only the rows that survive
+  `crop_top`, and writes straight into the (6, 3, Hp, Wp) input buffer. tests/test_preprocess.py checks that
+  both agree.
 """
 
 from __future__ import annotations
@@ -83,11 +92,124 @@ def preprocess_sample(
         out[i, :, : Ht - crop, :Wt] = (x[0, :, crop:] - _MEAN) * _INV_STD
         src_w, src_h = (w, h) if source_sizes is None or source_sizes[i] is None else source_sizes[i]
         scales.append((Wt / float(src_w), Ht / float(src_h)))
+    return out, _ego2img(calibration, scales, crop)
+
+
+def _ego2img(calibration: Calibration, scales, crop: int) -> torch.Tensor:
     mats = calibration.ego2img_array(scales)  # (6, 4, 4) for the resized images
     if crop:
         mats[:, 1, :] -= crop * mats[:, 2, :]  # v' = v - crop: pixel rows of the cropped image
-    ego2img = torch.from_numpy(mats).to(torch.float32)  # (6, 4, 4)
-    return out, ego2img
+    return torch.from_numpy(mats).to(torch.float32)  # (6, 4, 4)
+
+
+def ego2img_matrices(calibration: Calibration, cfg, image_sizes: Sequence[tuple[int, int]],
+                     source_sizes: Sequence[tuple[int, int]] | None = None) -> torch.Tensor:
+    """(6, 4, 4) ego->image matrices of the resized, top-cropped images, as `preprocess_sample` returns them.
+
+    Args:
+        image_sizes: per camera (W, H) of the array that was resized.
+        source_sizes: per camera (W, H) the intrinsics refer to (default: image_sizes).
+    """
+    Ht, Wt = (int(v) for v in cfg.image_size)
+    scales = []
+    for i, (w, h) in enumerate(image_sizes):
+        src_w, src_h = (w, h) if source_sizes is None or source_sizes[i] is None else source_sizes[i]
+        scales.append((Wt / float(src_w), Ht / float(src_h)))
+    return _ego2img(calibration, scales, int(getattr(cfg, "crop_top", 0)))
+
+
+def _taps(n_in: int, n_out: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear taps of output indices first..n_out-1 as PyTorch computes them (align_corners=False):
+    src = (i + 0.5) * n_in / n_out - 0.5, clamped at 0; returns (i0, i1, weight of i1)."""
+    scale = np.float32(n_in) / np.float32(n_out)
+    i = np.arange(first, n_out, dtype=np.float32)
+    src = np.maximum((i + np.float32(0.5)) * scale - np.float32(0.5), np.float32(0.0))
+    i0 = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    lam = (src - i0.astype(np.float32)).astype(np.float32)
+    return i0, i1, lam
+
+
+class ImagePlan:
+    """Precomputed bilinear taps for one (source H, W) -> cfg.image_size resize, rows after crop_top only."""
+
+    def __init__(self, src_hw: tuple[int, int], cfg):
+        h, w = (int(v) for v in src_hw)
+        Ht, Wt = (int(v) for v in cfg.image_size)
+        self.crop = int(getattr(cfg, "crop_top", 0))
+        self.src_hw = (h, w)
+        self.out_hw = (Ht - self.crop, Wt)
+        self.identity = (h, w) == (Ht, Wt)
+        self.y0, self.y1, ly = _taps(h, Ht, self.crop)
+        self.x0, self.x1, lx = _taps(w, Wt)
+        self.ly = ly[:, None, None]
+        self.lx = lx[None, :, None]
+        # (x - mean) / std as x * a + b, per channel (HWC order: last axis)
+        inv = 1.0 / np.asarray(IMAGENET_STD, dtype=np.float32)
+        self.a = inv
+        self.b = (-np.asarray(IMAGENET_MEAN, dtype=np.float32) * inv).astype(np.float32)
+
+
+_PLANS: dict = {}
+
+
+def image_plan(src_hw: tuple[int, int], cfg) -> ImagePlan:
+    key = (tuple(src_hw), tuple(cfg.image_size), int(getattr(cfg, "crop_top", 0)))
+    plan = _PLANS.get(key)
+    if plan is None:
+        if len(_PLANS) > 64:  # many distinct camera sizes: keep the cache bounded
+            _PLANS.clear()
+        plan = _PLANS[key] = ImagePlan(src_hw, cfg)
+    return plan
+
+
+def prepare_image_into(image: np.ndarray, cfg, out: np.ndarray) -> None:
+    """Fast path for one camera: uint8 (H, W, 3) RGB -> normalised, resized, top-cropped (3, H', W') written
+    into the top-left of `out` (a (3, Hp, Wp) float32 view whose padding is already zero). NumPy only."""
+    a = np.asarray(image)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"image array must be (H, W, 3) RGB, got shape {a.shape}")
+    plan = image_plan(a.shape[:2], cfg)
+    hc, wt = plan.out_hw
+    if plan.identity:
+        res = a[plan.crop:].astype(np.float32)
+    else:
+        top = a[plan.y0].astype(np.float32)  # (hc, W, 3)
+        bot = a[plan.y1].astype(np.float32)
+        bot -= top
+        bot *= plan.ly
+        top += bot  # vertical blend: top + ly * (bot - top)
+        left = top[:, plan.x0]  # (hc, Wt, 3)
+        right = top[:, plan.x1]
+        right -= left
+        right *= plan.lx
+        left += right
+        res = left
+    res *= plan.a
+    res += plan.b
+    out[:, :hc, :wt] = res.transpose(2, 0, 1)
+
+
+def preprocess_sample_fast(
+    images: Sequence,
+    calibration: Calibration,
+    cfg,
+    source_sizes: Sequence[tuple[int, int]] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`preprocess_sample` on the NumPy fast path (uint8 (H, W, 3) arrays only); same outputs up to float
+    rounding."""
+    if len(images) != len(CAMERA_ORDER):
+        raise ValueError(f"expected {len(CAMERA_ORDER)} images in {CAMERA_ORDER}, got {len(images)}")
+    if source_sizes is not None and len(source_sizes) != len(CAMERA_ORDER):
+        raise ValueError(f"source_sizes must have {len(CAMERA_ORDER)} entries, got {len(source_sizes)}")
+    Hp, Wp = (int(v) for v in cfg.padded_size)
+    buf = np.zeros((len(images), 3, Hp, Wp), dtype=np.float32)
+    sizes = []
+    for i, image in enumerate(images):
+        prepare_image_into(image, cfg, buf[i])
+        h, w = np.asarray(image).shape[:2]
+        sizes.append((w, h))
+    return torch.from_numpy(buf), ego2img_matrices(calibration, cfg, sizes, source_sizes)
 
 
 def collate(samples: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -99,4 +221,14 @@ def collate(samples: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch
     return imgs, ego2img
 
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "collate", "preprocess_sample"]
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "ImagePlan",
+    "collate",
+    "ego2img_matrices",
+    "image_plan",
+    "prepare_image_into",
+    "preprocess_sample",
+    "preprocess_sample_fast",
+]

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Mapping, Optional
+from typing import AsyncIterator, Callable, Mapping, Optional
 
 import numpy as np
 import orjson
@@ -120,9 +120,18 @@ def check_content_length(headers: Mapping[str, str], limits: Limits) -> Optional
 
 
 async def read_multipart(
-    headers: Mapping[str, str], stream: AsyncIterator[bytes], limits: Limits
+    headers: Mapping[str, str],
+    stream: AsyncIterator[bytes],
+    limits: Limits,
+    on_image: Optional[Callable[[str, bytes], None]] = None,
 ) -> RawRequest:
-    """Stream-parse the prediction request. Raises ProblemError (400/413/415/422) naming the field."""
+    """Stream-parse the prediction request. Raises ProblemError (400/413/415/422) naming the field.
+
+    Args:
+        on_image: called on the event loop with (camera, bytes) as soon as each camera part is complete and
+            within its limit, while the rest of the body is still arriving (the service starts decoding
+            there). The request may still fail afterwards; the caller owns whatever it started.
+    """
     boundary = check_content_type(headers)
     check_content_length(headers, limits)
 
@@ -185,7 +194,9 @@ async def read_multipart(
 
     def on_part_end():
         if cur.keep and not size_error:
-            parts[cur.name] = b"".join(cur.chunks)  # the one copy of the part's bytes
+            data = parts[cur.name] = b"".join(cur.chunks)  # the one copy of the part's bytes
+            if on_image is not None and cur.name in _CAMERAS:
+                on_image(cur.name, data)
         cur.chunks = []
 
     callbacks = {

@@ -2,8 +2,11 @@
 
 Stages (each timed, reported in the body's `timing` member, the `Server-Timing` / `X-Timing` headers and the
 stage histograms):
-parse (stream the multipart body with limits) -> decode (six images in parallel threads, reduced-scale JPEG)
--> preprocess (resize/normalise, in a thread) -> queue wait -> inference (the batch) -> serialise.
+parse (stream the multipart body with limits) -> decode (each image in its own thread, started as soon as its
+part has arrived: reduced-scale JPEG decode, then resize/normalise straight into the network's input buffer)
+-> preprocess (the ego->image matrices) -> queue wait -> inference (the batch) -> serialise.
+`decode_ms` counts from the end of the body to the last image done; decoding that overlaps the upload is
+hidden in `parse_ms`.
 """
 
 from __future__ import annotations
@@ -166,29 +169,33 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
     limits: Limits = request.app.state.limits
     t_start = request.state.t_start
 
-    # --- parse: stream the body with limits
+    # --- parse: stream the body with limits; each camera's decode starts as soon as its part is complete
+    target = tuple(predictor.cfg.image_size)
+    pool = runtime.decode_pool
+    builder = predictor.begin_prepare() if hasattr(predictor, "begin_prepare") else CollectingBuilder(predictor)
+    pending: dict[str, asyncio.Future] = {}
+
+    def on_image(cam: str, data: bytes) -> None:
+        pending[cam] = loop.run_in_executor(pool, _decode_into, builder, cam, data, limits, target)
+
     t0 = time.perf_counter()
     try:
-        raw = await read_multipart(request.headers, request.stream(), limits)
+        raw = await read_multipart(request.headers, request.stream(), limits, on_image=on_image)
+        calib = parse_calibration(raw.calibration)
     except ProblemError as e:
+        await _discard(pending)
         metrics.rejected.labels("too_large" if e.status == 413 else "invalid_input").inc()
         if e.status == 413:
             e.headers.setdefault("Connection", "close")  # the rest of the body is not read
         raise
-    calib = None
-    try:
-        calib = parse_calibration(raw.calibration)
-    except ProblemError:
-        metrics.rejected.labels("invalid_input").inc()
+    except BaseException:
+        await _discard(pending)
         raise
+    del raw  # the encoded bytes are no longer needed (the decode tasks hold their own part)
     t1 = time.perf_counter()
 
-    # --- decode: six images in parallel (PIL releases the GIL), JPEG at reduced scale
-    target = tuple(predictor.cfg.image_size)
-    pool = runtime.decode_pool
-    futs = [loop.run_in_executor(pool, decode_image, cam, raw.images[cam], limits, target) for cam in CAMERA_ORDER]
-    results = await asyncio.gather(*futs, return_exceptions=True)
-    del raw  # the encoded bytes are no longer needed
+    # --- decode: wait for the six images (parallel threads; PIL and NumPy release the GIL)
+    results = await asyncio.gather(*(pending[cam] for cam in CAMERA_ORDER), return_exceptions=True)
     problems = [r for r in results if isinstance(r, ProblemError)]
     others = [r for r in results if isinstance(r, BaseException) and not isinstance(r, ProblemError)]
     if others:
@@ -198,16 +205,16 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         raise _merge_problems(problems)
     t2 = time.perf_counter()
 
-    # --- preprocess (resize, normalise, pad; ego->image matrices) in a thread
-    arrays = [r.array for r in results]
-    sizes = [r.source_size for r in results]
-    del results
+    # --- preprocess: the ego->image matrices of the resized images (the pixels are already in place)
     try:
-        prepared = await loop.run_in_executor(pool, predictor.prepare, arrays, calib, sizes)
+        if getattr(builder, "inline_finish", True):
+            prepared = builder.finish(calib)
+        else:
+            prepared = await loop.run_in_executor(pool, builder.finish, calib)
     except ValueError as e:
         metrics.rejected.labels("invalid_input").inc()
         raise ProblemError(422, "invalid-input", f"preprocessing failed: {e}", [field_error("body", str(e))]) from None
-    del arrays
+    del builder
     t3 = time.perf_counter()
 
     # --- queue + inference on the single worker thread
@@ -302,6 +309,48 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         "X-Model-Sha256": str(doc["model"].get("checkpoint_sha256")),
     }
     return Response(body, media_type=media_type, headers=headers)
+
+
+_CAMERA_INDEX = {cam: i for i, cam in enumerate(CAMERA_ORDER)}
+
+
+def _decode_into(builder, cam: str, data: bytes, limits: Limits, target) -> None:
+    """Decode thread: one camera's bytes -> the builder's input slice. Raises ProblemError naming the camera."""
+    img = decode_image(cam, data, limits, target)
+    try:
+        builder.add(_CAMERA_INDEX[cam], img.array, img.source_size)
+    except ValueError as e:
+        raise ProblemError(422, "invalid-image", f"{cam} could not be preprocessed: {e}",
+                           [field_error(cam, str(e))]) from None
+
+
+class CollectingBuilder:
+    """Input builder for predictors without `begin_prepare`: keeps the decoded images and calls
+    `predictor.prepare` once all six are in (in a decode thread)."""
+
+    inline_finish = False
+
+    def __init__(self, predictor):
+        self.predictor = predictor
+        self.images: list = [None] * len(CAMERA_ORDER)
+        self.sizes: list = [None] * len(CAMERA_ORDER)
+
+    def add(self, i: int, image, source_size=None) -> None:
+        self.images[i] = image
+        self.sizes[i] = source_size
+
+    def finish(self, calibration):
+        return self.predictor.prepare(self.images, calibration, self.sizes)
+
+
+async def _discard(pending: dict) -> None:
+    """A request failed after some decodes started: cancel those not yet running and collect the outcome of
+    the rest (errors are irrelevant now; nothing goes unretrieved). A decode already running finishes into a
+    buffer that nobody reads."""
+    for fut in pending.values():
+        fut.cancel()
+    if pending:
+        await asyncio.gather(*pending.values(), return_exceptions=True)
 
 
 async def _render_png(loop, pool, doc: dict) -> bytes:

@@ -87,7 +87,7 @@ class Runtime:
         self.inflight = 0
         self._idle = threading.Event()
         self._idle.set()
-        self.decode_pool = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
+        self.decode_pool = ThreadPoolExecutor(settings.effective_decode_threads(), thread_name_prefix="decode")
         self.fatal_callback: Optional[Callable[[], None]] = None
         self.started = time.monotonic()
         self._loader: Optional[threading.Thread] = None
@@ -146,8 +146,8 @@ class Runtime:
                 self.fatal_callback()
 
     def _warm_decode_threads(self, predictor) -> None:
-        """Run `prepare` once on every decode thread: a thread's first torch op pays for its thread pool
-        and kernel set-up (hundreds of ms), which must not land on the first request."""
+        """Run the per-camera preprocessing once on every decode thread: a thread's first use pays for its
+        set-up (for torch ops: its thread pool, hundreds of ms), which must not land on the first request."""
         images = predictor.warmup_images() if hasattr(predictor, "warmup_images") else None
         if images is None:
             return
@@ -155,7 +155,7 @@ class Runtime:
         from scalablemap.schema import Calibration
 
         calib = Calibration.model_validate({"cameras": nuscenes_rig()["cameras"]})
-        n = self.settings.decode_threads
+        n = self.settings.effective_decode_threads()
         barrier = threading.Barrier(n)
 
         def task():
@@ -163,7 +163,13 @@ class Runtime:
                 barrier.wait(timeout=10)  # one task per thread: the pool grows to n threads
             except threading.BrokenBarrierError:
                 pass
-            predictor.prepare(images, calib, None)
+            if hasattr(predictor, "begin_prepare"):
+                builder = predictor.begin_prepare()
+                for i, im in enumerate(images):
+                    builder.add(i, im, None)
+                builder.finish(calib)
+            else:
+                predictor.prepare(images, calib, None)
 
         for f in [self.decode_pool.submit(task) for _ in range(n)]:
             f.result()

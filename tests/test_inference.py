@@ -84,3 +84,20 @@ def test_bfloat16_autocast_close_to_float32():
 def test_unknown_dtype_rejected():
     with pytest.raises(ValueError, match="dtype"):
         tiny_predictor(dtype="int8")
+
+
+def test_service_input_path_gives_the_reference_predictions():
+    """begin_prepare (the service's per-camera NumPy path) vs prepare (the PyTorch reference): same elements,
+    scores and points up to float rounding."""
+    p = tiny_predictor()
+    for images, calib, sizes in samples(2):
+        b = p.begin_prepare()
+        for i in reversed(range(len(images))):
+            b.add(i, images[i], sizes[i])
+        fast = p.run([b.finish(calib)], score_threshold=0.0, max_elements=100)[0]
+        ref = p.run([p.prepare(images, calib, sizes)], score_threshold=0.0, max_elements=100)[0]
+        assert len(fast) == len(ref) > 0
+        for (c1, q1, s1, p1), (c2, q2, s2, p2) in zip(_flat(fast), _flat(ref)):
+            assert (c1, q1) == (c2, q2)
+            assert abs(s1 - s2) < 1e-4
+            np.testing.assert_allclose(p1, p2, atol=1e-3)

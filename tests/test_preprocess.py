@@ -96,3 +96,58 @@ def test_collate_and_errors(calib):
         preprocess_sample([np.zeros((90, 160, 3), np.uint8)] * 5, calib, cfg)
     with pytest.raises(ValueError):
         preprocess_sample([np.zeros((90, 160), np.uint8)] * 6, calib, cfg)
+
+
+# ---------------------------------------------------------------- the NumPy fast path vs the PyTorch reference
+from scalablemap.model.inference import InputBuilder  # noqa: E402
+from scalablemap.model.preprocess import preprocess_sample_fast  # noqa: E402
+
+
+@pytest.mark.parametrize("cfg_kw", [{}, {"crop_top": 20}, {"image_size": (216, 384), "crop_top": 88}])
+@pytest.mark.parametrize("hw", [(225, 400), (900, 1600), (90, 160), (45, 77), (451, 799), (100, 100)])
+def test_fast_path_equals_the_torch_reference(calib, cfg_kw, hw):
+    """Downscale, upscale, identity, odd sizes and aspect changes, with and without crop_top: the fast path
+    samples the same bilinear taps, so only float rounding separates them (values are in units of std)."""
+    cfg = _cfg(**cfg_kw)
+    rng = np.random.default_rng(hw[0] * 7 + hw[1])
+    imgs = [rng.integers(0, 256, (hw[0], hw[1], 3), dtype=np.uint8) for _ in range(6)]
+    src = [(1600, 900)] * 6
+    x_ref, m_ref = preprocess_sample(imgs, calib, cfg, src)
+    x_fast, m_fast = preprocess_sample_fast(imgs, calib, cfg, src)
+    assert x_fast.shape == x_ref.shape and x_fast.dtype == torch.float32
+    assert torch.allclose(x_fast, x_ref, atol=2e-4, rtol=0)
+    assert torch.equal(m_fast, m_ref)
+
+
+def test_fast_path_sees_edges_and_gradients(calib):
+    """A structured image (not noise): a sharp vertical edge and a ramp land on the same pixels."""
+    cfg = _cfg(image_size=(216, 384), crop_top=88)
+    img = np.zeros((225, 400, 3), np.uint8)
+    img[:, 200:] = 255
+    img[:, :, 1] = np.linspace(0, 255, 225, dtype=np.float32).astype(np.uint8)[:, None]
+    imgs = [img] * 6
+    x_ref, _ = preprocess_sample(imgs, calib, cfg)
+    x_fast, _ = preprocess_sample_fast(imgs, calib, cfg)
+    assert torch.allclose(x_fast, x_ref, atol=2e-4, rtol=0)
+
+
+def test_input_builder_any_order_equals_prepare(calib):
+    cfg = get_preset("nano")
+    rng = np.random.default_rng(3)
+    imgs = [rng.integers(0, 256, (225, 400, 3), dtype=np.uint8) for _ in range(6)]
+    src = [(1600, 900)] * 6
+    b = InputBuilder(cfg)
+    for i in (5, 0, 3, 1, 4, 2):  # decode threads finish in any order
+        b.add(i, imgs[i], src[i])
+    x, m = b.finish(calib)
+    x_ref, m_ref = preprocess_sample(imgs, calib, cfg, src)
+    assert torch.allclose(x, x_ref, atol=2e-4, rtol=0) and torch.equal(m, m_ref)
+
+
+def test_input_builder_errors_name_the_problem(calib):
+    b = InputBuilder(get_preset("nano"))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        b.add(0, np.zeros((10, 10), np.uint8))
+    b.add(0, np.zeros((30, 40, 3), np.uint8))
+    with pytest.raises(ValueError, match="CAM_FRONT_RIGHT"):
+        b.finish(calib)
