@@ -22,6 +22,8 @@ _FLAGS = {
     "batch_mode": ("--batch-mode", str, "auto | batched | sequential (default auto)"),
     "dtype": ("--dtype", str, "float32 | bfloat16 | float16: autocast compute dtype on CUDA (default float32)"),
     "drain_timeout_s": ("--drain-timeout", float, "seconds to finish admitted requests after SIGTERM (default 30)"),
+    "decode_threads": ("--decode-threads", int, "image decode threads (default auto: one per core, at most 6)"),
+    "http": ("--http", str, "auto | httptools | h11: HTTP/1.1 parser (default auto: httptools when installed)"),
     "log_level": ("--log-level", str, "DEBUG | INFO | WARNING (default INFO)"),
 }
 
@@ -33,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             kw = {"choices": ["auto", "batched", "sequential"]}
         if field == "dtype":
             kw = {"choices": ["float32", "bfloat16", "float16"]}
+        if field == "http":
+            kw = {"choices": ["auto", "httptools", "h11"]}
         parser.add_argument(flag, dest=field, type=typ, default=None, help=help_text + f" [env SCALABLEMAP_{field.upper()}]", **kw)
 
 

@@ -28,13 +28,17 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
     timeout_keep_alive_s: float = Field(default=75.0, gt=0)  # longer than the proxy idle timeout (60 s)
+    # HTTP/1.1 parser: auto = httptools (C, llhttp) when installed, else h11 (pure Python)
+    http: Literal["auto", "httptools", "h11"] = "auto"
     root_path: str = ""
 
     # --- batching ---
     max_batch_size: int = Field(default=4, ge=1, le=256)
     max_wait_ms: Optional[float] = Field(default=None, ge=0)  # None = auto: 0 when sequential, 5 batched
     max_queue: int = Field(default=32, ge=1)
-    decode_threads: int = Field(default=6, ge=1, le=64)
+    # None = auto: one per usable CPU core, at most one per camera (more threads than cores only add GIL and
+    # cache contention to the resize step: measured 20 ms vs 16.5 ms for six images on 2 cores)
+    decode_threads: Optional[int] = Field(default=None, ge=1, le=64)
 
     # --- request limits ---
     max_body_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)  # Triton's default, 64 MiB
@@ -76,6 +80,17 @@ class Settings(BaseSettings):
             if len(k) < 8:
                 raise ValueError("api_keys: every key must have at least 8 characters")
         return v
+
+    def effective_decode_threads(self) -> int:
+        if self.decode_threads is not None:
+            return self.decode_threads
+        import os
+
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+        return max(1, min(6, cores))
 
     def effective_max_wait_ms(self, batch_mode: str) -> float:
         if self.max_wait_ms is not None:

@@ -68,6 +68,8 @@ def build_server(settings: Settings, predictor_factory: Optional[Callable] = Non
         log_config=None,  # our JSON logging (service/logs.py)
         access_log=False,
         lifespan="on",
+        http=settings.http,  # httptools (C parser) when installed: the 1-2 MB bodies parse faster than with h11
+        loop="auto",  # uvloop when installed
         timeout_keep_alive=int(settings.timeout_keep_alive_s),
         # Connections still open after our own drain: give them a short, bounded grace.
         timeout_graceful_shutdown=max(1, int(settings.drain_timeout_s)),

@@ -559,6 +559,16 @@ def test_settings_from_env(monkeypatch):
     assert Settings(max_wait_ms=None).effective_max_wait_ms("sequential") == 0.0
     with pytest.raises(Exception):
         Settings(device="tpu")
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert Settings().effective_decode_threads() == max(1, min(6, cores))
+    monkeypatch.setenv("SCALABLEMAP_DECODE_THREADS", "3")
+    monkeypatch.setenv("SCALABLEMAP_HTTP", "h11")
+    assert Settings().effective_decode_threads() == 3 and Settings().http == "h11"
+    monkeypatch.setenv("SCALABLEMAP_HTTP", "spdy")
+    with pytest.raises(Exception, match="http"):
+        Settings()
 
 
 def test_cli_arguments_override_env(monkeypatch):
@@ -570,8 +580,10 @@ def test_cli_arguments_override_env(monkeypatch):
     monkeypatch.setenv("SCALABLEMAP_MAX_QUEUE", "5")
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
-    s = cli.settings_from_args(p.parse_args(["--port", "9002", "--device", "cpu", "--max-wait-ms", "3"]))
+    s = cli.settings_from_args(p.parse_args(["--port", "9002", "--device", "cpu", "--max-wait-ms", "3",
+                                             "--decode-threads", "2", "--http", "h11"]))
     assert s.port == 9002 and s.max_queue == 5 and s.device == "cpu" and s.max_wait_ms == 3.0
+    assert s.decode_threads == 2 and s.http == "h11"
     with pytest.raises(SystemExit):
         p.parse_args(["--device", "tpu"])
 
@@ -582,3 +594,51 @@ def test_create_app_does_not_import_torch_or_load():
     app = create_app(Settings(), predictor_factory=lambda s: FakePredictor())
     assert app.state.runtime.state == "loading"  # nothing loads before the lifespan starts
     assert "scalablemap.service.app" in sys.modules
+
+
+def test_each_image_is_handed_over_as_soon_as_its_part_has_arrived(sample):
+    """The streaming parser passes every camera part on while the rest of the body is still unread, so
+    decoding overlaps the upload; the bytes handed over are exactly the part's."""
+    import asyncio
+
+    from scalablemap.bench.loadgen import build_multipart
+    from scalablemap.service.parsing import Limits, read_multipart
+
+    images, calib_bytes = sample
+    body, ctype = build_multipart({c: images[c] for c in CAMERA_ORDER}, json.loads(calib_bytes))
+    read = [0]
+    events = []
+
+    async def stream():
+        for i in range(0, len(body), 4096):
+            chunk = body[i:i + 4096]
+            read[0] += len(chunk)
+            yield chunk
+
+    def on_image(cam, data):
+        events.append((cam, read[0], data))
+
+    raw = asyncio.run(read_multipart({"content-type": ctype}, stream(), Limits(), on_image=on_image))
+    assert [e[0] for e in events] == list(CAMERA_ORDER)
+    for cam, at, data in events:
+        assert data == raw.images[cam] == images[cam]
+    offsets = [body.index(images[c]) + len(images[c]) for c in CAMERA_ORDER]
+    for (cam, at, _), end in zip(events, offsets):
+        assert end <= at < end + 4096 + 512  # within a chunk of the part's last byte
+    assert events[0][1] < len(body) // 2
+
+
+def test_failure_after_decodes_started_is_clean_and_the_next_request_works(client, sample):
+    """Images arrive (and start decoding) before a bad calibration part and an unknown extra part."""
+    images, calib_bytes = sample
+    calib = json.loads(calib_bytes)
+    files = [(c, (f"{c}.jpg", images[c], "image/jpeg")) for c in CAMERA_ORDER]
+    bad = dict(calib)
+    bad["cameras"] = {**calib["cameras"], "CAM_FRONT": {"intrinsics": [[0, 0, 0], [0, 0, 0], [0, 0, 1]],
+                                                          "sensor2ego": calib["cameras"]["CAM_FRONT"]["sensor2ego"]}}
+    files.append(("calibration", ("calibration.json", json.dumps(bad).encode(), "application/json")))
+    problem(client.post("/v1/predict", files=files), 422, "calibration")
+    files[-1] = ("calibration", ("calibration.json", json.dumps(calib).encode(), "application/json"))
+    files.append(("extra", ("x.bin", b"123", "application/octet-stream")))
+    problem(client.post("/v1/predict", files=files), 422, "extra")
+    good_request_works(client, sample)
