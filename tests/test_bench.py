@@ -56,3 +56,58 @@ def test_bench_plot_cli(tmp_path):
     a = _fake_serve(tmp_path / "a.json", 1.0)
     assert main(["bench", "plot", str(a), "--out", str(tmp_path / "x.png")]) == 0
     assert (tmp_path / "x.png").stat().st_size > 5000
+
+
+def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
+    """overhead_ratio pools the medians of interleaved rounds (forward block, then HTTP block, repeated), so a
+    machine that slows down mid-run slows both sides; batching_gain compares concurrency 8 of the two servers."""
+    from scalablemap.bench import model_bench, serve_bench
+
+    calls = []
+    speed = {"factor": 1.0}
+
+    class FakeTimer:
+        def __init__(self, *a, **k):
+            pass
+
+        def measure(self, n):
+            calls.append(("forward", n))
+            speed["factor"] *= 1.5  # the machine gets slower as the run goes on
+            return [0.100 * speed["factor"]] * n
+
+    class FakeServer:
+        def __init__(self, args, **kw):
+            self.mbs = int(args[args.index("--max-batch-size") + 1])
+            self.url = f"http://fake/{self.mbs}"
+
+        def wait_ready(self):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            pass
+
+    def fake_drive(url, sample, mode, concurrency=1, requests=20, warmup=2, **kw):
+        calls.append(("http", url, concurrency, requests))
+        lat = 0.110 * speed["factor"]
+        sps = {("1", 8): 7.0, ("8", 8): 7.7}.get((url.rsplit("/", 1)[1], concurrency), 1 / lat)
+        return {"mode": mode, "concurrency": concurrency, "ok": requests, "errors": 0, "status": {"200": requests},
+                "samples_per_s": sps, "latency_ms": {"p50": lat * 1e3}, "latencies_s": [lat] * requests}
+
+    monkeypatch.setattr(model_bench, "ForwardTimer", FakeTimer)
+    monkeypatch.setattr(serve_bench, "Server", FakeServer)
+    monkeypatch.setattr(serve_bench, "drive", fake_drive)
+    monkeypatch.setattr(serve_bench, "make_sample", lambda d: d)
+    out = serve_bench.bench_serve("nano", checkpoint="x.safetensors", concurrency=(1, 8), model_repeats=4,
+                                  rounds=3, workdir=str(tmp_path), log=lambda *a: None)
+    kinds = [c[0] for c in calls]
+    assert kinds[:6] == ["forward", "http", "forward", "http", "forward", "http"]
+    assert all(c[2] == 1 and c[1].endswith("/1") for c in calls[:6] if c[0] == "http")
+    # each HTTP block runs right after its forward block at the same machine speed: 110 / 100 in every round
+    assert out["overhead_ratio"] == pytest.approx(1.1)
+    assert out["overhead_ratio_per_round"] == pytest.approx([1.1] * 3)
+    assert out["model_forward_ms"]["n"] == 12 and out["results"]["max_batch_size_1"]["1"]["ok"] == 12
+    assert out["batching_gain"] == pytest.approx(7.7 / 7.0)
+    assert "latencies_s" not in out["results"]["batched"]["8"]

@@ -30,7 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--open-loop", type=float, nargs="*", default=[], metavar="RATE",
                    help="also run open-loop Poisson arrivals at these rates (requests/s), batched setting")
     s.add_argument("--open-loop-duration", type=float, default=20.0)
-    s.add_argument("--model-repeats", type=int, default=10)
+    s.add_argument("--model-repeats", type=int, default=8,
+                   help="bare forwards (and concurrency-1 requests) per interleaved round")
+    s.add_argument("--rounds", type=int, default=6, help="interleaved rounds for overhead_ratio")
     s.add_argument("--workdir", help="where to keep the sample and server logs")
     s.add_argument("--device", default="cpu", help="device for the server and the model-forward baseline")
     s.add_argument("--server-arg", action="append", default=[], help="extra argument passed to `scalablemap serve`")
@@ -74,6 +76,7 @@ def main(args) -> int:
         out = bench_serve(args.preset, args.checkpoint, tuple(args.concurrency), args.max_batch_size,
                           args.max_wait_ms, args.requests_per_worker, open_loop_rates=tuple(args.open_loop),
                           open_loop_duration=args.open_loop_duration, model_repeats=args.model_repeats,
+                          rounds=args.rounds,
                           workdir=args.workdir, device=args.device, extra_server_args=tuple(args.server_arg),
                           log=log)
         print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain")}, indent=2))

@@ -137,7 +137,8 @@ def _report(rec: _Recorder, wall: float, extra: dict) -> dict:
 
     ok = len(rec.lat)
     return {**extra, "ok": ok, "errors": rec.errors, "status": rec.status, "wall_s": wall,
-            "samples_per_s": ok / wall if wall > 0 else 0.0, "latency_ms": summarize_ms(rec.lat)}
+            "samples_per_s": ok / wall if wall > 0 else 0.0, "latency_ms": summarize_ms(rec.lat),
+            "latencies_s": [round(x, 6) for x in rec.lat]}
 
 
 def main(argv=None) -> int:

@@ -64,23 +64,51 @@ def run_stages(model, post, images, ego2img, device):
     return t, elements
 
 
-def bench_model(preset: str, batch_size: int = 1, device: str = "cpu", repeats: int = 10, warmup: int = 2,
-                dtype: str = "float32", compile: bool = False, checkpoint: Optional[str] = None) -> dict:
+class ForwardTimer:
+    """A loaded model and a fixed input, timed forward by forward (for interleaving with other measurements).
+
+    The same forward as `bench_model`: preprocessed tensors -> post-processed elements, batch 1."""
+
+    def __init__(self, preset: str, device: str = "cpu", checkpoint: Optional[str] = None, warmup: int = 2):
+        self.device = torch.device(device)
+        self.model, self.post, self.cfg = _load(preset, checkpoint)
+        self.model.eval().to(self.device)
+        hp, wp = self.cfg.padded_size
+        g = torch.Generator().manual_seed(0)
+        self.images = torch.randn(1, 6, 3, hp, wp, generator=g).to(self.device)
+        self.ego2img = rig_ego2img(self.cfg, 1).to(self.device)
+        self.measure(warmup)
+
+    def measure(self, n: int) -> list[float]:
+        """n timed forwards; seconds each."""
+        out = []
+        with torch.inference_mode():
+            for _ in range(n):
+                t, _ = run_stages(self.model, self.post, self.images, self.ego2img, self.device)
+                out.append(sum(t.values()))
+        return out
+
+
+def _load(preset: str, checkpoint: Optional[str]):
     from scalablemap.model.config import get_preset
     from scalablemap.model.network import build_model
+    from scalablemap.model.postprocess import PostProcess
 
-    dev = torch.device(device)
     if checkpoint:
         from scalablemap.model.checkpoint import load_checkpoint
 
         model, cfg, _ = load_checkpoint(checkpoint)
-        from scalablemap.model.postprocess import PostProcess
+        return model, PostProcess(cfg), cfg
+    cfg = get_preset(preset)
+    torch.manual_seed(0)
+    model, _crit, post = build_model(cfg)
+    return model, post, cfg
 
-        post = PostProcess(cfg)
-    else:
-        cfg = get_preset(preset)
-        torch.manual_seed(0)
-        model, _crit, post = build_model(cfg)
+
+def bench_model(preset: str, batch_size: int = 1, device: str = "cpu", repeats: int = 10, warmup: int = 2,
+                dtype: str = "float32", compile: bool = False, checkpoint: Optional[str] = None) -> dict:
+    dev = torch.device(device)
+    model, post, cfg = _load(preset, checkpoint)
     model.eval().to(dev)
     amp_dtype = {"float32": None, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
     if compile:

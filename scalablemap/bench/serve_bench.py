@@ -1,13 +1,16 @@
 """`scalablemap bench serve`: the real server, driven over HTTP from a separate process.
 
 One run measures, in this order and on the same machine:
-  1. the bare model forward at batch 1 (preprocessed tensors -> post-processed elements), in this process;
-  2. the server with max_batch_size 1, closed loop at each concurrency;
-  3. the server with the batched setting, closed loop at each concurrency (and open loop, if asked);
-  4. the bare model forward again (the two medians are pooled, to cancel slow drift of a shared machine).
+  1. the server with max_batch_size 1 at concurrency 1, in `rounds` interleaved with the bare model forward
+     at batch 1 (preprocessed tensors -> post-processed elements, in this process, while the server idles):
+     a shared machine's speed drifts by tens of percent over minutes, and interleaving puts the same drift
+     into both medians;
+  2. the same server, closed loop at the other concurrencies;
+  3. the server with the batched setting, closed loop at each concurrency (and open loop, if asked).
 Requests are six 1600x900 JPEGs of a synthetic sample plus its calibration.
 
     overhead_ratio = median HTTP latency at concurrency 1 (max_batch_size 1) / median model forward at batch 1
+                     (both medians over all interleaved rounds)
     batching_gain  = samples/s at concurrency 8 batched / samples/s at concurrency 8 with max_batch_size 1
 """
 
@@ -101,9 +104,16 @@ def drive(url: str, sample: Path, mode: str, concurrency: int = 1, requests: int
 def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, concurrency=(1, 8),
                 batched_max_batch_size: int = 8, max_wait_ms: float = 10.0, requests_per_worker: int = 6,
                 min_requests: int = 12, open_loop_rates=(), open_loop_duration: float = 20.0,
-                model_repeats: int = 10, workdir: Optional[str] = None, device: str = "cpu",
+                model_repeats: int = 10, rounds: int = 6, workdir: Optional[str] = None, device: str = "cpu",
                 extra_server_args: tuple = (), log=print) -> dict:
-    from scalablemap.bench.model_bench import bench_model
+    """Run the benchmark; returns the JSON-able result (see the module docstring).
+
+    Args:
+        model_repeats: bare forwards per interleaved round (and HTTP requests per round at concurrency 1).
+        rounds: interleaved rounds of (bare forwards, HTTP requests at concurrency 1).
+    """
+    from scalablemap.bench.model_bench import ForwardTimer
+    from scalablemap.bench.stats import summarize_ms
     from scalablemap.model.checkpoint import default_checkpoint_path
 
     tmp = Path(workdir or tempfile.mkdtemp(prefix="smbench-"))
@@ -116,48 +126,67 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
         server_args += ["--checkpoint", checkpoint]
     ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
     ckpt = str(ckpt) if ckpt else None
+    timer = ForwardTimer(preset or "nano", device, checkpoint=ckpt)
 
-    def model_forward():
-        r = bench_model(preset or "nano", 1, device, repeats=model_repeats, warmup=2, checkpoint=ckpt)
-        log(f"model forward batch 1: p50 {r['latency_ms']['p50']:.1f} ms")
-        return r
-
-    fwd_before = model_forward()
     settings = {"max_batch_size_1": 1, "batched": batched_max_batch_size}
     results: dict = {}
+    fwd_s: list[float] = []
+    http_s: list[float] = []
+    per_round: list[dict] = []
     for name, mbs in settings.items():
         res = {}
         with Server(server_args + ["--max-batch-size", str(mbs), "--max-wait-ms", str(max_wait_ms)],
                     log_path=tmp / f"server-{name}.log") as srv:
             srv.wait_ready()
+            if name == "max_batch_size_1" and 1 in concurrency:
+                for k in range(rounds):
+                    f = timer.measure(model_repeats)
+                    r = drive(srv.url, sample, "closed", concurrency=1, requests=model_repeats,
+                              warmup=2 if k == 0 else 1)
+                    fwd_s += f
+                    http_s += r["latencies_s"]
+                    per_round.append({"forward_p50_ms": float(np.median(f) * 1e3),
+                                      "http_p50_ms": r["latency_ms"].get("p50"),
+                                      "samples_per_s": r["samples_per_s"]})
+                    log(f"round {k + 1}/{rounds}: model forward p50 {per_round[-1]['forward_p50_ms']:.1f} ms, "
+                        f"HTTP concurrency 1 p50 {r['latency_ms'].get('p50', float('nan')):.1f} ms")
+                lat = summarize_ms(http_s)
+                res["1"] = {"mode": "closed", "concurrency": 1, "ok": len(http_s), "latency_ms": lat,
+                            "samples_per_s": float(np.median([x["samples_per_s"] for x in per_round])),
+                            "rounds": per_round}
             for c in concurrency:
+                if name == "max_batch_size_1" and c == 1:
+                    continue
                 n = max(min_requests, requests_per_worker * c)
                 r = drive(srv.url, sample, "closed", concurrency=c, requests=n, warmup=max(2, c))
+                r.pop("latencies_s", None)
                 log(f"{name:18s} concurrency {c:3d}: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} ms  "
                     f"{r['samples_per_s']:6.2f} samples/s  status {r['status']}")
                 res[str(c)] = r
             if name == "batched":
                 for rate in open_loop_rates:
                     r = drive(srv.url, sample, "open", rate=rate, duration=open_loop_duration)
+                    r.pop("latencies_s", None)
                     log(f"{name:18s} open loop {rate:5.2f}/s: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} "
                         f"ms  p99 {r['latency_ms'].get('p99', float('nan')):8.1f} ms")
                     res[f"open@{rate}"] = r
         results[name] = res
-    fwd_after = model_forward()
 
-    fwd_p50 = float(np.median([fwd_before["latency_ms"]["p50"], fwd_after["latency_ms"]["p50"]]))
+    fwd = summarize_ms(fwd_s) if fwd_s else summarize_ms(timer.measure(model_repeats))
     http_c1 = results["max_batch_size_1"].get("1", {}).get("latency_ms", {}).get("p50")
     c_hi = str(8 if 8 in concurrency else max(concurrency))
     sps_b = results["batched"].get(c_hi, {}).get("samples_per_s")
     sps_1 = results["max_batch_size_1"].get(c_hi, {}).get("samples_per_s")
+    ratios = [r["http_p50_ms"] / r["forward_p50_ms"] for r in per_round if r.get("http_p50_ms")]
     return {
         "preset": preset or "nano",
         "checkpoint": ckpt,
         "machine": machine_info(device),
-        "model_forward_ms": {"before": fwd_before["latency_ms"], "after": fwd_after["latency_ms"], "p50": fwd_p50},
+        "model_forward_ms": {**fwd, "rounds": rounds, "per_round": model_repeats},
         "settings": {k: {"max_batch_size": v, "max_wait_ms": max_wait_ms} for k, v in settings.items()},
         "results": results,
-        "overhead_ratio": (http_c1 / fwd_p50) if http_c1 else None,
+        "overhead_ratio": (http_c1 / fwd["p50"]) if http_c1 else None,
+        "overhead_ratio_per_round": ratios,
         "batching_gain": (sps_b / sps_1) if sps_b and sps_1 else None,
         "batching_gain_concurrency": int(c_hi),
     }
