@@ -94,7 +94,8 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
         lat = 0.110 * speed["factor"]
         sps = {("1", 8): 7.0, ("8", 8): 7.7}.get((url.rsplit("/", 1)[1], concurrency), 1 / lat)
         return {"mode": mode, "concurrency": concurrency, "ok": requests, "errors": 0, "status": {"200": requests},
-                "samples_per_s": sps, "latency_ms": {"p50": lat * 1e3}, "latencies_s": [lat] * requests}
+                "samples_per_s": sps, "latency_ms": {"p50": lat * 1e3}, "latencies_s": [lat] * requests,
+                "server_stages_ms": {"decode_ms": 10.0 * speed["factor"], "inference_ms": 95.0}}
 
     monkeypatch.setattr(model_bench, "ForwardTimer", FakeTimer)
     monkeypatch.setattr(serve_bench, "Server", FakeServer)
@@ -111,3 +112,16 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
     assert out["model_forward_ms"]["n"] == 12 and out["results"]["max_batch_size_1"]["1"]["ok"] == 12
     assert out["batching_gain"] == pytest.approx(7.7 / 7.0)
     assert "latencies_s" not in out["results"]["batched"]["8"]
+    assert out["results"]["max_batch_size_1"]["1"]["server_stages_ms"] == pytest.approx(
+        {"decode_ms": 22.5, "inference_ms": 95.0})  # median of 15, 22.5, 33.75
+
+
+def test_loadgen_reads_the_server_stage_timings():
+    from scalablemap.bench.loadgen import _Recorder, _stages
+
+    assert _stages('{"parse_ms": 1.5, "decode_ms": 9, "batch_size": 1}') == {"parse_ms": 1.5, "decode_ms": 9.0}
+    assert _stages(None) == {} and _stages("not json") == {}
+    rec = _Recorder()
+    rec.add(0.1, 200, '{"decode_ms": 9}')
+    rec.add(0.2, 503, '{"decode_ms": 99}')  # failures count as errors, their timings are not pooled
+    assert rec.stages == {"decode_ms": [9.0]} and rec.errors == 1 and rec.lat == [0.1]

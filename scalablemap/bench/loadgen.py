@@ -59,15 +59,29 @@ class _Recorder:
         self.lat: list[float] = []
         self.status: dict[str, int] = {}
         self.errors = 0
+        self.stages: dict[str, list[float]] = {}
 
-    def add(self, dt: float, status: int | None):
+    def add(self, dt: float, status: int | None, timing_header: str | None = None):
         with self.lock:
             key = str(status) if status is not None else "error"
             self.status[key] = self.status.get(key, 0) + 1
             if status == 200:
                 self.lat.append(dt)
+                for k, v in _stages(timing_header).items():
+                    self.stages.setdefault(k, []).append(v)
             else:
                 self.errors += 1
+
+
+def _stages(header: str | None) -> dict[str, float]:
+    """The server's X-Timing header (JSON) -> {stage_ms: value}; {} when absent or malformed."""
+    if not header:
+        return {}
+    try:
+        doc = json.loads(header)
+    except ValueError:
+        return {}
+    return {k: float(v) for k, v in doc.items() if k.endswith("_ms") and isinstance(v, (int, float))}
 
 
 def closed_loop(url: str, body: bytes, ctype: str, concurrency: int, requests: int, duration: float) -> dict:
@@ -86,7 +100,7 @@ def closed_loop(url: str, body: bytes, ctype: str, concurrency: int, requests: i
                 t0 = time.perf_counter()
                 try:
                     r = client.post(url, content=body, headers={"content-type": ctype})
-                    rec.add(time.perf_counter() - t0, r.status_code)
+                    rec.add(time.perf_counter() - t0, r.status_code, r.headers.get("x-timing"))
                 except httpx.HTTPError:
                     rec.add(time.perf_counter() - t0, None)
 
@@ -113,12 +127,13 @@ def open_loop(url: str, body: bytes, ctype: str, rate: float, duration: float, s
         return local.c
 
     def send(t_sched: float):
+        timing = None
         try:
             r = client().post(url, content=body, headers={"content-type": ctype})
-            status = r.status_code
+            status, timing = r.status_code, r.headers.get("x-timing")
         except httpx.HTTPError:
             status = None
-        rec.add(time.perf_counter() - t_sched, status)
+        rec.add(time.perf_counter() - t_sched, status, timing)
 
     start = time.perf_counter() + 0.05
     with ThreadPoolExecutor(max_workers=64) as pool:
@@ -138,7 +153,9 @@ def _report(rec: _Recorder, wall: float, extra: dict) -> dict:
     ok = len(rec.lat)
     return {**extra, "ok": ok, "errors": rec.errors, "status": rec.status, "wall_s": wall,
             "samples_per_s": ok / wall if wall > 0 else 0.0, "latency_ms": summarize_ms(rec.lat),
-            "latencies_s": [round(x, 6) for x in rec.lat]}
+            "latencies_s": [round(x, 6) for x in rec.lat],
+            # the server's own stage timings (X-Timing), medians over the successful requests
+            "server_stages_ms": {k: float(np.median(v)) for k, v in rec.stages.items()}}
 
 
 def main(argv=None) -> int:

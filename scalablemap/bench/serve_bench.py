@@ -147,13 +147,21 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
                     http_s += r["latencies_s"]
                     per_round.append({"forward_p50_ms": float(np.median(f) * 1e3),
                                       "http_p50_ms": r["latency_ms"].get("p50"),
-                                      "samples_per_s": r["samples_per_s"]})
+                                      "samples_per_s": r["samples_per_s"],
+                                      "server_stages_ms": r.get("server_stages_ms", {})})
                     log(f"round {k + 1}/{rounds}: model forward p50 {per_round[-1]['forward_p50_ms']:.1f} ms, "
                         f"HTTP concurrency 1 p50 {r['latency_ms'].get('p50', float('nan')):.1f} ms")
                 lat = summarize_ms(http_s)
+                stage_names = sorted({k for x in per_round for k in x["server_stages_ms"]})
                 res["1"] = {"mode": "closed", "concurrency": 1, "ok": len(http_s), "latency_ms": lat,
                             "samples_per_s": float(np.median([x["samples_per_s"] for x in per_round])),
+                            # where the time goes, by the server's X-Timing: median over the rounds
+                            "server_stages_ms": {k: float(np.median([x["server_stages_ms"][k] for x in per_round
+                                                                     if k in x["server_stages_ms"]]))
+                                                 for k in stage_names},
                             "rounds": per_round}
+                log("server stages at concurrency 1 (ms): " + ", ".join(
+                    f"{k[:-3]} {v:.1f}" for k, v in res["1"]["server_stages_ms"].items()))
             for c in concurrency:
                 if name == "max_batch_size_1" and c == 1:
                     continue
