@@ -67,6 +67,8 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
     speed = {"factor": 1.0}
 
     class FakeTimer:
+        cfg = None
+
         def __init__(self, *a, **k):
             pass
 
@@ -97,19 +99,31 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
                 "samples_per_s": sps, "latency_ms": {"p50": lat * 1e3}, "latencies_s": [lat] * requests,
                 "server_stages_ms": {"decode_ms": 10.0 * speed["factor"], "inference_ms": 95.0}}
 
+    class FakeDecoder:
+        threads = 2
+
+        def __init__(self, *a, **k):
+            pass
+
+        def measure(self, n):
+            calls.append(("decode", n))
+            return [0.012 * speed["factor"]] * n
+
     monkeypatch.setattr(model_bench, "ForwardTimer", FakeTimer)
+    monkeypatch.setattr(serve_bench, "DecodeTimer", FakeDecoder)
     monkeypatch.setattr(serve_bench, "Server", FakeServer)
     monkeypatch.setattr(serve_bench, "drive", fake_drive)
     monkeypatch.setattr(serve_bench, "make_sample", lambda d: d)
     out = serve_bench.bench_serve("nano", checkpoint="x.safetensors", concurrency=(1, 8), model_repeats=4,
                                   rounds=3, workdir=str(tmp_path), log=lambda *a: None)
     kinds = [c[0] for c in calls]
-    assert kinds[:6] == ["forward", "http", "forward", "http", "forward", "http"]
-    assert all(c[2] == 1 and c[1].endswith("/1") for c in calls[:6] if c[0] == "http")
+    assert kinds[:9] == ["forward", "decode", "http"] * 3
+    assert all(c[2] == 1 and c[1].endswith("/1") for c in calls[:9] if c[0] == "http")
     # each HTTP block runs right after its forward block at the same machine speed: 110 / 100 in every round
     assert out["overhead_ratio"] == pytest.approx(1.1)
     assert out["overhead_ratio_per_round"] == pytest.approx([1.1] * 3)
     assert out["model_forward_ms"]["n"] == 12 and out["results"]["max_batch_size_1"]["1"]["ok"] == 12
+    assert out["decode_ms"]["n"] == 12 and out["overhead_floor_ratio"] == pytest.approx(1.12)
     assert out["batching_gain"] == pytest.approx(7.7 / 7.0)
     assert "latencies_s" not in out["results"]["batched"]["8"]
     assert out["results"]["max_batch_size_1"]["1"]["server_stages_ms"] == pytest.approx(
@@ -125,3 +139,19 @@ def test_loadgen_reads_the_server_stage_timings():
     rec.add(0.1, 200, '{"decode_ms": 9}')
     rec.add(0.2, 503, '{"decode_ms": 99}')  # failures count as errors, their timings are not pooled
     assert rec.stages == {"decode_ms": [9.0]} and rec.errors == 1 and rec.lat == [0.1]
+
+
+def test_decode_timer_does_the_servers_image_work(tmp_path):
+    """The floor measurement decodes real 1600x900 JPEGs at reduced scale into a full network input."""
+    from scalablemap.bench.serve_bench import DecodeTimer, make_sample
+    from scalablemap.model.config import get_preset
+
+    cfg = get_preset("nano")
+    d = DecodeTimer(make_sample(tmp_path / "s"), cfg, threads=2)
+    ts = d.measure(2)
+    assert len(ts) == 2 and all(t > 0 for t in ts) and d.threads == 2
+    b = d._builder(cfg)
+    for i in range(6):
+        d._one(b, i)
+    assert b.source_sizes == [(1600, 900)] * 6 and b.image_sizes == [(400, 225)] * 6  # decoded at 1/4 scale
+    assert float(np.abs(b.buffer).mean()) > 0.1  # real pixels landed in the input

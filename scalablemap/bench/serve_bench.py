@@ -101,6 +101,42 @@ def drive(url: str, sample: Path, mode: str, concurrency: int = 1, requests: int
     return json.loads(out.stdout)
 
 
+class DecodeTimer:
+    """The server's image work for one request, outside any server: decode the six JPEGs at reduced scale and
+    resize/normalise them into the input buffer, on a pool of the server's default decode thread count.
+    It is the floor under the HTTP overhead at concurrency 1 (nothing else can overlap it there)."""
+
+    def __init__(self, sample: Path, cfg, threads: Optional[int] = None):
+        from concurrent.futures import ThreadPoolExecutor
+
+        from scalablemap.bench.loadgen import load_sample
+        from scalablemap.geometry import CAMERA_ORDER
+        from scalablemap.model.inference import InputBuilder
+        from scalablemap.service.config import Settings
+        from scalablemap.service.parsing import Limits, decode_image
+
+        images, _ = load_sample(str(sample))
+        self.data = [images[c] for c in CAMERA_ORDER]
+        self.cfg = cfg
+        self.threads = threads or Settings().effective_decode_threads()
+        self.pool = ThreadPoolExecutor(self.threads)
+        self._decode, self._builder, self._limits = decode_image, InputBuilder, Limits()
+        self.measure(2)
+
+    def _one(self, builder, i: int) -> None:
+        img = self._decode("image", self.data[i], self._limits, tuple(self.cfg.image_size))
+        builder.add(i, img.array, img.source_size)
+
+    def measure(self, n: int) -> list[float]:
+        out = []
+        for _ in range(n):
+            b = self._builder(self.cfg)
+            t0 = time.perf_counter()
+            list(self.pool.map(lambda i: self._one(b, i), range(len(self.data))))
+            out.append(time.perf_counter() - t0)
+        return out
+
+
 def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, concurrency=(1, 8),
                 batched_max_batch_size: int = 8, max_wait_ms: float = 10.0, requests_per_worker: int = 6,
                 min_requests: int = 12, open_loop_rates=(), open_loop_duration: float = 20.0,
@@ -127,6 +163,8 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
     ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
     ckpt = str(ckpt) if ckpt else None
     timer = ForwardTimer(preset or "nano", device, checkpoint=ckpt)
+    decoder = DecodeTimer(sample, timer.cfg)
+    dec_s: list[float] = []
 
     settings = {"max_batch_size_1": 1, "batched": batched_max_batch_size}
     results: dict = {}
@@ -141,6 +179,7 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
             if name == "max_batch_size_1" and 1 in concurrency:
                 for k in range(rounds):
                     f = timer.measure(model_repeats)
+                    dec_s += decoder.measure(model_repeats)
                     r = drive(srv.url, sample, "closed", concurrency=1, requests=model_repeats,
                               warmup=2 if k == 0 else 1)
                     fwd_s += f
@@ -195,6 +234,9 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
         "results": results,
         "overhead_ratio": (http_c1 / fwd["p50"]) if http_c1 else None,
         "overhead_ratio_per_round": ratios,
+        # decoding + resizing the six JPEGs alone (no HTTP), same rounds: the ratio no server can go below
+        "decode_ms": {**summarize_ms(dec_s), "threads": decoder.threads} if dec_s else None,
+        "overhead_floor_ratio": (1.0 + float(np.median(dec_s)) * 1e3 / fwd["p50"]) if dec_s else None,
         "batching_gain": (sps_b / sps_1) if sps_b and sps_1 else None,
         "batching_gain_concurrency": int(c_hi),
     }
