@@ -28,7 +28,7 @@ import torch
 
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
 from scalablemap.model.config import ModelConfig, get_preset
-from scalablemap.model.preprocess import collate, ego2img_matrices, prepare_image_into, preprocess_sample
+from scalablemap.model.preprocess import InputBuilder, collate, preprocess_sample
 from scalablemap.schema import Calibration
 
 log = logging.getLogger("scalablemap.model.inference")
@@ -72,35 +72,6 @@ def _filter(elements: list[dict], score_threshold: float, max_elements: int) -> 
     """Per-request threshold (strict, as PostProcess) and cap on an already score-sorted list."""
     out = [e for e in elements if e["score"] > score_threshold]
     return out[:max_elements]
-
-
-class InputBuilder:
-    """One sample's network input, filled camera by camera (each camera from its own thread).
-
-    `add(i, image, source_size)` resizes/normalises camera i (CAMERA_ORDER index) into the (6, 3, Hp, Wp)
-    buffer; `finish(calibration)` returns (imgs, ego2img) exactly as `Predictor.prepare` does (up to float
-    rounding). Distinct cameras may be added concurrently; each writes only its own slice.
-    """
-
-    def __init__(self, cfg: ModelConfig):
-        self.cfg = cfg
-        hp, wp = (int(v) for v in cfg.padded_size)
-        self.buffer = np.zeros((len(CAMERA_ORDER), 3, hp, wp), dtype=np.float32)
-        self.image_sizes: list = [None] * len(CAMERA_ORDER)
-        self.source_sizes: list = [None] * len(CAMERA_ORDER)
-
-    def add(self, i: int, image, source_size=None) -> None:
-        a = np.asarray(image)
-        prepare_image_into(a, self.cfg, self.buffer[i])
-        self.image_sizes[i] = (a.shape[1], a.shape[0])
-        self.source_sizes[i] = tuple(source_size) if source_size is not None else None
-
-    def finish(self, calibration: Calibration) -> tuple[torch.Tensor, torch.Tensor]:
-        missing = [CAMERA_ORDER[i] for i, s in enumerate(self.image_sizes) if s is None]
-        if missing:
-            raise ValueError(f"images missing for {', '.join(missing)}")
-        return torch.from_numpy(self.buffer), ego2img_matrices(calibration, self.cfg, self.image_sizes,
-                                                               self.source_sizes)
 
 
 class Predictor:
@@ -298,4 +269,12 @@ class Predictor:
         }
 
 
-__all__ = ["BATCH_MODES", "DTYPES", "InputBuilder", "as_float32", "Predictor", "resolve_batch_mode", "resolve_device"]
+__all__ = [
+    "BATCH_MODES",
+    "DTYPES",
+    "InputBuilder",  # re-exported from scalablemap.model.preprocess
+    "as_float32",
+    "Predictor",
+    "resolve_batch_mode",
+    "resolve_device",
+]

@@ -10,9 +10,9 @@ and normalise the smaller image: cheaper, and identical up to float rounding.
 Two implementations of the same function:
 - `preprocess_sample`: the PyTorch reference (F.interpolate, bilinear, align_corners=False, no antialias);
   training and evaluation use it.
-- `ImagePlan` / `prepare_image_into` / `preprocess_sample_fast`: the service's fast path, per camera, in
-  NumPy (no intra-op threads, so it runs inside the per-image decode threads without competing with the
-  model's thread pool). It samples exactly the reference's bilinear taps, computes only the rows that survive
+- `ImagePlan` / `prepare_image_into` / `InputBuilder` / `preprocess_sample_fast`: the service's fast path, per
+  camera, in NumPy (no intra-op threads, so it runs inside the per-image decode threads without competing with
+  the model's thread pool). It samples exactly the reference's bilinear taps, computes only the rows that survive
   `crop_top`, and writes straight into the (6, 3, Hp, Wp) input buffer. tests/test_preprocess.py checks that
   both agree.
 """
@@ -55,6 +55,13 @@ def _to_chw_float(image) -> torch.Tensor:
     return t.to(torch.float32).unsqueeze(0)  # (1, 3, H, W)
 
 
+def _check_counts(images: Sequence, source_sizes) -> None:
+    if len(images) != len(CAMERA_ORDER):
+        raise ValueError(f"expected {len(CAMERA_ORDER)} images in {CAMERA_ORDER}, got {len(images)}")
+    if source_sizes is not None and len(source_sizes) != len(CAMERA_ORDER):
+        raise ValueError(f"source_sizes must have {len(CAMERA_ORDER)} entries, got {len(source_sizes)}")
+
+
 def preprocess_sample(
     images: Sequence,
     calibration: Calibration,
@@ -75,31 +82,20 @@ def preprocess_sample(
         ego2img (6, 4, 4) float32, ego frame -> pixels of the resized (and top-cropped, when cfg.crop_top > 0)
         image; bottom/right padding does not change it.
     """
-    if len(images) != len(CAMERA_ORDER):
-        raise ValueError(f"expected {len(CAMERA_ORDER)} images in {CAMERA_ORDER}, got {len(images)}")
-    if source_sizes is not None and len(source_sizes) != len(CAMERA_ORDER):
-        raise ValueError(f"source_sizes must have {len(CAMERA_ORDER)} entries, got {len(source_sizes)}")
+    _check_counts(images, source_sizes)
     Ht, Wt = (int(v) for v in cfg.image_size)
     Hp, Wp = (int(v) for v in cfg.padded_size)
     crop = int(getattr(cfg, "crop_top", 0))  # rows dropped at the top of the resized image
     out = torch.zeros(len(images), 3, Hp, Wp, dtype=torch.float32)
-    scales = []
+    sizes = []
     for i, image in enumerate(images):
         x = _to_chw_float(image)  # (1, 3, H, W)
         h, w = x.shape[-2:]
         if (h, w) != (Ht, Wt):
             x = F.interpolate(x, size=(Ht, Wt), mode="bilinear", align_corners=False, antialias=False)
         out[i, :, : Ht - crop, :Wt] = (x[0, :, crop:] - _MEAN) * _INV_STD
-        src_w, src_h = (w, h) if source_sizes is None or source_sizes[i] is None else source_sizes[i]
-        scales.append((Wt / float(src_w), Ht / float(src_h)))
-    return out, _ego2img(calibration, scales, crop)
-
-
-def _ego2img(calibration: Calibration, scales, crop: int) -> torch.Tensor:
-    mats = calibration.ego2img_array(scales)  # (6, 4, 4) for the resized images
-    if crop:
-        mats[:, 1, :] -= crop * mats[:, 2, :]  # v' = v - crop: pixel rows of the cropped image
-    return torch.from_numpy(mats).to(torch.float32)  # (6, 4, 4)
+        sizes.append((w, h))
+    return out, ego2img_matrices(calibration, cfg, sizes, source_sizes)
 
 
 def ego2img_matrices(calibration: Calibration, cfg, image_sizes: Sequence[tuple[int, int]],
@@ -111,11 +107,15 @@ def ego2img_matrices(calibration: Calibration, cfg, image_sizes: Sequence[tuple[
         source_sizes: per camera (W, H) the intrinsics refer to (default: image_sizes).
     """
     Ht, Wt = (int(v) for v in cfg.image_size)
+    crop = int(getattr(cfg, "crop_top", 0))
     scales = []
     for i, (w, h) in enumerate(image_sizes):
         src_w, src_h = (w, h) if source_sizes is None or source_sizes[i] is None else source_sizes[i]
         scales.append((Wt / float(src_w), Ht / float(src_h)))
-    return _ego2img(calibration, scales, int(getattr(cfg, "crop_top", 0)))
+    mats = calibration.ego2img_array(scales)  # (6, 4, 4) for the resized images
+    if crop:
+        mats[:, 1, :] -= crop * mats[:, 2, :]  # v' = v - crop: pixel rows of the cropped image
+    return torch.from_numpy(mats).to(torch.float32)  # (6, 4, 4)
 
 
 def _taps(n_in: int, n_out: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -137,7 +137,6 @@ class ImagePlan:
         h, w = (int(v) for v in src_hw)
         Ht, Wt = (int(v) for v in cfg.image_size)
         self.crop = int(getattr(cfg, "crop_top", 0))
-        self.src_hw = (h, w)
         self.out_hw = (Ht - self.crop, Wt)
         self.identity = (h, w) == (Ht, Wt)
         self.y0, self.y1, ly = _taps(h, Ht, self.crop)
@@ -190,6 +189,36 @@ def prepare_image_into(image: np.ndarray, cfg, out: np.ndarray) -> None:
     out[:, :hc, :wt] = res.transpose(2, 0, 1)
 
 
+class InputBuilder:
+    """One sample's network input, filled camera by camera (each camera from its own thread).
+
+    `add(i, image, source_size)` resizes/normalises camera i (CAMERA_ORDER index) into the (6, 3, Hp, Wp)
+    buffer with `prepare_image_into`; `finish(calibration)` returns (imgs, ego2img) exactly as
+    `preprocess_sample` does (up to float rounding). Distinct cameras may be added concurrently; each writes
+    only its own slice.
+    """
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        hp, wp = (int(v) for v in cfg.padded_size)
+        self.buffer = np.zeros((len(CAMERA_ORDER), 3, hp, wp), dtype=np.float32)
+        self.image_sizes: list = [None] * len(CAMERA_ORDER)
+        self.source_sizes: list = [None] * len(CAMERA_ORDER)
+
+    def add(self, i: int, image, source_size=None) -> None:
+        a = np.asarray(image)
+        prepare_image_into(a, self.cfg, self.buffer[i])
+        self.image_sizes[i] = (a.shape[1], a.shape[0])
+        self.source_sizes[i] = tuple(source_size) if source_size is not None else None
+
+    def finish(self, calibration: Calibration) -> tuple[torch.Tensor, torch.Tensor]:
+        missing = [CAMERA_ORDER[i] for i, s in enumerate(self.image_sizes) if s is None]
+        if missing:
+            raise ValueError(f"images missing for {', '.join(missing)}")
+        return torch.from_numpy(self.buffer), ego2img_matrices(calibration, self.cfg, self.image_sizes,
+                                                               self.source_sizes)
+
+
 def preprocess_sample_fast(
     images: Sequence,
     calibration: Calibration,
@@ -198,18 +227,11 @@ def preprocess_sample_fast(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """`preprocess_sample` on the NumPy fast path (uint8 (H, W, 3) arrays only); same outputs up to float
     rounding."""
-    if len(images) != len(CAMERA_ORDER):
-        raise ValueError(f"expected {len(CAMERA_ORDER)} images in {CAMERA_ORDER}, got {len(images)}")
-    if source_sizes is not None and len(source_sizes) != len(CAMERA_ORDER):
-        raise ValueError(f"source_sizes must have {len(CAMERA_ORDER)} entries, got {len(source_sizes)}")
-    Hp, Wp = (int(v) for v in cfg.padded_size)
-    buf = np.zeros((len(images), 3, Hp, Wp), dtype=np.float32)
-    sizes = []
+    _check_counts(images, source_sizes)
+    builder = InputBuilder(cfg)
     for i, image in enumerate(images):
-        prepare_image_into(image, cfg, buf[i])
-        h, w = np.asarray(image).shape[:2]
-        sizes.append((w, h))
-    return torch.from_numpy(buf), ego2img_matrices(calibration, cfg, sizes, source_sizes)
+        builder.add(i, image, None if source_sizes is None else source_sizes[i])
+    return builder.finish(calibration)
 
 
 def collate(samples: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -225,6 +247,7 @@ __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "ImagePlan",
+    "InputBuilder",
     "collate",
     "ego2img_matrices",
     "image_plan",

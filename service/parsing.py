@@ -348,6 +348,21 @@ def decode_image(
     return DecodedImage(arr, src)
 
 
+_CAMERA_INDEX = {cam: i for i, cam in enumerate(CAMERA_ORDER)}
+
+
+def decode_into(builder, name: str, data: bytes, limits: Limits, target_size=None) -> DecodedImage:
+    """Decode camera `name` and add it to an input builder (`add(index, array, source_size)`, index in
+    CAMERA_ORDER). Runs in a decode thread; raises ProblemError naming the camera."""
+    img = decode_image(name, data, limits, target_size)
+    try:
+        builder.add(_CAMERA_INDEX[name], img.array, img.source_size)
+    except ValueError as e:
+        raise ProblemError(422, "invalid-image", f"{name} could not be preprocessed: {e}",
+                           [field_error(name, str(e))]) from None
+    return img
+
+
 __all__ = [
     "CALIBRATION_PART",
     "DecodedImage",
@@ -356,6 +371,7 @@ __all__ = [
     "check_content_length",
     "check_content_type",
     "decode_image",
+    "decode_into",
     "parse_calibration",
     "read_multipart",
 ]

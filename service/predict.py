@@ -26,8 +26,8 @@ from .batcher import BatcherStopped, DeadlineExceeded, QueueFull
 from .deps import AuthDep, PredictorDep, RuntimeDep
 from .errors import ProblemError, field_error
 from .geojson import dumps, feature_collection
-from .parsing import Limits, decode_image, parse_calibration, read_multipart
-from .runtime import WorkItem
+from .parsing import Limits, decode_into, parse_calibration, read_multipart
+from .runtime import WorkItem, input_builder
 
 log = logging.getLogger("scalablemap.service")
 router = APIRouter()
@@ -172,11 +172,11 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
     # --- parse: stream the body with limits; each camera's decode starts as soon as its part is complete
     target = tuple(predictor.cfg.image_size)
     pool = runtime.decode_pool
-    builder = predictor.begin_prepare() if hasattr(predictor, "begin_prepare") else CollectingBuilder(predictor)
+    builder = input_builder(predictor)
     pending: dict[str, asyncio.Future] = {}
 
     def on_image(cam: str, data: bytes) -> None:
-        pending[cam] = loop.run_in_executor(pool, _decode_into, builder, cam, data, limits, target)
+        pending[cam] = loop.run_in_executor(pool, decode_into, builder, cam, data, limits, target)
 
     t0 = time.perf_counter()
     try:
@@ -309,38 +309,6 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         "X-Model-Sha256": str(doc["model"].get("checkpoint_sha256")),
     }
     return Response(body, media_type=media_type, headers=headers)
-
-
-_CAMERA_INDEX = {cam: i for i, cam in enumerate(CAMERA_ORDER)}
-
-
-def _decode_into(builder, cam: str, data: bytes, limits: Limits, target) -> None:
-    """Decode thread: one camera's bytes -> the builder's input slice. Raises ProblemError naming the camera."""
-    img = decode_image(cam, data, limits, target)
-    try:
-        builder.add(_CAMERA_INDEX[cam], img.array, img.source_size)
-    except ValueError as e:
-        raise ProblemError(422, "invalid-image", f"{cam} could not be preprocessed: {e}",
-                           [field_error(cam, str(e))]) from None
-
-
-class CollectingBuilder:
-    """Input builder for predictors without `begin_prepare`: keeps the decoded images and calls
-    `predictor.prepare` once all six are in (in a decode thread)."""
-
-    inline_finish = False
-
-    def __init__(self, predictor):
-        self.predictor = predictor
-        self.images: list = [None] * len(CAMERA_ORDER)
-        self.sizes: list = [None] * len(CAMERA_ORDER)
-
-    def add(self, i: int, image, source_size=None) -> None:
-        self.images[i] = image
-        self.sizes[i] = source_size
-
-    def finish(self, calibration):
-        return self.predictor.prepare(self.images, calibration, self.sizes)
 
 
 async def _discard(pending: dict) -> None:

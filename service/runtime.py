@@ -18,6 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
+from scalablemap.geometry import CAMERA_ORDER
+
 from .batcher import Batcher, BatchStats
 from .config import Settings
 from .metrics import Metrics
@@ -33,6 +35,33 @@ class WorkItem:
     prepared: Any
     score_threshold: Optional[float]
     max_elements: Optional[int]
+
+
+class CollectingBuilder:
+    """Input builder for predictors without `begin_prepare`: keeps the decoded images and calls
+    `predictor.prepare` once all six are in (in a decode thread)."""
+
+    inline_finish = False
+
+    def __init__(self, predictor):
+        self.predictor = predictor
+        self.images: list = [None] * len(CAMERA_ORDER)
+        self.sizes: list = [None] * len(CAMERA_ORDER)
+
+    def add(self, i: int, image, source_size=None) -> None:
+        self.images[i] = image
+        self.sizes[i] = source_size
+
+    def finish(self, calibration):
+        return self.predictor.prepare(self.images, calibration, self.sizes)
+
+
+def input_builder(predictor):
+    """The predictor's per-camera input builder (`Predictor.begin_prepare`), else one that collects the images
+    for `predictor.prepare`. Either has `add(i, image, source_size)` and `finish(calibration)`."""
+    if hasattr(predictor, "begin_prepare"):
+        return predictor.begin_prepare()
+    return CollectingBuilder(predictor)
 
 
 def default_predictor_factory(settings: Settings):
@@ -163,13 +192,10 @@ class Runtime:
                 barrier.wait(timeout=10)  # one task per thread: the pool grows to n threads
             except threading.BrokenBarrierError:
                 pass
-            if hasattr(predictor, "begin_prepare"):
-                builder = predictor.begin_prepare()
-                for i, im in enumerate(images):
-                    builder.add(i, im, None)
-                builder.finish(calib)
-            else:
-                predictor.prepare(images, calib, None)
+            builder = input_builder(predictor)
+            for i, im in enumerate(images):
+                builder.add(i, im, None)
+            builder.finish(calib)
 
         for f in [self.decode_pool.submit(task) for _ in range(n)]:
             f.result()

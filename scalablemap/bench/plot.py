@@ -9,9 +9,11 @@ from typing import Sequence
 _SETTING_LABEL = {"max_batch_size_1": "max_batch_size 1", "batched": "batched"}
 
 
-def plot_serve(json_paths: Sequence[str | Path | dict], out_png: str | Path, title: str | None = None) -> Path:
-    """One line per (file, setting): p50 latency (solid) and p99 (dotted) against samples/s, one point per
-    closed-loop concurrency (annotated c=N); each entry a JSON path or an already-loaded result dict; open-loop runs as crosses (p50 and p99 at the offered rate)."""
+def plot_serve(sources: Sequence[str | Path | dict], out_png: str | Path,
+               title: str | None = None) -> Path:
+    """One line per (result, setting): p50 latency (solid) and p99 (dotted) against samples/s, one point per
+    closed-loop concurrency (annotated c=N); open-loop runs as crosses (p50 and p99 at the offered rate).
+    Each source is a `bench serve --json` file or an already-loaded result dict."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -21,11 +23,12 @@ def plot_serve(json_paths: Sequence[str | Path | dict], out_png: str | Path, tit
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
     k = 0
     machines = set()
-    for path in json_paths:
-        doc = path if isinstance(path, dict) else json.loads(Path(path).read_text())
+    for src in sources:
+        doc = src if isinstance(src, dict) else json.loads(Path(src).read_text())
         m = doc.get("machine", {})
         machines.add(m.get("device_name") or m.get("cpu") or m.get("device", "?"))
-        tag = f"{doc.get('preset', '?')}" + (f" [{Path(path).stem}]" if len(json_paths) > 1 and not isinstance(path, dict) else "")
+        named = len(sources) > 1 and not isinstance(src, dict)
+        tag = f"{doc.get('preset', '?')}" + (f" [{Path(src).stem}]" if named else "")
         for setting, res in doc.get("results", {}).items():
             closed = sorted(((int(c), r) for c, r in res.items() if c.isdigit()), key=lambda t: t[0])
             if not closed:

@@ -30,6 +30,7 @@ import httpx
 import numpy as np
 
 from scalablemap.bench.stats import machine_info
+from scalablemap.geometry import CAMERA_ORDER
 
 
 def free_port() -> int:
@@ -110,29 +111,29 @@ class DecodeTimer:
         from concurrent.futures import ThreadPoolExecutor
 
         from scalablemap.bench.loadgen import load_sample
-        from scalablemap.geometry import CAMERA_ORDER
-        from scalablemap.model.inference import InputBuilder
+        from scalablemap.model.preprocess import InputBuilder
         from scalablemap.service.config import Settings
-        from scalablemap.service.parsing import Limits, decode_image
+        from scalablemap.service.parsing import Limits, decode_into
 
         images, _ = load_sample(str(sample))
-        self.data = [images[c] for c in CAMERA_ORDER]
+        self.items = [(cam, images[cam]) for cam in CAMERA_ORDER]
         self.cfg = cfg
         self.threads = threads or Settings().effective_decode_threads()
         self.pool = ThreadPoolExecutor(self.threads)
-        self._decode, self._builder, self._limits = decode_image, InputBuilder, Limits()
+        self._builder, self._limits, self._decode_into = InputBuilder, Limits(), decode_into
         self.measure(2)
 
     def _one(self, builder, i: int) -> None:
-        img = self._decode("image", self.data[i], self._limits, tuple(self.cfg.image_size))
-        builder.add(i, img.array, img.source_size)
+        """What the server's decode thread does for camera i (scalablemap.service.parsing.decode_into)."""
+        cam, data = self.items[i]
+        self._decode_into(builder, cam, data, self._limits, tuple(self.cfg.image_size))
 
     def measure(self, n: int) -> list[float]:
         out = []
         for _ in range(n):
             b = self._builder(self.cfg)
             t0 = time.perf_counter()
-            list(self.pool.map(lambda i: self._one(b, i), range(len(self.data))))
+            list(self.pool.map(lambda i: self._one(b, i), range(len(self.items))))
             out.append(time.perf_counter() - t0)
         return out
 
