@@ -93,3 +93,30 @@ def _train_until(cfg, opts, stop_after):
             loop.train(cfg, opts)
     finally:
         loop.save_train_state = orig
+
+
+def test_precision_choice():
+    from scalablemap.training.loop import use_bf16_autocast
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert use_bf16_autocast("auto", cuda) and not use_bf16_autocast("auto", cpu)
+    assert use_bf16_autocast("bf16", cpu) and not use_bf16_autocast("fp32", cuda)
+    with pytest.raises(ValueError, match="precision"):
+        use_bf16_autocast("fp16", cpu)
+
+
+def test_bf16_autocast_on_cpu_trains_close_to_fp32(tiny_data, tmp_path):
+    """--precision bf16 on CPU really runs the forward in bf16 (the first loss is not bit-identical to fp32) and
+    stays close to it (same init, same batch); training goes on with finite losses."""
+    from scalablemap.training.loop import TrainOptions, train
+
+    cfg = tiny_cfg()
+    common = dict(data=str(tiny_data), batch_size=2, seed=5, progress=False, log_every=1, steps=3, ckpt_every=100)
+    losses = {}
+    for prec in ("fp32", "bf16"):
+        out = tmp_path / prec
+        train(cfg, TrainOptions(out=str(out), precision=prec, **common))
+        losses[prec] = [json.loads(x)["loss"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(v) for v in losses["bf16"])
+    assert losses["bf16"][0] != losses["fp32"][0]
+    assert losses["bf16"][0] == pytest.approx(losses["fp32"][0], rel=0.05)

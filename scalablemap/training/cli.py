@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
     p.add_argument("--save-dtype", choices=["float32", "float16"], default="float32",
                    help="dtype of the final checkpoint's weights")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                   help="forward-pass precision: auto = bf16 autocast on CUDA, fp32 on CPU; bf16 on CPU uses AMX / "
+                        "AVX-512-BF16 where present (faster, not bit-identical to fp32)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -50,7 +53,7 @@ def main(args) -> int:
         data=args.data, out=args.out, steps=args.steps, epochs=args.epochs, batch_size=args.batch_size,
         resume=args.resume, device=args.device, seed=args.seed, workers=args.workers,
         ckpt_every=args.ckpt_every, log_every=args.log_every, init=args.init, augment=not args.no_augment,
-        progress=not args.no_progress, save_dtype=args.save_dtype,
+        progress=not args.no_progress, save_dtype=args.save_dtype, precision=args.precision,
     )
     result = train(cfg, opts)
     print(json.dumps(result))

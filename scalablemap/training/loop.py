@@ -1,5 +1,5 @@
 """The training loop: AdamW with a backbone learning-rate multiplier, warm-up + cosine decay, gradient clipping,
-bf16 autocast on CUDA, photometric augmentation, periodic safetensors checkpoints with exact resume, a JSONL
+bf16 autocast (on CUDA by default, on CPU with --precision bf16), photometric augmentation, periodic safetensors checkpoints with exact resume, a JSONL
 metrics log and a loss-curve PNG.
 
 Determinism: on CPU, a run with a given seed is reproducible, and a run resumed from a checkpoint reaches the same
@@ -54,6 +54,21 @@ class TrainOptions:
     augment: bool = True
     progress: bool = True
     save_dtype: str = "float32"
+    precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), fp32, bf16
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def use_bf16_autocast(precision: str, device: torch.device) -> bool:
+    """Whether the forward pass runs under bf16 autocast. "auto" keeps CPU runs in fp32 (bit-reproducible across
+    machines); "bf16" on CPU uses the AMX / AVX-512-BF16 kernels where the processor has them (about 1.3x faster
+    per step on this project's Xeon); the losses are always computed in fp32."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return device.type == "cuda"
+    return precision == "bf16"
 
 
 class _Collate:
@@ -225,7 +240,7 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
     (out / "config.json").write_text(cfg.to_json())
     metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w")
     collate = _Collate(cfg)
-    use_amp = device.type == "cuda"
+    use_amp = use_bf16_autocast(opts.precision, device)
     o = cfg.optim
 
     pbar = None
@@ -261,7 +276,7 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
             images, ego2img = images.to(device, non_blocking=True), ego2img.to(device)
             targets = _move_targets(targets, device)
             drivable = drivable.to(device) if drivable is not None else None
-            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=use_amp):
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
                 outputs = model(images, ego2img)
             outputs = as_float32(outputs)
             loss, terms = criterion(outputs, targets, drivable)
