@@ -120,3 +120,37 @@ def test_bf16_autocast_on_cpu_trains_close_to_fp32(tiny_data, tmp_path):
     assert all(math.isfinite(v) for v in losses["bf16"])
     assert losses["bf16"][0] != losses["fp32"][0]
     assert losses["bf16"][0] == pytest.approx(losses["fp32"][0], rel=0.05)
+
+
+def test_weight_ema_average_and_resume(tiny_data, tmp_path):
+    """--ema: the average follows ema = d * ema + (1 - d) * w after each step, and a resumed run reaches the same
+    EMA weights as an uninterrupted one."""
+    from scalablemap.training.loop import TrainOptions, WeightEMA, train
+
+    # the update rule on a tiny module
+    lin = torch.nn.Linear(2, 1)
+    ema = WeightEMA(lin, 0.9)
+    w0 = lin.weight.detach().clone()
+    with torch.no_grad():
+        lin.weight.add_(1.0)
+    ema.update(lin)
+    assert torch.allclose(ema.module.weight, 0.9 * w0 + 0.1 * (w0 + 1.0))
+    with pytest.raises(ValueError, match="decay"):
+        WeightEMA(lin, 1.0)
+
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    cfg = tiny_cfg()
+    common = dict(data=str(tiny_data), batch_size=2, seed=7, progress=False, log_every=1, ema_decay=0.5)
+    full = tmp_path / "full"
+    train(cfg, TrainOptions(out=str(full), steps=4, ckpt_every=100, **common))
+    part = tmp_path / "part"
+    _train_until(cfg, TrainOptions(out=str(part), steps=4, ckpt_every=2, **common), stop_after=2)
+    assert (part / "model_ema_last.safetensors").exists()
+    train(cfg, TrainOptions(out=str(part), steps=4, ckpt_every=2, resume=True, **common))
+    a, b = _state(full / "model_ema_final.safetensors"), _state(part / "model_ema_final.safetensors")
+    final = _state(full / "model_final.safetensors")
+    assert a.keys() == b.keys() == final.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # the average lags the raw weights
+    assert any(not torch.equal(a[k], final[k]) for k in a if a[k].is_floating_point())

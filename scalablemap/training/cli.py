@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
                    help="forward-pass precision: auto = bf16 autocast on CUDA, fp32 on CPU; bf16 on CPU uses AMX / "
                         "AVX-512-BF16 where present (faster, not bit-identical to fp32)")
+    p.add_argument("--ema", type=float, metavar="DECAY",
+                   help="also keep an exponential moving average of the weights with this decay (e.g. 0.999); "
+                        "written as model_ema_last / model_ema_final.safetensors")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -54,6 +57,7 @@ def main(args) -> int:
         resume=args.resume, device=args.device, seed=args.seed, workers=args.workers,
         ckpt_every=args.ckpt_every, log_every=args.log_every, init=args.init, augment=not args.no_augment,
         progress=not args.no_progress, save_dtype=args.save_dtype, precision=args.precision,
+        ema_decay=args.ema,
     )
     result = train(cfg, opts)
     print(json.dumps(result))

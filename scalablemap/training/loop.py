@@ -1,5 +1,6 @@
 """The training loop: AdamW with a backbone learning-rate multiplier, warm-up + cosine decay, gradient clipping,
-bf16 autocast (on CUDA by default, on CPU with --precision bf16), photometric augmentation, periodic safetensors checkpoints with exact resume, a JSONL
+bf16 autocast (on CUDA by default, on CPU with --precision bf16), photometric augmentation, an optional
+exponential moving average of the weights, periodic safetensors checkpoints with exact resume, a JSONL
 metrics log and a loss-curve PNG.
 
 Determinism: on CPU, a run with a given seed is reproducible, and a run resumed from a checkpoint reaches the same
@@ -9,6 +10,7 @@ a function of (seed, epoch, sample index); the dropout RNG is saved in the train
 Output folder layout:
     model_last.safetensors (+ .json)    the latest weights, loadable by `scalablemap serve --checkpoint`
     model_final.safetensors (+ .json)   written when the run completes
+    model_ema_last / model_ema_final    the exponential moving average of the weights (with --ema DECAY)
     train_state.safetensors             optimiser state, step, RNG (for --resume)
     metrics.jsonl                       one line per logged step
     loss_curve.png
@@ -35,6 +37,39 @@ from scalablemap.training.schedule import lr_factor
 STATE_FILE = "train_state.safetensors"
 LAST_MODEL = "model_last.safetensors"
 FINAL_MODEL = "model_final.safetensors"
+EMA_LAST_MODEL = "model_ema_last.safetensors"
+EMA_FINAL_MODEL = "model_ema_final.safetensors"
+
+
+class WeightEMA:
+    """Exponential moving average of a model's floating-point state (parameters and BatchNorm statistics):
+    ema <- decay * ema + (1 - decay) * current after every optimiser step; integer buffers are copied. The
+    average starts at the weights the run starts from (the --init weights for a warm start)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"EMA decay must be in (0, 1), got {decay}")
+        import copy
+
+        self.decay = float(decay)
+        self.module = copy.deepcopy(model).eval()
+        for p in self.module.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        current = model.state_dict()
+        for k, v in self.module.state_dict().items():
+            if v.is_floating_point():
+                v.lerp_(current[k].detach(), 1.0 - self.decay)
+            else:
+                v.copy_(current[k])
+
+    def state_dict(self) -> dict:
+        return {k: v.detach().cpu().contiguous() for k, v in self.module.state_dict().items()}
+
+    def load_state_dict(self, tensors: dict) -> None:
+        self.module.load_state_dict(tensors)
 
 
 @dataclass
@@ -55,6 +90,7 @@ class TrainOptions:
     progress: bool = True
     save_dtype: str = "float32"
     precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), fp32, bf16
+    ema_decay: Optional[float] = None  # keep an exponential moving average of the weights (e.g. 0.999)
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -113,8 +149,9 @@ def _move_targets(targets, device):
 # ------------------------------------------------------------------ training state (de)serialisation
 
 
-def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, extra: dict) -> None:
-    tensors = {}
+def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, extra: dict,
+                     ema: Optional[dict] = None) -> None:
+    tensors = {f"ema.{k}": v.contiguous().clone() for k, v in (ema or {}).items()}
     opt_sd = optimizer.state_dict()
     for pid, st in opt_sd["state"].items():
         for k, v in st.items():
@@ -151,6 +188,13 @@ def load_train_state(path: Path, optimizer) -> tuple[int, dict]:
     optimizer.load_state_dict({"state": state, "param_groups": groups})
     torch.set_rng_state(tensors["rng.torch"])
     return int(meta["step"]), json.loads(meta.get("extra", "{}"))
+
+
+def load_ema_state(path: Path) -> Optional[dict]:
+    """The weight-EMA tensors saved in a training state file, or None when the run kept no EMA."""
+    tensors = load_file(str(path))
+    ema = {k[len("ema."):]: v for k, v in tensors.items() if k.startswith("ema.")}
+    return ema or None
 
 
 # ------------------------------------------------------------------ loss curve
@@ -236,6 +280,12 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
         print(f"resumed from {out / LAST_MODEL} at step {step}", file=sys.stderr)
     elif opts.resume:
         print(f"--resume: no training state in {out}, starting from scratch", file=sys.stderr)
+    ema = WeightEMA(model, opts.ema_decay) if opts.ema_decay is not None else None
+    if ema is not None and step > 0:
+        saved = load_ema_state(state_path)
+        if saved is None:
+            raise ValueError(f"{state_path}: --ema was given but the run being resumed kept no weight EMA")
+        ema.load_state_dict(saved)
 
     (out / "config.json").write_text(cfg.to_json())
     metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w")
@@ -284,6 +334,8 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
             optimizer.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             n_window += images.shape[0]
             last_loss = float(loss.detach())
@@ -303,7 +355,11 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
                 pbar.update(1)
             if step % opts.ckpt_every == 0 or step == total_steps:
                 save_checkpoint(out / LAST_MODEL, model, cfg, meta={"step": str(step)})
-                save_train_state(state_path, model, optimizer, step, opts.seed, {"total_steps": total_steps})
+                if ema is not None:
+                    save_checkpoint(out / EMA_LAST_MODEL, ema.module, cfg,
+                                    meta={"step": str(step), "ema": str(ema.decay)})
+                save_train_state(state_path, model, optimizer, step, opts.seed, {"total_steps": total_steps},
+                                 ema=ema.state_dict() if ema is not None else None)
                 plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
             if step >= total_steps:
                 break
@@ -313,5 +369,9 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
     dtype = torch.float16 if opts.save_dtype == "float16" else None
     save_checkpoint(out / FINAL_MODEL, model, cfg, meta={"step": str(step), "seed": str(opts.seed)},
                     **({"dtype": dtype} if dtype is not None else {}))
+    if ema is not None:
+        save_checkpoint(out / EMA_FINAL_MODEL, ema.module, cfg,
+                        meta={"step": str(step), "seed": str(opts.seed), "ema": str(ema.decay)},
+                        **({"dtype": dtype} if dtype is not None else {}))
     plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
     return {"steps": step, "final_loss": last_loss, "out": str(out)}
