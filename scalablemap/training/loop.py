@@ -151,7 +151,7 @@ def _move_targets(targets, device):
 
 def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, extra: dict,
                      ema: Optional[dict] = None) -> None:
-    tensors = {f"ema.{k}": v.contiguous().clone() for k, v in (ema or {}).items()}
+    tensors = {f"ema.{k}": v for k, v in (ema or {}).items()}
     opt_sd = optimizer.state_dict()
     for pid, st in opt_sd["state"].items():
         for k, v in st.items():
@@ -171,7 +171,8 @@ def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, e
     os.replace(tmp, path)
 
 
-def load_train_state(path: Path, optimizer) -> tuple[int, dict]:
+def load_train_state(path: Path, optimizer) -> tuple[int, dict, Optional[dict]]:
+    """Restore the optimiser and RNG state; returns (step, extra, weight-EMA tensors or None if the run kept none)."""
     from safetensors import safe_open
 
     with safe_open(str(path), framework="pt") as f:
@@ -187,14 +188,8 @@ def load_train_state(path: Path, optimizer) -> tuple[int, dict]:
     groups = json.loads(meta["param_groups"])
     optimizer.load_state_dict({"state": state, "param_groups": groups})
     torch.set_rng_state(tensors["rng.torch"])
-    return int(meta["step"]), json.loads(meta.get("extra", "{}"))
-
-
-def load_ema_state(path: Path) -> Optional[dict]:
-    """The weight-EMA tensors saved in a training state file, or None when the run kept no EMA."""
-    tensors = load_file(str(path))
     ema = {k[len("ema."):]: v for k, v in tensors.items() if k.startswith("ema.")}
-    return ema or None
+    return int(meta["step"]), json.loads(meta.get("extra", "{}")), ema or None
 
 
 # ------------------------------------------------------------------ loss curve
@@ -271,21 +266,20 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
         raise ValueError("give --steps or --epochs")
 
     optimizer = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
-    step = 0
+    step, saved_ema = 0, None
     state_path = out / STATE_FILE
     if opts.resume and state_path.exists():
-        resumed, _ = load_checkpoint(out / LAST_MODEL, cfg=cfg)[0], None
+        resumed = load_checkpoint(out / LAST_MODEL, cfg=cfg)[0]
         model.load_state_dict(resumed.state_dict())
-        step, _extra = load_train_state(state_path, optimizer)
+        step, _extra, saved_ema = load_train_state(state_path, optimizer)
         print(f"resumed from {out / LAST_MODEL} at step {step}", file=sys.stderr)
     elif opts.resume:
         print(f"--resume: no training state in {out}, starting from scratch", file=sys.stderr)
     ema = WeightEMA(model, opts.ema_decay) if opts.ema_decay is not None else None
     if ema is not None and step > 0:
-        saved = load_ema_state(state_path)
-        if saved is None:
+        if saved_ema is None:
             raise ValueError(f"{state_path}: --ema was given but the run being resumed kept no weight EMA")
-        ema.load_state_dict(saved)
+        ema.load_state_dict(saved_ema)
 
     (out / "config.json").write_text(cfg.to_json())
     metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w")
@@ -366,12 +360,10 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
     if pbar is not None:
         pbar.close()
     metrics_f.close()
-    dtype = torch.float16 if opts.save_dtype == "float16" else None
-    save_checkpoint(out / FINAL_MODEL, model, cfg, meta={"step": str(step), "seed": str(opts.seed)},
-                    **({"dtype": dtype} if dtype is not None else {}))
+    dtype = torch.float16 if opts.save_dtype == "float16" else torch.float32
+    save_checkpoint(out / FINAL_MODEL, model, cfg, meta={"step": str(step), "seed": str(opts.seed)}, dtype=dtype)
     if ema is not None:
         save_checkpoint(out / EMA_FINAL_MODEL, ema.module, cfg,
-                        meta={"step": str(step), "seed": str(opts.seed), "ema": str(ema.decay)},
-                        **({"dtype": dtype} if dtype is not None else {}))
+                        meta={"step": str(step), "seed": str(opts.seed), "ema": str(ema.decay)}, dtype=dtype)
     plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
     return {"steps": step, "final_loss": last_loss, "out": str(out)}
