@@ -10,7 +10,8 @@ Shape (after BentoML's dispatcher, with its weaknesses fixed):
   then waits at most `max_wait_ms` *counted from that job's arrival* (not from the worker's wake-up) for
   up to `max_batch_size` jobs, drops jobs whose future is already done (client gone, cancelled) or whose
   deadline has passed, and calls `fn(inputs) -> outputs` with `len(outputs) == len(inputs)` asserted;
-- results and exceptions go back with `loop.call_soon_threadsafe`; a failing batch fails only its own
+- results and exceptions go back with `loop.call_soon_threadsafe` (after the drain estimate and the
+  metrics are updated); a failing batch fails only its own
   futures (`set_exception`), the worker keeps running.
 """
 
@@ -84,6 +85,15 @@ def _fail(fut: asyncio.Future, exc: BaseException) -> None:
         fut.set_exception(exc)
 
 
+def _post(job: "Job", fn, arg) -> None:
+    """Hand a result or an exception to the job's event loop; a loop that has closed (its caller is gone) is
+    skipped rather than killing the worker."""
+    try:
+        job.loop.call_soon_threadsafe(fn, job.future, arg)
+    except RuntimeError:  # "Event loop is closed"
+        log.debug("batcher: caller's event loop closed; result dropped")
+
+
 class Batcher(Generic[In, Out]):
     """Dynamic batcher around `fn(list[In]) -> list[Out]`.
 
@@ -145,7 +155,7 @@ class Batcher(Generic[In, Out]):
             if not drain:
                 while self._queue:
                     job = self._queue.popleft()
-                    job.loop.call_soon_threadsafe(_fail, job.future, BatcherStopped("batcher stopped"))
+                    _post(job, _fail, BatcherStopped("batcher stopped"))
             self._cond.notify_all()
         if self._thread is not None:
             self._thread.join(timeout)
@@ -256,9 +266,7 @@ class Batcher(Generic[In, Out]):
                 self._dropped("cancelled")
             elif job.deadline is not None and job.deadline <= now:
                 self._dropped("deadline")
-                job.loop.call_soon_threadsafe(
-                    _fail, job.future, DeadlineExceeded("deadline passed while queued; not executed")
-                )
+                _post(job, _fail, DeadlineExceeded("deadline passed while queued; not executed"))
             else:
                 live.append(job)
         if not live:
@@ -276,16 +284,20 @@ class Batcher(Generic[In, Out]):
         except Exception as exc:  # fail only this batch's requests
             exec_s = time.monotonic() - t0
             log.exception("batch of %d failed", len(live))
+            # Estimates and metrics are updated before any caller sees its answer, so a client that got a
+            # response also sees it counted (and admission uses the latest drain rate).
             for job in live:
                 job.exec_s = exec_s
-                job.loop.call_soon_threadsafe(_fail, job.future, exc)
             self._observe(len(live), exec_s, live)
+            for job in live:
+                _post(job, _fail, exc)
             return
         exec_s = time.monotonic() - t0
-        for job, out in zip(live, outputs):
+        for job in live:
             job.exec_s = exec_s
-            job.loop.call_soon_threadsafe(_resolve, job.future, out)
         self._observe(len(live), exec_s, live)
+        for job, out in zip(live, outputs):
+            _post(job, _resolve, out)
 
     def _observe(self, n: int, exec_s: float, jobs: list[Job[In]]) -> None:
         rate = n / max(exec_s, 1e-6)

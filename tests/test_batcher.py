@@ -190,6 +190,41 @@ async def test_unmeetable_deadline_rejected_at_admission(make):
     assert ei.value.reason == "deadline_unmeetable"
 
 
+async def test_batch_is_counted_before_its_callers_get_answers(make):
+    # A caller that got its answer must see its batch in the metrics and in the drain estimate (the deadline
+    # admission above relies on it); the slow on_batch would lose that race if results went out first.
+    seen = []
+
+    def slow_on_batch(stats):
+        time.sleep(0.2)
+        seen.append(stats.size)
+
+    b = make(Recorder(), max_batch_size=1, max_wait_ms=0, on_batch=slow_on_batch)
+    assert b.expected_wait_s() is None
+    assert await b.submit("a") == "out-a"
+    assert seen == [1]
+    assert b.expected_wait_s() is not None
+
+
+async def test_worker_survives_a_closed_caller_loop(make):
+    gate = threading.Event()
+    rec = Recorder(gate=gate)
+    b = make(rec, max_batch_size=1, max_wait_ms=0)
+    other = asyncio.new_event_loop()
+    try:
+        fut = other.create_future()
+        from scalablemap.service.batcher import Job
+
+        with b._cond:  # a job from a caller whose loop then goes away
+            b._queue.append(Job(item="orphan", future=fut, loop=other, enqueued=time.monotonic()))
+            b._cond.notify_all()
+        await asyncio.to_thread(rec.entered.wait, 5)
+    finally:
+        other.close()
+    gate.set()
+    assert await b.submit("next") == "out-next"  # the worker is still alive and serving
+
+
 async def test_stop_drains_queue_then_rejects(make):
     rec = Recorder(delay=0.05)
     b = make(rec, max_batch_size=1, max_wait_ms=0)
