@@ -166,3 +166,48 @@ def test_generate_independent_of_workers(tmp_path):
         assert (tmp_path / "w1" / s.drivable_mask).is_file()
     info = json.loads((tmp_path / "w1/dataset.json").read_text())
     assert info["x_range"] == [-60.0, 60.0] and info["frame"]["name"] == "ego" and info["seed"] == 9
+
+
+def test_canvas_fills_invalid_polygons():
+    # A self-touching polygon (a road union off by a rounding error) used to stop GEOS clipping it; it now
+    # paints the same area as its valid form.
+    from shapely.geometry import Polygon
+
+    spec = {"res": 0.5, "x": (-10.0, 10.0), "y": (-5.0, 5.0)}
+    bowtie = Polygon([(-4, -4), (4, 4), (4, -4), (-4, 4)])
+    assert not bowtie.is_valid
+    cv = synth_render._Canvas(spec)
+    cv.fill(bowtie, 7)
+    painted = int((cv.array() == 7).sum())
+    # two triangles of 16 m^2 each at 0.25 m^2 per pixel, within the rasterisation of their edges
+    assert 100 <= painted <= 180
+
+
+def test_regression_sample_with_invalid_union_renders():
+    # seed 1000, index 9587 crashed `synth` (TopologyException in the label raster) before the fix.
+    s = make_sample(1000, 9587, image_size=(160, 90))
+    assert len(s["images"]) == 6
+
+
+def test_failed_sample_is_named_and_earlier_samples_kept(tmp_path, monkeypatch):
+    from scalablemap.data import synth
+    from scalablemap.data.synth_cli import SynthError
+
+    real = synth.make_sample
+
+    def flaky(seed, index, *a, **k):
+        if index == 3:
+            raise ValueError("boom")
+        return real(seed, index, *a, **k)
+
+    monkeypatch.setattr(synth, "make_sample", flaky)
+    with pytest.raises(SynthError) as ei:
+        generate(tmp_path / "d", 6, seed=5, image_size=(160, 90), workers=2)
+    msg = str(ei.value)
+    assert "sample 3 of seed 5" in msg and "ValueError: boom" in msg and "--start 4 --samples 2" in msg
+    kept = [s.sample_id for _, s in read_manifest(tmp_path / "d")]
+    assert kept == [f"synth-5-{i:06d}" for i in range(3)]
+    assert not (tmp_path / "d/manifest.jsonl.tmp").exists()
+    monkeypatch.setattr(synth, "make_sample", real)
+    generate(tmp_path / "d", 2, seed=5, image_size=(160, 90), start=4)  # go on after the failing sample
+    assert [s.sample_id for _, s in read_manifest(tmp_path / "d")][-2:] == ["synth-5-000004", "synth-5-000005"]

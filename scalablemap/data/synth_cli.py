@@ -83,8 +83,19 @@ def preview_image(images, cameras, vectors, x_range, y_range, drivable=None, til
     return canvas
 
 
+class SynthError(RuntimeError):
+    """A sample could not be generated; the message names the sample and how to continue."""
+
+
 def _work(job) -> str:
     """Generate, write and describe one sample; returns its manifest line (JSON)."""
+    try:
+        return _write_sample(job)
+    except Exception as e:  # name the sample: (seed, index) reproduces it exactly
+        raise SynthError(f"sample {job[2]} of seed {job[1]} failed: {type(e).__name__}: {e}") from None
+
+
+def _write_sample(job) -> str:
     from scalablemap.data.synth import make_sample
 
     out, seed, index, size, jitter, range_name, preview = job
@@ -113,6 +124,17 @@ def _work(job) -> str:
     return sample_to_json(record)
 
 
+def _commit_manifest(out: Path, tmp: Path, start: int) -> None:
+    """Move the written lines into manifest.jsonl (appended when extending a dataset with --start > 0)."""
+    manifest = out / "manifest.jsonl"
+    if start > 0 and manifest.exists():
+        with manifest.open("a", encoding="utf-8") as f:
+            f.write(tmp.read_text(encoding="utf-8"))
+        tmp.unlink()
+    else:
+        tmp.replace(manifest)
+
+
 def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers: int = 1, preview: bool = False,
              image_size=(1600, 900), jitter: bool = False, start: int = 0) -> dict:
     """Write a synthetic dataset; returns {"samples", "seconds", "rate"} (samples per second)."""
@@ -128,26 +150,36 @@ def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers
     jobs = [(str(out), seed, i, tuple(image_size), jitter, range_name, preview) for i in range(start, start + samples)]
     t0 = time.perf_counter()
     tmp = out / "manifest.jsonl.tmp"
-    with tmp.open("w", encoding="utf-8") as f:
-        if workers > 1:
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-            with ctx.Pool(workers) as pool:
-                for k, line in enumerate(pool.imap(_work, jobs, chunksize=1)):
-                    f.write(line + "\n")
-                    if (k + 1) % 50 == 0:
-                        log.info("%d / %d samples", k + 1, samples)
+    done = 0
+    try:
+        with tmp.open("w", encoding="utf-8") as f:
+            if workers > 1:
+                ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+                with ctx.Pool(workers) as pool:
+                    lines = pool.imap(_work, jobs, chunksize=1)  # in order, so the written part is contiguous
+                    for line in lines:
+                        f.write(line + "\n")
+                        done += 1
+                        if done % 50 == 0:
+                            log.info("%d / %d samples", done, samples)
+            else:
+                for job in jobs:
+                    f.write(_work(job) + "\n")
+                    done += 1
+                    if done % 50 == 0:
+                        log.info("%d / %d samples", done, samples)
+    except SynthError as e:
+        # Keep the samples already written (they are complete) and say how to go on after the failing one.
+        if done:
+            _commit_manifest(out, tmp, start)
+            kept = f"the {done} samples before it ({start}..{start + done - 1}) are in {out / 'manifest.jsonl'}"
         else:
-            for k, job in enumerate(jobs):
-                f.write(_work(job) + "\n")
-                if (k + 1) % 50 == 0:
-                    log.info("%d / %d samples", k + 1, samples)
-    manifest = out / "manifest.jsonl"
-    if start > 0 and manifest.exists():  # extend an existing dataset
-        with manifest.open("a", encoding="utf-8") as f:
-            f.write(tmp.read_text(encoding="utf-8"))
-        tmp.unlink()
-    else:
-        tmp.replace(manifest)
+            tmp.unlink(missing_ok=True)
+            kept = "no sample of this run was added to the manifest"
+        rest = samples - done - 1
+        hint = f"; to go on without it: --start {start + done + 1} --samples {rest}" if rest > 0 else ""
+        raise SynthError(f"{e}; {kept}{hint}") from None
+    _commit_manifest(out, tmp, start)
     dt = time.perf_counter() - t0
     return {"samples": samples, "seconds": dt, "rate": samples / dt if dt > 0 else float("inf")}
 
@@ -157,8 +189,12 @@ def main(args) -> int:
     if args.samples < 1:
         log.error("--samples must be >= 1")
         return 2
-    stats = generate(args.out, args.samples, args.seed, args.range, max(1, args.workers), args.preview,
-                     args.image_size, args.jitter, args.start)
+    try:
+        stats = generate(args.out, args.samples, args.seed, args.range, max(1, args.workers), args.preview,
+                         args.image_size, args.jitter, args.start)
+    except SynthError as e:
+        log.error("synth: %s", e)
+        return 1
     log.info(
         "wrote %d samples to %s in %.1f s (%.2f samples/s); frame: %s (%s)",
         stats["samples"], args.out, stats["seconds"], stats["rate"], EGO_FRAME["description"],
@@ -167,4 +203,4 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "generate", "main", "preview_image"]
+__all__ = ["SynthError", "add_arguments", "generate", "main", "preview_image"]

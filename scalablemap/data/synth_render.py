@@ -18,6 +18,7 @@ import math
 from functools import lru_cache
 
 import numpy as np
+import shapely
 from PIL import Image, ImageDraw
 from shapely.geometry import box
 
@@ -78,6 +79,10 @@ class _Canvas:
     def fill(self, geom, label: int, hole_label: int | None = None, clip: bool = True):
         if geom is None or geom.is_empty:
             return
+        if not geom.is_valid:
+            # Unions and buffers of near-touching road pieces can come out self-touching by a rounding error;
+            # GEOS then refuses to clip them. make_valid keeps the same area.
+            geom = shapely.make_valid(geom)
         if clip:
             geom = geom.intersection(self.bounds)
         for g in getattr(geom, "geoms", [geom]):
