@@ -211,3 +211,30 @@ def test_failed_sample_is_named_and_earlier_samples_kept(tmp_path, monkeypatch):
     monkeypatch.setattr(synth, "make_sample", real)
     generate(tmp_path / "d", 2, seed=5, image_size=(160, 90), start=4)  # go on after the failing sample
     assert [s.sample_id for _, s in read_manifest(tmp_path / "d")][-2:] == ["synth-5-000004", "synth-5-000005"]
+
+
+def test_degenerate_layout_is_redrawn_deterministically(monkeypatch):
+    from shapely.errors import GEOSException
+
+    from scalablemap.data import synth
+
+    real = synth.random_scene
+    calls = []
+
+    def first_fails(rng):
+        calls.append(1)
+        scene = real(rng)
+        if len(calls) == 1:
+            raise GEOSException("TopologyException: side location conflict")
+        return scene
+
+    monkeypatch.setattr(synth, "random_scene", first_fails)
+    a = synth.make_sample(3, 1, image_size=(160, 90))
+    calls.clear()
+    b = synth.make_sample(3, 1, image_size=(160, 90))
+    assert a["meta"]["layout_attempt"] == 1 == b["meta"]["layout_attempt"]
+    assert all(np.array_equal(x, y) for x, y in zip(a["images"], b["images"]))
+    monkeypatch.setattr(synth, "random_scene", real)
+    c = synth.make_sample(3, 1, image_size=(160, 90))  # attempt 0: the sample's own stream, another layout
+    assert "layout_attempt" not in c["meta"]
+    assert not all(np.array_equal(x, y) for x, y in zip(a["images"], c["images"]))

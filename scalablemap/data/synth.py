@@ -492,20 +492,38 @@ def make_sample(seed: int, index: int, image_size=(1600, 900), jitter: bool = Fa
 
     Returns {"sample_id", "images" [6 uint8 (H, W, 3)] in CAMERA_ORDER, "cameras" {name: calibration},
     "vectors" (ego frame), "drivable" uint8 PNG array (0/255, forward up), "meta"}.
+    A layout that the geometry library cannot process (rare) is redrawn from a sub-stream of (seed, index), so
+    the sample stays deterministic and `synth` does not stop on it.
     """
+    from shapely.errors import ShapelyError
+
+    last = None
+    for attempt in range(4):
+        try:
+            return _make_sample(seed, index, attempt, image_size, jitter, x_range, y_range)
+        except ShapelyError as e:  # a degenerate layout GEOS cannot process: draw another, still deterministic
+            last = e
+    raise RuntimeError(f"sample {index} of seed {seed}: no valid layout in 4 attempts ({last})") from last
+
+
+def _make_sample(seed, index, attempt, image_size, jitter, x_range, y_range) -> dict:
     from scalablemap.data.synth_render import render_scene
 
-    rng = np.random.default_rng([int(seed), int(index)])
+    # Attempt 0 is the sample's own stream; later attempts (rare geometry failures only) use sub-streams.
+    rng = np.random.default_rng([int(seed), int(index)] + ([attempt] if attempt else []))
     scene = random_scene(rng)
     cameras = rig_cameras(rng, image_size, jitter)
     images = render_scene(scene, cameras, image_size, rng)
+    meta = {"generator": "scalablemap.synth", "seed": int(seed), "index": int(index), **scene.meta}
+    if attempt:
+        meta["layout_attempt"] = attempt
     return {
         "sample_id": f"synth-{seed}-{index:06d}",
         "images": images,
         "cameras": cameras,
         "vectors": scene_vectors(scene, x_range, y_range),
         "drivable": scene_drivable_png(scene, x_range, y_range),
-        "meta": {"generator": "scalablemap.synth", "seed": int(seed), "index": int(index), **scene.meta},
+        "meta": meta,
     }
 
 
