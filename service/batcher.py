@@ -275,6 +275,7 @@ class Batcher(Generic[In, Out]):
         for job in live:
             job.started = t0
             job.batch_size = len(live)
+        failure: Optional[Exception] = None
         try:
             outputs = self.fn([job.item for job in live])
             if len(outputs) != len(live):
@@ -282,22 +283,20 @@ class Batcher(Generic[In, Out]):
                     f"batch callback returned {len(outputs)} outputs for {len(live)} inputs"
                 )
         except Exception as exc:  # fail only this batch's requests
-            exec_s = time.monotonic() - t0
-            log.exception("batch of %d failed", len(live))
-            # Estimates and metrics are updated before any caller sees its answer, so a client that got a
-            # response also sees it counted (and admission uses the latest drain rate).
-            for job in live:
-                job.exec_s = exec_s
-            self._observe(len(live), exec_s, live)
-            for job in live:
-                _post(job, _fail, exc)
-            return
+            failure = exc
         exec_s = time.monotonic() - t0
         for job in live:
             job.exec_s = exec_s
+        # Estimates and metrics are updated before any caller sees its answer, so a client that got a response
+        # also sees it counted (and admission uses the latest drain rate).
         self._observe(len(live), exec_s, live)
-        for job, out in zip(live, outputs):
-            _post(job, _resolve, out)
+        if failure is not None:
+            log.error("batch of %d failed", len(live), exc_info=failure)
+            for job in live:
+                _post(job, _fail, failure)
+        else:
+            for job, out in zip(live, outputs):
+                _post(job, _resolve, out)
 
     def _observe(self, n: int, exec_s: float, jobs: list[Job[In]]) -> None:
         rate = n / max(exec_s, 1e-6)

@@ -497,13 +497,13 @@ def make_sample(seed: int, index: int, image_size=(1600, 900), jitter: bool = Fa
     """
     from shapely.errors import ShapelyError
 
-    last = None
-    for attempt in range(4):
+    attempts, last = 4, None
+    for attempt in range(attempts):
         try:
             return _make_sample(seed, index, attempt, image_size, jitter, x_range, y_range)
         except ShapelyError as e:  # a degenerate layout GEOS cannot process: draw another, still deterministic
             last = e
-    raise RuntimeError(f"sample {index} of seed {seed}: no valid layout in 4 attempts ({last})") from last
+    raise RuntimeError(f"sample {index} of seed {seed}: no valid layout in {attempts} attempts ({last})") from last
 
 
 def _make_sample(seed, index, attempt, image_size, jitter, x_range, y_range) -> dict:

@@ -16,6 +16,7 @@ import argparse
 import logging
 import multiprocessing as mp
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -150,24 +151,17 @@ def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers
     jobs = [(str(out), seed, i, tuple(image_size), jitter, range_name, preview) for i in range(start, start + samples)]
     t0 = time.perf_counter()
     tmp = out / "manifest.jsonl.tmp"
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     done = 0
     try:
-        with tmp.open("w", encoding="utf-8") as f:
-            if workers > 1:
-                ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-                with ctx.Pool(workers) as pool:
-                    lines = pool.imap(_work, jobs, chunksize=1)  # in order, so the written part is contiguous
-                    for line in lines:
-                        f.write(line + "\n")
-                        done += 1
-                        if done % 50 == 0:
-                            log.info("%d / %d samples", done, samples)
-            else:
-                for job in jobs:
-                    f.write(_work(job) + "\n")
-                    done += 1
-                    if done % 50 == 0:
-                        log.info("%d / %d samples", done, samples)
+        with tmp.open("w", encoding="utf-8") as f, (ctx.Pool(workers) if workers > 1 else nullcontext()) as pool:
+            # imap keeps the order, so the written part is always a contiguous run of samples
+            lines = pool.imap(_work, jobs, chunksize=1) if pool is not None else map(_work, jobs)
+            for line in lines:
+                f.write(line + "\n")
+                done += 1
+                if done % 50 == 0:
+                    log.info("%d / %d samples", done, samples)
     except SynthError as e:
         # Keep the samples already written (they are complete) and say how to go on after the failing one.
         if done:

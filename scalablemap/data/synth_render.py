@@ -79,12 +79,13 @@ class _Canvas:
     def fill(self, geom, label: int, hole_label: int | None = None, clip: bool = True):
         if geom is None or geom.is_empty:
             return
-        if not geom.is_valid:
-            # Unions and buffers of near-touching road pieces can come out self-touching by a rounding error;
-            # GEOS then refuses to clip them. make_valid keeps the same area.
-            geom = shapely.make_valid(geom)
         if clip:
-            geom = geom.intersection(self.bounds)
+            try:
+                geom = geom.intersection(self.bounds)
+            except shapely.errors.GEOSException:
+                # Unions and buffers of near-touching road pieces can come out self-touching by a rounding
+                # error, and GEOS refuses to clip them; make_valid keeps the same area.
+                geom = shapely.make_valid(geom).intersection(self.bounds)
         for g in getattr(geom, "geoms", [geom]):
             if g.geom_type == "Polygon" and not g.is_empty:
                 self.draw.polygon(self._px(g.exterior.coords), fill=label)
