@@ -36,7 +36,7 @@ def file_sha256(path: str | Path) -> str:
 
 
 def default_checkpoint_path() -> Path | None:
-    """`scalablemap/assets/nano.safetensors` if it is installed, else None."""
+    """`src/scalablemap/assets/nano.safetensors` if it is installed, else None."""
     try:
         res = resources.files("scalablemap").joinpath("assets/nano.safetensors")
     except (ModuleNotFoundError, FileNotFoundError):

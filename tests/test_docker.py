@@ -128,13 +128,15 @@ def test_default_checkpoint_is_package_data_and_not_ignored():
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
     data = pyproject["tool"]["setuptools"]["package-data"]["scalablemap"]
     assert "assets/*.safetensors" in data
+    # one .dockerignore at the context root: read by the classic builder and by BuildKit alike
+    ignore = ROOT / ".dockerignore"
+    assert ignore.exists()
+    assert not list(DOCKER.glob("*.dockerignore")), "per-Dockerfile ignore files are BuildKit-only; use the root one"
+    lines = [x.strip() for x in ignore.read_text().splitlines() if x.strip() and not x.startswith("#")]
+    assert not {"src", "src/scalablemap", "src/scalablemap/assets"} & set(lines)
+    assert "!src/scalablemap/assets/*.safetensors" in lines
     for path in DOCKERFILES:
-        ignore = Path(str(path) + ".dockerignore")
-        assert ignore.exists()
-        lines = [x.strip() for x in ignore.read_text().splitlines() if x.strip() and not x.startswith("#")]
-        assert "scalablemap" not in lines and "scalablemap/assets" not in lines
-        assert "!scalablemap/assets/*.safetensors" in lines
-        assert any(i == "COPY" and a.startswith("scalablemap ") for i, a in _instructions(path))
+        assert any(i == "COPY" and a.startswith("src ") for i, a in _instructions(path))
 
 
 @pytest.mark.slow
