@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from scalablemap.model.matcher import HungarianMatcher
-from scalablemap.model.targets import denormalize, layer_targets, normalize
+from scalablemap.model.coords import denormalize, normalize
+from scalablemap.model.targets import layer_targets
 
 _COS_EPS = 1e-6
 _MIN_EDGE = 1e-6  # metres; GT edges shorter than this carry no direction and are left out of the edge terms

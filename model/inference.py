@@ -144,18 +144,18 @@ class Predictor:
             sha = ckpt.file_sha256(path)
             log.info("loaded checkpoint", extra={"checkpoint": str(path), "sha256": sha, "preset": cfg.name})
             return cls(cfg, model, dev, sha, batch_mode=batch_mode, dtype=dtype)
-        from scalablemap.model.network import build_model
+        from scalablemap.model.network import ScalableMap  # the network alone: no losses, matching or targets
 
         cfg = get_preset(preset)
         torch.manual_seed(seed)
-        model, _criterion, postprocess = build_model(cfg)
+        model = ScalableMap(cfg)
         log.warning(
             "no checkpoint for preset %r: serving an UNTRAINED model (random init, seed %d); predictions are "
             "meaningless until trained weights are provided (--checkpoint)",
             preset,
             seed,
         )
-        return cls(cfg, model, dev, None, postprocess, batch_mode=batch_mode, weights="untrained", dtype=dtype)
+        return cls(cfg, model, dev, None, batch_mode=batch_mode, weights="untrained", dtype=dtype)
 
     # ------------------------------------------------------------------ stages
     def prepare(self, images: Sequence, calibration: Calibration, source_sizes=None):

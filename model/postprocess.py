@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from scalablemap.model.targets import denormalize
+from scalablemap.model.coords import denormalize
 
 
 def decayed_threshold(scores: torch.Tensor, threshold: float) -> float:

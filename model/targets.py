@@ -20,24 +20,9 @@ from shapely.geometry.polygon import orient
 from shapely.ops import linemerge
 
 from scalablemap.model import hsmr
+from scalablemap.model.coords import denormalize, normalize  # noqa: F401  (re-exported for training code)
 
 _MIN_LENGTH = 1e-3  # metres; shorter clipped parts are dropped
-
-
-# ------------------------------------------------------------------ coordinates
-
-
-def normalize(points: torch.Tensor, x_range, y_range) -> torch.Tensor:
-    """Metres (..., 2) -> normalised (u, v): u = (x - x0)/(x1 - x0), v = (y - y0)/(y1 - y0)."""
-    lo = points.new_tensor([x_range[0], y_range[0]])
-    span = points.new_tensor([x_range[1] - x_range[0], y_range[1] - y_range[0]])
-    return (points - lo) / span
-
-
-def denormalize(points: torch.Tensor, x_range, y_range) -> torch.Tensor:
-    lo = points.new_tensor([x_range[0], y_range[0]])
-    span = points.new_tensor([x_range[1] - x_range[0], y_range[1] - y_range[0]])
-    return points * span + lo
 
 
 # ------------------------------------------------------------------ clipping

@@ -48,6 +48,10 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def main(args: argparse.Namespace) -> int:
+    from scalablemap._extras import EXTRAS, require
+
+    # fail before binding the port when the [serve] extra is incomplete (not later, in the model load)
+    require(*EXTRAS["serve"], extra="serve", what="scalablemap serve")
     from pydantic import ValidationError
 
     from .logs import setup_logging

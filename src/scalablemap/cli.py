@@ -11,18 +11,29 @@ import argparse
 import importlib
 import sys
 
-# name -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "serve": ("scalablemap.service.cli", "run the HTTP inference service"),
-    "info": ("scalablemap.model.info", "model summary of a preset (and checkpoint)"),
-    "synth": ("scalablemap.data.synth_cli", "generate synthetic surround-view scenes"),
-    "convert-nuscenes": ("scalablemap.data.nuscenes", "convert nuScenes + map expansion to a manifest"),
-    "train": ("scalablemap.training.cli", "train a preset on a manifest dataset"),
-    "eval": ("scalablemap.evaluation.cli", "chamfer-distance AP (MapTR protocol)"),
-    "label": ("scalablemap.client.label", "label a manifest through one or more servers"),
-    "render": ("scalablemap.client.render_cli", "draw a prediction (BEV, cameras, ground truth) to PNG"),
-    "bench": ("scalablemap.bench.cli", "benchmarks: model speed and HTTP serving"),
+# name -> (module, one-line help, the extra it needs; None = the base install)
+COMMANDS: dict[str, tuple[str, str, str | None]] = {
+    "serve": ("scalablemap.service.cli", "run the HTTP inference service", "serve"),
+    "info": ("scalablemap.model.info", "model summary of a preset (and checkpoint)", "model"),
+    "synth": ("scalablemap.data.synth_cli", "generate synthetic surround-view scenes", None),
+    "convert-nuscenes": ("scalablemap.data.nuscenes", "convert nuScenes + map expansion to a manifest", None),
+    "train": ("scalablemap.training.cli", "train a preset on a manifest dataset", "model"),
+    "eval": ("scalablemap.evaluation.cli", "chamfer-distance AP (MapTR protocol)", None),
+    "label": ("scalablemap.client.label", "label a manifest through one or more servers", None),
+    "render": ("scalablemap.client.render_cli", "draw a prediction (BEV, cameras, ground truth) to PNG", None),
+    "bench": ("scalablemap.bench.cli", "benchmarks: model speed and HTTP serving", "model"),
 }
+
+
+def _missing(name: str, exc: ModuleNotFoundError, extra: str | None) -> int:
+    """Report a missing optional dependency with the extra that installs it (exit 2); re-raise anything else."""
+    from scalablemap._extras import explain
+
+    err = explain(exc, f"scalablemap {name}", prefer=extra)
+    if err is None:
+        raise exc
+    print(f"error: {err}", file=sys.stderr)
+    return 2
 
 
 def _top_parser() -> argparse.ArgumentParser:
@@ -56,20 +67,18 @@ def main(argv: list[str] | None = None) -> int:
         tune_malloc()
     if name not in COMMANDS:
         top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
-    module_name, help_text = COMMANDS[name]
+    module_name, help_text, extra = COMMANDS[name]
     try:
         module = importlib.import_module(module_name)
-    except ImportError as e:  # an optional extra is missing
-        print(
-            f"scalablemap {name}: cannot import {module_name} ({e}). "
-            f"Install the extra it needs, e.g. pip install 'scalablemap-serve[serve]'.",
-            file=sys.stderr,
-        )
-        return 2
+    except ModuleNotFoundError as e:  # an optional extra is missing
+        return _missing(name, e, extra)
     parser = argparse.ArgumentParser(prog=f"scalablemap {name}", description=help_text)
     module.add_arguments(parser)
     args = parser.parse_args(rest)
-    rc = module.main(args)
+    try:
+        rc = module.main(args)
+    except ModuleNotFoundError as e:  # a lazily imported optional dependency (e.g. torch for eval --checkpoint)
+        return _missing(name, e, extra)
     return int(rc or 0)
 
 
