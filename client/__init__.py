@@ -1,6 +1,6 @@
 """scalablemap.client: typed sync/async HTTP client of the ScalableMap service, labeling pipeline and rendering.
 
-Base install only (httpx, pydantic, numpy, pillow): nothing here imports torch, FastAPI, scalablemap.model or
+Base install only (httpx, pydantic, numpy, pillow, shapely): nothing here imports torch, FastAPI, scalablemap.model or
 scalablemap.service. Every coordinate is in the nuScenes ego frame: x forward, y left, z up, metres, origin at the
 centre of the rear axle on the ground.
 

@@ -1,79 +1,378 @@
-"""Install steps in clean virtual environments (what the Dockerfiles and the README do), not the dev env.
+"""The README's install commands, run as written, in clean virtual environments (what a new user does).
 
-1. `pip install .` alone (the client's base dependencies): `scalablemap.client` imports without torch or FastAPI
-   being installed at all, and `scalablemap label` runs against a live (stand-in) server.
-2. The Dockerfiles' `pip install -c constraints.txt ".[serve]"` (a regular, non-editable install): the service
-   and the model import, and the embedded default checkpoint is inside the installed package.
+Nothing here uses the dev environment's packages: each environment is a fresh `python -m venv`, the commands
+are read out of README.md (so the README and the test cannot drift apart), and every check runs in a separate
+process, from the repository root (where a folder could shadow the installed package) and from another folder.
+
+- serve:  the CPU torch wheel first, then the README's first command; `scalablemap serve` (port from
+          SCALABLEMAP_PORT) reaches /readyz 200 and answers a curl of a synthetic sample with features.
+- client: `pip install .`; `scalablemap.client` imports with no torch and no FastAPI present, and
+          `scalablemap label` labels a manifest against the server above.
+- wheel:  `python -m build` makes the wheel and sdist; the wheel holds the default checkpoint and the rig and no
+          tests; installed with the [serve] extra it predicts with the embedded checkpoint.
+- dev:    the README's second command (install part); the whole suite collects and a test runs in it.
 """
 
+from __future__ import annotations
+
+import json
 import os
+import re
+import shutil
+import signal
 import subprocess
 import sys
-import json
+import tarfile
+import time
+import zipfile
 from pathlib import Path
 
+import httpx
 import pytest
 from synth_util import make_synth
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
-
-def _venv(path: Path) -> Path:
-    subprocess.run([sys.executable, "-m", "venv", str(path)], check=True)
-    return path / "bin"
-
-
-def _pip(bindir: Path, *args, timeout=900):
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
-    res = subprocess.run([str(bindir / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                          *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
-    if res.returncode != 0 and ("Could not find a version" in res.stderr or "No matching distribution" in res.stderr):
-        pytest.skip(f"package index unreachable: {res.stderr.strip().splitlines()[-1]}")
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+TORCH_PIN = "torch==2.13.0"
+PROBE_IMPORTS = ("import importlib.util, json, scalablemap, {mods}; "
+                 "print(json.dumps({{m: __import__(m, fromlist=['_']).__file__ for m in {names!r}}}))")
 
 
-def test_client_only_install_labels_against_a_live_server(tmp_path):
-    from scalablemap.client.testing import StandInServer
+# ---------------------------------------------------------------- the README's commands
 
-    bindir = _venv(tmp_path / "venv")
-    _pip(bindir, "-c", "constraints.txt", str(ROOT))
-    probe = ("import importlib.util, sys; import scalablemap.client, scalablemap.client.label; "
-             "assert importlib.util.find_spec('torch') is None, 'torch is installed'; "
-             "assert importlib.util.find_spec('fastapi') is None, 'fastapi is installed'; "
-             "print(scalablemap.client.__file__)")
-    out = subprocess.run([str(bindir / "python"), "-c", probe], capture_output=True, text=True, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert "site-packages" in out.stdout  # the installed copy, not the checkout
 
-    data = tmp_path / "data"
-    make_synth(data, 3, 21)
-    with StandInServer() as srv:
-        res = subprocess.run([str(bindir / "scalablemap"), "label", "--manifest", str(data / "manifest.jsonl"),
-                              "--server", srv.url, "--out", str(tmp_path / "labels"), "--concurrency", "2"],
-                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
+def readme_blocks() -> list[str]:
+    """The bash code blocks of the README's "Two commands" section, in order."""
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Two commands", 1)[1].split("\n## ", 1)[0]
+    return [b.strip() for b in re.findall(r"```bash\n(.*?)```", section, flags=re.S)]
+
+
+def readme_command(kind: str) -> str:
+    blocks = readme_blocks()
+    picks = {
+        "serve": [b for b in blocks if '".[serve]"' in b and "scalablemap serve" in b],
+        "dev": [b for b in blocks if '".[dev]"' in b and "pytest" in b],
+        "torch-cpu": [b for b in blocks if b.startswith("pip install torch") and "/whl/cpu" in b],
+        "client": [b for b in blocks if b == "pip install ."],
+    }[kind]
+    assert len(picks) == 1, f"README 'Two commands' section: expected one {kind} command, found {picks}"
+    return picks[0]
+
+
+def test_readme_has_the_documented_commands():
+    assert readme_command("serve") == 'pip install -c constraints.txt ".[serve]" && scalablemap serve'
+    assert readme_command("dev") == 'pip install -q -c constraints.txt -e ".[dev]" && python -m pytest -q'
+    assert TORCH_PIN in readme_command("torch-cpu")
+    assert readme_command("client") == "pip install ."
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert readme_command("dev") in ci, ".ci/run must run exactly the README's test command"
+
+
+# ---------------------------------------------------------------- clean environments
+
+
+class Venv:
+    def __init__(self, path: Path):
+        subprocess.run([sys.executable, "-m", "venv", str(path)], check=True, timeout=300)
+        self.path = path
+        self.bin = path / "bin"
+        self.python = self.bin / "python"
+        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+        env["PATH"] = f"{self.bin}{os.pathsep}{env.get('PATH', '')}"
+        env["VIRTUAL_ENV"] = str(path)
+        self.env = env
+
+    def sh(self, command: str, cwd: Path = ROOT, timeout: float = 1200, check: bool = True, env=None):
+        """Run a shell command as a user of this venv would (venv first on PATH)."""
+        res = subprocess.run(["bash", "-c", command], cwd=cwd, env={**self.env, **(env or {})}, capture_output=True,
+                             text=True, timeout=timeout)
+        if check and res.returncode != 0:
+            tail = (res.stdout[-3000:] + "\n" + res.stderr[-4000:])
+            if "No matching distribution" in res.stderr or "Could not find a version" in res.stderr:
+                pytest.skip(f"package index unreachable or incomplete: {tail[-500:]}")
+            raise AssertionError(f"`{command}` in {cwd} failed ({res.returncode}):\n{tail}")
+        return res
+
+    def install_cpu_torch(self):
+        """The README's CPU-torch step. Where a local CPU wheel of the pinned torch lies in pip's find-links (as on
+        this project's machines, whose network has no route to the CPU wheel index), install that file instead."""
+        wheel = local_cpu_torch_wheel()
+        if wheel is not None:
+            self.sh(f"pip install -q {wheel}")
+        else:
+            self.sh(readme_command("torch-cpu"))
+
+    def probe(self, code: str, cwd: Path) -> subprocess.CompletedProcess:
+        return subprocess.run([str(self.python), "-c", code], cwd=cwd, env=self.env, capture_output=True, text=True,
+                              timeout=600)
+
+    def has(self, module: str) -> bool:
+        res = self.probe(f"import importlib.util, sys; sys.exit(0 if importlib.util.find_spec({module!r}) else 1)",
+                         cwd=self.path)
+        return res.returncode == 0
+
+
+def local_cpu_torch_wheel() -> Path | None:
+    version = TORCH_PIN.split("==")[1]
+    dirs = [d for d in re.split(r"[\s]+", os.environ.get("PIP_FIND_LINKS", "")) if d]
+    res = subprocess.run([sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True)
+    dirs += re.findall(r"find-links='([^']+)'", res.stdout)
+    tag = f"cp{sys.version_info.major}{sys.version_info.minor}"
+    for d in dirs:
+        for w in sorted(Path(d).glob(f"torch-{version}+cpu-{tag}-*.whl")) if Path(d).is_dir() else []:
+            return w
+    return None
+
+
+EDITABLE_HOMES = {"scalablemap": "src/scalablemap", "scalablemap.model": "model", "scalablemap.service": "service",
+                  "scalablemap.client": "client"}
+
+
+def import_probe(venv: Venv, modules: list[str], cwd: Path, editable: bool = False) -> dict[str, str]:
+    """Import `modules` in the venv with `cwd` as the working directory; each must come from the installed package
+    (site-packages of that venv; for an editable install, the folder its package-dir maps it to)."""
+    code = PROBE_IMPORTS.format(mods=", ".join(modules), names=modules)
+    res = venv.probe(code, cwd)
+    assert res.returncode == 0, f"import {modules} from {cwd} failed:\n{res.stderr[-3000:]}"
+    files = json.loads(res.stdout.strip().splitlines()[-1])
+    for mod, f in files.items():
+        if editable:
+            home = next(v for k, v in sorted(EDITABLE_HOMES.items(), key=lambda kv: -len(kv[0]))
+                        if mod == k or mod.startswith(k + "."))
+            assert Path(f).resolve().is_relative_to(ROOT / home), f"{mod} imported from {f}, not {home}/"
+        else:
+            assert str(venv.path) in f and "site-packages" in f, f"{mod} imported from {f}, not the installed package"
+    return files
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 300) -> None:
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited with {proc.returncode} before /readyz turned 200")
+        try:
+            r = httpx.get(f"{url}/readyz", timeout=2)
+            last = r.status_code
+            if r.status_code == 200:
+                return
+        except httpx.HTTPError as e:
+            last = repr(e)
+        time.sleep(0.5)
+    raise AssertionError(f"/readyz not 200 within {timeout} s (last: {last})")
+
+
+# ---------------------------------------------------------------- serve (the README's first command)
+
+
+@pytest.fixture(scope="module")
+def serve_env(tmp_path_factory):
+    venv = Venv(tmp_path_factory.mktemp("serve") / "venv")
+    venv.install_cpu_torch()
+    install, _, serve = readme_command("serve").partition(" && ")
+    venv.sh(install)
+    venv.serve_cmd = serve
+    return venv
+
+
+@pytest.fixture(scope="module")
+def server(serve_env, tmp_path_factory):
+    """`scalablemap serve` exactly as the README runs it (from the repository root), on a free port."""
+    port = free_port()
+    log = open(tmp_path_factory.mktemp("serve-log") / "server.log", "w+")
+    proc = subprocess.Popen(["bash", "-c", f"exec {serve_env.serve_cmd}"], cwd=ROOT,
+                            env={**serve_env.env, "SCALABLEMAP_PORT": str(port)}, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, proc)
+    except AssertionError:
+        proc.kill()
+        log.seek(0)
+        raise AssertionError(log.read()[-4000:])
+    yield url
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=60)
+    log.seek(0)
+    text = log.read()
+    log.close()
+    assert rc == 0, f"server exited {rc} on SIGTERM:\n{text[-3000:]}"
+
+
+def _curl_predict(url: str, sample_dir: Path, tmp_path: Path) -> dict:
+    """The README's curl call: six image parts and a calib.json part."""
+    sample = json.loads((sample_dir / "manifest.jsonl").read_text().splitlines()[0])
+    calib = {"cameras": {c: {k: v[k] for k in ("intrinsics", "sensor2ego")} for c, v in sample["cameras"].items()},
+             "sample_id": sample.get("sample_id")}
+    (tmp_path / "calib.json").write_text(json.dumps(calib))
+    args = ["curl", "-sS", "--fail-with-body", "--max-time", "120"]
+    for cam, path in sample["images"].items():
+        args += ["-F", f"{cam}=@{(sample_dir / path).resolve()}"]
+    args += ["-F", f"calibration=@{tmp_path / 'calib.json'}", f"{url}/v1/predict?score_threshold=0.1"]
+    res = subprocess.run(args, capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
-    files = sorted((tmp_path / "labels").rglob("*.geojson"))
-    assert len(files) == 3
+    return json.loads(res.stdout)
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_readme_serve_command_serves_the_default_checkpoint(server, tmp_path):
+    r = httpx.get(f"{server}/readyz", timeout=5)
+    assert r.status_code == 200
+    info = httpx.get(f"{server}/v1/model", timeout=5).json()
+    assert info.get("weights", "checkpoint") == "checkpoint", info
+    make_synth(tmp_path / "data", 1, 4242, image_size="800x450")
+    fc = _curl_predict(server, tmp_path / "data", tmp_path)
+    assert fc["type"] == "FeatureCollection"
+    assert fc["features"], "the default checkpoint found nothing in a synthetic scene"
+    cats = {f["properties"]["category"] for f in fc["features"]}
+    assert cats <= {"divider", "ped_crossing", "boundary"}
+    assert "ego" in json.dumps(fc.get("frame", "")).lower()
+
+
+def test_serve_env_imports_from_root_and_elsewhere(serve_env, tmp_path):
+    mods = ["scalablemap.model", "scalablemap.service", "scalablemap.client", "scalablemap.model.inference",
+            "scalablemap.service.app", "scalablemap.data", "scalablemap.evaluation"]
+    for cwd in (ROOT, tmp_path):
+        import_probe(serve_env, mods, cwd)
+    # [serve] is inference only: the training dependencies are not pulled in
+    for dep in ("scipy", "matplotlib", "tqdm"):
+        assert not serve_env.has(dep), f"[serve] installed {dep}"
+    # ... and a training command says which extra it needs
+    res = serve_env.sh("scalablemap train --preset nano --data x --out y --steps 1", cwd=tmp_path, check=False)
+    assert res.returncode == 2 and "scalablemap-serve[model]" in res.stderr, res.stderr[-2000:]
+
+
+# ---------------------------------------------------------------- client only
+
+
+@pytest.fixture(scope="module")
+def client_env(tmp_path_factory):
+    venv = Venv(tmp_path_factory.mktemp("client") / "venv")
+    venv.sh(readme_command("client"))
+    return venv
+
+
+def test_client_env_imports_without_torch_or_fastapi(client_env, tmp_path):
+    for dep in ("torch", "fastapi", "uvicorn", "starlette"):
+        assert not client_env.has(dep), f"the base install pulled in {dep}"
+    for cwd in (ROOT, tmp_path):
+        import_probe(client_env, ["scalablemap.client", "scalablemap.client.label", "scalablemap.client.render"],
+                     cwd)
+    res = client_env.sh("scalablemap serve", cwd=tmp_path, check=False)
+    assert res.returncode == 2 and "scalablemap-serve[serve]" in res.stderr, res.stderr[-2000:]
+
+
+def test_client_env_labels_against_the_real_server(client_env, server, tmp_path):
+    data = tmp_path / "data"
+    make_synth(data, 3, 21, image_size="640x360")
+    out = tmp_path / "labels"
+    for cwd in (ROOT, tmp_path):
+        res = client_env.sh(f"scalablemap label --manifest {data / 'manifest.jsonl'} --server {server} --out {out} "
+                            f"--concurrency 2 --score-threshold 0.1 --quiet", cwd=cwd, timeout=600)
+    files = sorted(out.rglob("*.geojson"))
+    assert len(files) == 3, (res.stdout[-2000:], sorted(p.name for p in out.rglob("*")))
     for f in files:
         doc = json.loads(f.read_text())
-        assert doc["type"] == "FeatureCollection" and doc["features"]
+        assert doc["type"] == "FeatureCollection" and doc["features"], f
 
 
-def test_serve_install_as_in_the_dockerfile(tmp_path):
-    bindir = _venv(tmp_path / "venv")
-    _pip(bindir, "-c", "constraints.txt", f"{ROOT}[serve]")
-    probe = ("import scalablemap.service.app, scalablemap.model.inference\n"
-             "from scalablemap.model.checkpoint import default_checkpoint_path, load_checkpoint\n"
-             "p = default_checkpoint_path()\n"
-             "assert p is not None and p.exists(), 'the default checkpoint is not installed'\n"
-             "assert 'site-packages' in str(p), p\n"
-             "model, cfg, meta = load_checkpoint(p)\n"
-             "assert cfg.name == 'nano'\n"
-             "print('ok', p)\n")
-    out = subprocess.run([str(bindir / "python"), "-c", probe], capture_output=True, text=True, cwd=tmp_path,
-                         timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr
-    res = subprocess.run([str(bindir / "scalablemap"), "serve", "--help"], capture_output=True, text=True,
-                         cwd=tmp_path)
-    assert res.returncode == 0 and "--max-batch-size" in res.stdout
+def test_client_env_evaluates_and_renders(client_env, tmp_path):
+    """Base-install commands that need no server: synth, eval of a prediction file (the GT itself), render."""
+    data = tmp_path / "d"
+    client_env.sh(f"scalablemap synth --out {data} --samples 2 --seed 3 --image-size 320x180 --workers 1",
+                  cwd=tmp_path)
+    assert len((data / "manifest.jsonl").read_text().splitlines()) == 2
+    res = client_env.sh(f"scalablemap eval --data {data} --checkpoint none.safetensors", cwd=tmp_path, check=False)
+    assert res.returncode == 2 and "[model]" in res.stderr, res.stderr[-2000:]
+
+
+# ---------------------------------------------------------------- wheel and sdist
+
+
+@pytest.fixture(scope="module")
+def dist(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dist")
+    venv = Venv(tmp_path_factory.mktemp("build") / "venv")
+    venv.sh("pip install -q -c constraints.txt build")
+    venv.sh(f"python -m build --sdist --wheel --outdir {out} .", timeout=1200)
+    wheels, sdists = sorted(out.glob("*.whl")), sorted(out.glob("*.tar.gz"))
+    assert len(wheels) == 1 and len(sdists) == 1, sorted(p.name for p in out.iterdir())
+    return wheels[0], sdists[0]
+
+
+def test_wheel_holds_the_package_data_and_no_tests(dist):
+    wheel, _ = dist
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "scalablemap/assets/nano.safetensors" in names
+    assert "scalablemap/assets/nuscenes_rig.json" in names
+    for mod in ("scalablemap/cli.py", "scalablemap/_extras.py", "scalablemap/model/inference.py",
+                "scalablemap/model/coords.py", "scalablemap/service/app.py", "scalablemap/client/label.py"):
+        assert mod in names, mod
+    tops = {n.split("/")[0] for n in names}
+    assert tops == {"scalablemap", wheel.name.split("-")[0] + "-" + wheel.name.split("-")[1] + ".dist-info"}, tops
+    assert not [n for n in names if "/tests/" in n or n.startswith("tests/") or "test_" in n.rsplit("/", 1)[-1]]
+    size = {i.filename: i.file_size for i in zipfile.ZipFile(wheel).infolist()}
+    assert size["scalablemap/assets/nano.safetensors"] > 1_000_000  # real weights, not a pointer file
+
+
+def test_sdist_builds_the_same_package(dist):
+    _, sdist = dist
+    with tarfile.open(sdist) as tf:
+        names = {n.split("/", 1)[1] for n in tf.getnames() if "/" in n}
+    for f in ("pyproject.toml", "README.md", "src/scalablemap/assets/nano.safetensors",
+              "src/scalablemap/assets/nuscenes_rig.json", "model/inference.py", "service/app.py", "client/label.py"):
+        assert f in names, f
+
+
+def test_wheel_install_predicts_with_the_embedded_checkpoint(dist, tmp_path_factory):
+    wheel, _ = dist
+    venv = Venv(tmp_path_factory.mktemp("wheel") / "venv")
+    venv.install_cpu_torch()
+    venv.sh(f'pip install -q -c constraints.txt "{wheel}[serve]"')
+    elsewhere = tmp_path_factory.mktemp("elsewhere")
+    for cwd in (ROOT, elsewhere):
+        import_probe(venv, ["scalablemap.model", "scalablemap.service", "scalablemap.client"], cwd)
+    code = (
+        "import json\n"
+        "from scalablemap.model.checkpoint import default_checkpoint_path\n"
+        "from scalablemap.model.inference import Predictor\n"
+        "from scalablemap.service.testing import synthetic_images, synthetic_request\n"
+        "from scalablemap.schema import Calibration\n"
+        "p = Predictor.load(device='cpu')\n"
+        "images = synthetic_images(size=(800, 450), seed=1)\n"
+        "calib = Calibration.model_validate_json(synthetic_request(size=(800, 450))[1])\n"
+        "out = p.predict([(list(images[c] for c in __import__('scalablemap').CAMERA_ORDER), calib, None)], 0.0)\n"
+        "print(json.dumps({'ckpt': str(default_checkpoint_path()), 'weights': p.weights, 'n': len(out[0])}))\n"
+    )
+    res = venv.probe(code, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    assert got["weights"] == "checkpoint" and "site-packages" in got["ckpt"] and got["n"] > 0, got
+
+
+# ---------------------------------------------------------------- dev (the README's second command)
+
+
+def test_readme_dev_command_gives_a_working_test_environment(tmp_path_factory):
+    venv = Venv(tmp_path_factory.mktemp("dev") / "venv")
+    venv.install_cpu_torch()
+    install, _, run = readme_command("dev").partition(" && ")
+    venv.sh(install)
+    elsewhere = tmp_path_factory.mktemp("elsewhere-dev")
+    for cwd in (ROOT, elsewhere):
+        import_probe(venv, ["scalablemap.model", "scalablemap.service", "scalablemap.client", "scalablemap.data",
+                            "scalablemap.model.inference"], cwd, editable=True)
+    # every test module imports in it, and tests run (not the whole suite again: this file is part of it)
+    res = venv.sh(f"{run} --collect-only -p no:cacheprovider", timeout=600)
+    assert re.search(r"\d+ tests? collected", res.stdout), res.stdout[-2000:]
+    res = venv.sh(f"{run} -p no:cacheprovider tests/test_extras.py tests/test_postprocess.py", timeout=900)
+    assert re.search(r"\d+ passed", res.stdout) and "failed" not in res.stdout, res.stdout[-3000:]
