@@ -1,14 +1,19 @@
 # Several replicas of the CPU service behind nginx (least-connections, retries on 503 / connection errors).
 #   docker compose -f docker/compose.yaml up --build      -> http://127.0.0.1:8080/v1/predict
+#   docker-compose -f docker/compose.yaml up --build      (compose v1, e.g. Debian's docker-compose 1.29)
 # Each replica: one uvicorn process, one model copy; scale with `--scale scalablemap=N` or `deploy.replicas`.
-name: scalablemap
+# The project name (scalablemap) comes from docker/.env: compose v1 rejects a top-level `name:`.
+# Images and the published address are variables whose defaults are the public images and loopback:
+#   SCALABLEMAP_IMAGE (scalablemap-serve:cpu), NGINX_IMAGE (nginx:1.27.5-alpine),
+#   SCALABLEMAP_LB_ADDR (127.0.0.1; 0.0.0.0 publishes on every interface), SCALABLEMAP_LB_PORT (8080).
+# Without a registry, docker/smoke.sh builds both images locally and runs this file with them.
 
 services:
   scalablemap:
     build:
       context: ..
       dockerfile: docker/Dockerfile.cpu
-    image: scalablemap-serve:cpu
+    image: ${SCALABLEMAP_IMAGE:-scalablemap-serve:cpu}
     deploy:
       replicas: 3
       resources:
@@ -33,9 +38,10 @@ services:
     restart: unless-stopped
 
   lb:
-    image: nginx:1.27.5-alpine  # >= 1.27.3 for `server ... resolve`
+    # any nginx >= 1.22 (docker/nginx.conf); docker/Dockerfile.nginx builds Debian's from the local base
+    image: ${NGINX_IMAGE:-nginx:1.27.5-alpine}
     ports:
-      - "8080:8080"
+      - "${SCALABLEMAP_LB_ADDR:-127.0.0.1}:${SCALABLEMAP_LB_PORT:-8080}:8080"
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
     depends_on:

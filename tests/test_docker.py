@@ -17,6 +17,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 DOCKERFILES = [DOCKER / "Dockerfile.cpu", DOCKER / "Dockerfile.cuda"]
+NGINX_DOCKERFILE = DOCKER / "Dockerfile.nginx"  # the load balancer built from the local base (docker/smoke.sh)
+SCRIPTS = [DOCKER / "local-base.sh", DOCKER / "smoke.sh", DOCKER / "ensure-dockerd.sh"]
 K8S = sorted((DOCKER / "k8s").glob("*.yaml"))
 
 
@@ -61,7 +63,7 @@ def _env(container: dict) -> dict[str, str]:
 # ---------------------------------------------------------------- Dockerfiles
 
 
-@pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", DOCKERFILES + [NGINX_DOCKERFILE], ids=lambda p: p.name)
 def test_hadolint(path):
     exe = shutil.which("hadolint")
     if exe is None:
@@ -124,6 +126,91 @@ def test_dockerfile_copies_existing_files_and_installs_pinned_extras(path):
     assert any(".[serve]" in line for line in pip_lines)
 
 
+@pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+def test_dockerfile_base_image_and_torch_source_are_build_args_with_public_defaults(path):
+    """The public build is unchanged (python:3.11-slim-bookworm, the PyTorch index); docker/smoke.sh swaps in a
+    local base and a local wheel folder through the same arguments. No `# syntax=` line: BuildKit would pull
+    that frontend image from a registry."""
+    text = path.read_text()
+    assert not re.search(r"^#\s*syntax\s*=", text, re.M | re.I), "a `# syntax=` frontend needs a registry"
+    instrs = _instructions(path)
+    first_from = next(i for i, (ins, _) in enumerate(instrs) if ins == "FROM")
+    global_args = dict(a.split("=", 1) for ins, a in instrs[:first_from] if ins == "ARG" and "=" in a)
+    assert global_args.get("BASE_IMAGE") == "python:3.11-slim-bookworm"
+    froms = [a.split()[0] for ins, a in instrs if ins == "FROM"]
+    assert froms and all(f == "${BASE_IMAGE}" for f in froms), froms
+    args = {}
+    for ins, a in instrs:
+        if ins == "ARG":
+            k, _, v = a.partition("=")
+            args[k] = v
+    index = {"Dockerfile.cpu": "https://download.pytorch.org/whl/cpu",
+             "Dockerfile.cuda": "https://download.pytorch.org/whl/cu126"}[path.name]
+    assert args.get("TORCH_INDEX") == index and args.get("TORCH_FIND_LINKS") == ""
+    (torch_line,) = [a for ins, a in instrs if ins == "RUN" and '"torch==${TORCH_VERSION}"' in a]
+    assert '--index-url "${TORCH_INDEX}"' in torch_line and "--only-binary=:all:" in torch_line
+    assert '${TORCH_FIND_LINKS:+--find-links "${TORCH_FIND_LINKS}"}' in torch_line  # only when given
+
+
+@pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+def test_build_runs_the_serving_check_after_the_install(path):
+    """The builder answers a real prediction with the installed package (docker/smoke.py selfcheck), so a
+    dependency the package fails to declare breaks the build, not the container."""
+    instrs = _instructions(path)
+    final = next(i for i, (ins, _) in reversed(list(enumerate(instrs))) if ins == "FROM")
+    builder = instrs[:final]
+    install = next(i for i, (ins, a) in enumerate(builder) if ins == "RUN" and '".[serve]"' in a)
+    assert "-e " not in builder[install][1] and "--editable" not in builder[install][1]  # a regular install
+    copy = next(i for i, (ins, a) in enumerate(builder) if ins == "COPY" and a.startswith("docker/smoke.py "))
+    dest = builder[copy][1].split()[-1]
+    check = next(i for i, (ins, a) in enumerate(builder) if ins == "RUN" and f"{dest} selfcheck" in a)
+    assert install < check and copy < check
+    assert not any(ins == "COPY" and "smoke.py" in a for ins, a in instrs[final:]), "the check stays in the builder"
+
+
+def test_smoke_client_selfcheck_is_standard_library_only():
+    """docker/smoke.py runs on a bare host (python3 only) and in the builder: no third-party import at the top."""
+    import ast
+
+    tree = ast.parse((DOCKER / "smoke.py").read_text())
+    top = {n.names[0].name.split(".")[0] for n in tree.body if isinstance(n, ast.Import)}
+    top |= {n.module.split(".")[0] for n in tree.body if isinstance(n, ast.ImportFrom) and n.module}
+    assert top <= set(sys.stdlib_module_names) | {"__future__"}, top - set(sys.stdlib_module_names)
+
+
+@pytest.mark.slow
+def test_smoke_client_selfcheck_passes_on_the_installed_package(tmp_path):
+    """What the image build runs after its install, here on the development install: `scalablemap serve`
+    answers a six-camera prediction (JSON and PNG) with the embedded checkpoint and exits 0 on SIGTERM."""
+    if shutil.which("scalablemap") is None:
+        pytest.skip("the scalablemap command is not installed")
+    res = subprocess.run([sys.executable, str(DOCKER / "smoke.py"), "selfcheck", "--ready-timeout", "240"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report["ok"] and report["weights"] == "checkpoint" and report["png_bytes"] > 0
+
+
+@pytest.mark.parametrize("path", SCRIPTS, ids=lambda p: p.name)
+def test_docker_scripts_are_executable_bash_that_parses(path):
+    assert path.exists() and path.stat().st_mode & 0o111, f"{path.name} must be executable"
+    assert path.read_text().startswith("#!/usr/bin/env bash\n")
+    res = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0, res.stderr
+    exe = shutil.which("shellcheck")
+    if exe:
+        res = subprocess.run([exe, "-S", "warning", str(path)], capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stdout
+
+
+def test_ensure_dockerd_never_fails_the_ci():
+    text = (DOCKER / "ensure-dockerd.sh").read_text()
+    assert "set -e" not in text  # a failing step must not abort it
+    body = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    exits = re.findall(r"\bexit\s+(\d+)", "\n".join(body))
+    assert exits and set(exits) == {"0"}
+
+
 def test_default_checkpoint_is_package_data_and_not_ignored():
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
     data = pyproject["tool"]["setuptools"]["package-data"]["scalablemap"]
@@ -135,6 +222,8 @@ def test_default_checkpoint_is_package_data_and_not_ignored():
     lines = [x.strip() for x in ignore.read_text().splitlines() if x.strip() and not x.startswith("#")]
     assert not {"src", "src/scalablemap", "src/scalablemap/assets"} & set(lines)
     assert "!src/scalablemap/assets/*.safetensors" in lines
+    assert not {"docker", "docker/smoke.py", "*.py"} & set(lines)  # the build-time check is copied
+    assert ".whl" in lines  # a local wheel folder is served over loopback, never sent in the build context
     for path in DOCKERFILES:
         assert any(i == "COPY" and a.startswith("src ") for i, a in _instructions(path))
 
@@ -258,6 +347,10 @@ def test_compose_replicas_behind_a_load_balancer():
     mount = lb["volumes"][0].split(":")[0]
     conf = (DOCKER / mount).read_text()
     assert f"server scalablemap:{env['SCALABLEMAP_PORT']}" in conf
+    # the same file loads in Debian bookworm's nginx 1.22 (docker/Dockerfile.nginx): no `server ... resolve`
+    # (open-source nginx >= 1.27.3); the upstream is resolved at start, after the replicas are healthy
+    servers = re.findall(r"^\s*server\s+([^;{]+);", conf, re.M)
+    assert servers and not any(re.search(r"\bresolve\b", s) for s in servers)
     assert "proxy_next_upstream" in conf and "http_503" in conf
     body = re.search(r"client_max_body_size\s+(\d+)m", conf)
     assert body and int(body.group(1)) >= 64
@@ -266,3 +359,24 @@ def test_compose_replicas_behind_a_load_balancer():
     from scalablemap.service.config import Settings
 
     assert ka and int(ka.group(1)) < Settings().timeout_keep_alive_s
+
+
+def test_compose_file_works_with_compose_v1_and_public_defaults():
+    """docker-compose 1.29 (Debian bookworm) rejects a top-level `name:`; the project name comes from
+    docker/.env, which v1 and v2 both read. Images are variables whose defaults are the public images; the
+    load balancer is published on loopback unless SCALABLEMAP_LB_ADDR says otherwise."""
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    assert set(doc) <= {"services", "networks", "volumes", "configs", "secrets"} | {k for k in doc if k.startswith("x-")}
+    dotenv = dict(ln.split("=", 1) for ln in (DOCKER / ".env").read_text().splitlines()
+                  if ln.strip() and not ln.startswith("#"))
+    assert dotenv.get("COMPOSE_PROJECT_NAME") == "scalablemap"
+    svc, lb = doc["services"]["scalablemap"], doc["services"]["lb"]
+    assert svc["image"] == "${SCALABLEMAP_IMAGE:-scalablemap-serve:cpu}"
+    assert lb["image"] == "${NGINX_IMAGE:-nginx:1.27.5-alpine}"
+    (port,) = lb["ports"]
+    assert port.startswith("${SCALABLEMAP_LB_ADDR:-127.0.0.1}:") and port.endswith(":8080")
+    exe = shutil.which("docker-compose")
+    if exe:  # the v1 schema check needs no daemon
+        res = subprocess.run([exe, "-f", str(DOCKER / "compose.yaml"), "config", "-q"], capture_output=True,
+                             text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
