@@ -10,6 +10,7 @@ import httpx
 
 from scalablemap.client import _constants as C
 from scalablemap.client._base import NOT_GIVEN, BaseMapClient, PreparedRequest, TimeoutTypes, _Server
+from scalablemap.client._retry import RAISE, RETURN
 from scalablemap.client._types import MapPrediction, ModelInfo
 
 
@@ -68,35 +69,27 @@ class AsyncMapClient(BaseMapClient):
 
     async def _send(self, prepared: PreparedRequest, *, max_retries: Any = NOT_GIVEN,
                     server: Optional[_Server] = None, raise_for_status: bool = True):
-        """Send with retries and failover. Returns (response, server, request_id, elapsed_ms of the last try)."""
-        max_r = self.max_retries if max_retries is NOT_GIVEN else int(max_retries)
-        request_id = self._new_request_id()
-        retries = 0
+        """Send with retries and failover. Returns (response, server, request_id, elapsed_ms of the last try).
+        What to do after each try is `_retry.Attempts`'s decision; this loop only sends and sleeps."""
+        call = self._attempts(max_retries=max_retries, server=server, raise_for_status=raise_for_status)
         while True:
-            srv = server or self._pick_server()
-            req = self._build_httpx_request(self._http, prepared, srv, request_id, retries)
+            srv = call.next_server()
+            req = self._build_httpx_request(self._http, prepared, srv, call.request_id, call.retries)
             t0 = time.perf_counter()
             try:
                 resp = await self._http.send(req)
             except httpx.TransportError as e:
-                if self._is_server_down(e):
-                    self._server_failed(srv)
-                if retries >= max_r:
-                    raise self._connection_error(e, req, retries + 1) from e
-                delay = (self._delay_after_error(srv, retries) if server is None
-                         else self._calculate_retry_timeout(retries))
-                await self._sleep(delay)
-                retries += 1
-                continue
-            elapsed_ms = (time.perf_counter() - t0) * 1000.0
-            self._server_ok(srv)
-            if resp.is_success or not raise_for_status:
-                return resp, srv, request_id, elapsed_ms
-            if retries < max_r and self._should_retry(resp):
-                await self._sleep(self._calculate_retry_timeout(retries, resp.headers))
-                retries += 1
-                continue
-            raise self._make_status_error(resp)
+                step = call.after_error(srv, req, e)
+                if step.action == RAISE:
+                    raise step.error from e
+            else:
+                elapsed_ms = (time.perf_counter() - t0) * 1000.0
+                step = call.after_response(srv, resp)
+                if step.action == RETURN:
+                    return resp, srv, call.request_id, elapsed_ms
+                if step.action == RAISE:
+                    raise step.error
+            await self._sleep(step.delay)
 
     # --- API ---------------------------------------------------------------------------------------------------
     async def predict(

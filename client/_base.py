@@ -1,25 +1,20 @@
-"""Everything of the map client that does no I/O (httpx style): servers and failover, headers, request building,
-image encoding, the retry policy and response parsing. `MapClient` and `AsyncMapClient` add only the I/O loop.
+"""Everything of the map client that does no I/O (httpx style): servers and their cooldown, headers, request
+building, image encoding and response parsing. `MapClient` and `AsyncMapClient` add only the I/O loop.
 
-Retry policy (numbers in `_constants.py`): connection errors and timeouts, 429 and 503 are retried up to
-`max_retries` times; the delay is the server's `Retry-After` (seconds or HTTP-date) when it lies in
-(0, MAX_RETRY_AFTER], else capped exponential backoff with jitter. After a connection failure the next try goes
-to the next server at once (failover) when another one is not cooling down. One `X-Request-Id` per call, kept
-across its retries.
+The retry and failover decision (which statuses and errors are retried, the delay honouring `Retry-After`, when to
+fail over to another server, which error ends a call) is `_retry.py`'s, which both loops consult after every try.
+One `X-Request-Id` per call, kept across its retries.
 """
 
 from __future__ import annotations
 
-import email.utils
 import io
 import json
 import os
-import random
 import threading
 import time
 import uuid
 from dataclasses import dataclass, field
-from datetime import timezone
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence, Union
 
@@ -29,14 +24,8 @@ from pydantic import ValidationError
 
 from scalablemap import __version__
 from scalablemap.client import _constants as C
-from scalablemap.client._errors import (
-    APIConnectionError,
-    APIResponseValidationError,
-    APITimeoutError,
-    InvalidInputError,
-    MapClientError,
-    make_status_error,
-)
+from scalablemap.client import _retry
+from scalablemap.client._errors import APIResponseValidationError, InvalidInputError, MapClientError
 from scalablemap.client._types import MapPrediction, ModelInfo, parse_timing_headers
 from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.schema import Calibration, ManifestSample
@@ -295,71 +284,28 @@ class BaseMapClient:
         with self._lock:
             return any(s is not server and s.down_until <= now for s in self._servers)
 
-    # --- retry policy ------------------------------------------------------------------------------------------
+    # --- retry policy (the decision is `_retry.py`'s; these are its pieces under their old names) ---------------
     @staticmethod
     def _should_retry(response: httpx.Response) -> bool:
         """Whether a response is worth another try: 429 and 503 only (see _constants.RETRY_STATUSES)."""
-        return response.status_code in C.RETRY_STATUSES
+        return _retry.should_retry_status(response.status_code)
 
     @staticmethod
     def _parse_retry_after(headers: Optional[Mapping[str, str]], now: Optional[float] = None) -> Optional[float]:
         """Seconds to wait from `retry-after-ms`, or `Retry-After` as delta-seconds or an HTTP-date; None if absent
         or unparseable."""
-        if not headers:
-            return None
-        ms = headers.get("retry-after-ms")
-        if ms is not None:
-            try:
-                return float(ms) / 1000.0
-            except ValueError:
-                pass
-        ra = headers.get("retry-after")
-        if ra is None:
-            return None
-        ra = ra.strip()
-        try:
-            return float(ra)
-        except ValueError:
-            pass
-        try:
-            when = email.utils.parsedate_to_datetime(ra)
-        except (TypeError, ValueError, IndexError):
-            return None
-        if when is None:
-            return None
-        if when.tzinfo is None:
-            when = when.replace(tzinfo=timezone.utc)
-        now = time.time() if now is None else now
-        return when.timestamp() - now
+        return _retry.parse_retry_after(headers, now=now)
 
     def _calculate_retry_timeout(self, retries_done: int, headers: Optional[Mapping[str, str]] = None,
                                  *, rand: Optional[float] = None, now: Optional[float] = None) -> float:
         """Seconds to sleep before retry number `retries_done + 1`."""
-        retry_after = self._parse_retry_after(headers, now=now)
-        if retry_after is not None and 0 < retry_after <= C.MAX_RETRY_AFTER:
-            return retry_after
-        delay = min(C.INITIAL_RETRY_DELAY * (2.0 ** retries_done), C.MAX_RETRY_DELAY)
-        r = random.random() if rand is None else rand
-        return delay * (1.0 - C.RETRY_JITTER * r)
+        return _retry.retry_delay(retries_done, headers, rand=rand, now=now)
 
-    def _delay_after_error(self, server: _Server, retries_done: int) -> float:
-        """After a connection failure: go to another server at once if one is up, else back off."""
-        if self._other_server_available(server):
-            return 0.0
-        return self._calculate_retry_timeout(retries_done)
-
-    @staticmethod
-    def _connection_error(exc: Exception, request: httpx.Request, tries: int) -> APIConnectionError:
-        where = f"{request.method} {request.url}"
-        if isinstance(exc, httpx.TimeoutException):
-            return APITimeoutError(f"request timed out after {tries} tries ({where}): {exc!r}", request=request)
-        return APIConnectionError(f"connection failed after {tries} tries ({where}): {exc!r}", request=request)
-
-    @staticmethod
-    def _is_server_down(exc: Exception) -> bool:
-        """Connection-level failures that say the server is not there (vs. a slow answer)."""
-        return isinstance(exc, (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolError,
-                                httpx.ReadError, httpx.WriteError, httpx.NetworkError))
+    def _attempts(self, *, max_retries: Any = NOT_GIVEN, server: Optional[_Server] = None,
+                  raise_for_status: bool = True) -> _retry.Attempts:
+        """The retry/failover state of one call, which the send loop consults after every try."""
+        return _retry.Attempts(self, max_retries=None if isinstance(max_retries, NotGiven) else int(max_retries),
+                               server=server, raise_for_status=raise_for_status)
 
     # --- request building ---------------------------------------------------------------------------------------
     def _prepare_predict(self, images: Mapping[str, Any], calibration: Any, *, score_threshold, max_elements,
@@ -462,8 +408,6 @@ class BaseMapClient:
         doc.setdefault("status", "ok" if response.is_success else "unavailable")
         doc["http_status"] = response.status_code
         return doc
-
-    _make_status_error = staticmethod(make_status_error)
 
 
 __all__ = ["BaseMapClient", "NOT_GIVEN", "NotGiven", "encode_image", "sniff_image_type", "MapClientError"]

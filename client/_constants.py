@@ -19,7 +19,9 @@ RETRY_JITTER: float = 0.25
 MAX_RETRY_AFTER: float = 60.0
 
 # Statuses that are retried (the service answers 503 + Retry-After when its queue is full or it is not ready).
-# Every other status, 4xx and 5xx alike, is raised at once: a 500 is a bug, not congestion.
+# Every other status, 4xx and 5xx alike, is raised at once: a 500 is a bug, not congestion, and a 504 (the call's own
+# X-Request-Timeout-Ms passed while it was queued; GatewayTimeoutError) would meet the same backlog again. The
+# decision that uses these numbers is client/_retry.py.
 RETRY_STATUSES: frozenset[int] = frozenset({429, 503})
 
 # Failover: after a connection failure a server is skipped for SERVER_COOLDOWN seconds (doubling per consecutive

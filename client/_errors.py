@@ -13,10 +13,14 @@
         ├── UnprocessableEntityError    422
         ├── RateLimitError              429 (after retries)
         ├── InternalServerError         500 and other 5xx not listed here
+        │   └── GatewayTimeoutError     504 (not retried)
         └── ServiceUnavailableError     503 (after retries)
 
 `problem` is the server's RFC 9457 problem+json body as a dict (empty when the body was not JSON); `errors` its
 `errors` member (field-level validation errors) or an empty list.
+
+`GatewayTimeoutError` subclasses `InternalServerError` because a 504 raised `InternalServerError` before it had its
+own class: `except InternalServerError` keeps catching it. Which statuses are retried is `_retry.py`'s business.
 """
 
 from __future__ import annotations
@@ -95,6 +99,18 @@ class InternalServerError(APIStatusError):
     status_code = 500
 
 
+class GatewayTimeoutError(InternalServerError):
+    """504: the service's `deadline-exceeded` (the call's `X-Request-Timeout-Ms`, i.e. its per-try timeout, passed
+    while the request was queued, so it never reached the model), or a proxy in front of it that gave up waiting.
+
+    Raised at once, not retried, as 500 and 502 are: another try would send the same deadline into the same
+    backlog, and an overloaded service already answers 503 with `Retry-After` (which is retried) when it sees the
+    deadline cannot be met. Retry later or with a longer timeout. A subclass of `InternalServerError`, which 504
+    raised before this class existed."""
+
+    status_code = 504
+
+
 class ServiceUnavailableError(APIStatusError):
     status_code = 503
 
@@ -108,6 +124,7 @@ _BY_STATUS: dict[int, type[APIStatusError]] = {
     422: UnprocessableEntityError,
     429: RateLimitError,
     503: ServiceUnavailableError,
+    504: GatewayTimeoutError,
 }
 
 
@@ -144,6 +161,7 @@ __all__ = [
     "APITimeoutError",
     "AuthenticationError",
     "BadRequestError",
+    "GatewayTimeoutError",
     "InternalServerError",
     "InvalidInputError",
     "MapClientError",
