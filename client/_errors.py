@@ -30,6 +30,8 @@ from typing import Any, Optional
 
 import httpx
 
+from scalablemap.formats.problem import parse_problem, problem_errors
+
 
 class MapClientError(Exception):
     """Base class of every exception raised by scalablemap.client."""
@@ -66,8 +68,7 @@ class APIStatusError(MapClientError):
         self.response = response
         self.status_code = response.status_code
         self.problem: dict = dict(problem or {})
-        errs = self.problem.get("errors")
-        self.errors: list = list(errs) if isinstance(errs, list) else ([] if errs is None else [errs])
+        self.errors: list = problem_errors(self.problem)
         self.request_id: Optional[str] = response.headers.get("x-request-id") or self.problem.get("request_id")
 
 
@@ -133,13 +134,7 @@ def _parse_problem(response: httpx.Response) -> dict:
         body = response.content
     except httpx.ResponseNotRead:  # pragma: no cover - we always read
         return {}
-    if not body:
-        return {}
-    try:
-        doc: Any = json.loads(body)
-    except (ValueError, UnicodeDecodeError):
-        return {"detail": body[:500].decode("utf-8", "replace")}
-    return doc if isinstance(doc, dict) else {"detail": doc}
+    return parse_problem(body)
 
 
 def make_status_error(response: httpx.Response) -> APIStatusError:

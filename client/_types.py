@@ -4,27 +4,26 @@ Frame: every coordinate is in the nuScenes ego frame (x forward, y left, z up, m
 the ground); `MapPrediction.frame` carries the server's description of it. Closed elements (ped crossings,
 closed boundary rings) list their ring with the first point repeated at the end.
 
-Wire format (the service's GeoJSON profile, serving-notes §7): a FeatureCollection whose coordinates are ego
+Wire format (the service's GeoJSON profile, docs/service.md, "Response"): a FeatureCollection whose coordinates are ego
 metres, with the foreign members `frame`, `model` and `sample_id`; each Feature is a LineString (open element) or a
 Polygon (closed element, exterior ring only), with `properties` holding `category` (or `class`: a name or a
-class index), `score`, optional `query_id` and `closed`.
+class index), `score`, optional `query_id` and `closed`. Both directions go through
+`scalablemap.formats.geojson`, the profile's one owner.
 """
 
 from __future__ import annotations
 
 import copy
 import json
-import math
 import re
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from scalablemap.geometry import CLASSES, EGO_FRAME
+from scalablemap.formats import geojson as G
+from scalablemap.geometry import EGO_FRAME
 from scalablemap.schema import MapElement
-
-_KNOWN_PROPS = {"category", "class", "score", "query_id", "closed"}
 
 
 class PredictedElement(MapElement):
@@ -33,8 +32,8 @@ class PredictedElement(MapElement):
 
     model_config = ConfigDict(extra="ignore")
 
-    query_id: Optional[int] = None
-    id: Optional[Union[int, str]] = None  # the Feature's `id` (the service: rank, 0 = best score)
+    query_id: int | None = None
+    id: int | str | None = None  # the Feature's `id` (the service: rank, 0 = best score)
     properties: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -43,16 +42,16 @@ class ModelInfo(BaseModel):
 
     model_config = ConfigDict(extra="allow", protected_namespaces=())
 
-    name: Optional[str] = None
-    version: Optional[str] = None
-    preset: Optional[str] = None
-    checkpoint_sha256: Optional[str] = None
-    config_sha256: Optional[str] = None
-    classes: Optional[list[str]] = None
-    camera_order: Optional[list[str]] = None
-    frame: Optional[dict[str, Any]] = None
-    x_range: Optional[tuple[float, float]] = None
-    y_range: Optional[tuple[float, float]] = None
+    name: str | None = None
+    version: str | None = None
+    preset: str | None = None
+    checkpoint_sha256: str | None = None
+    config_sha256: str | None = None
+    classes: list[str] | None = None
+    camera_order: list[str] | None = None
+    frame: dict[str, Any] | None = None
+    x_range: tuple[float, float] | None = None
+    y_range: tuple[float, float] | None = None
 
 
 class MapPrediction(BaseModel):
@@ -62,36 +61,28 @@ class MapPrediction(BaseModel):
 
     elements: list[PredictedElement]
     frame: dict[str, Any] = Field(default_factory=lambda: dict(EGO_FRAME))
-    model: Optional[dict[str, Any]] = None
-    sample_id: Optional[str] = None
-    request_id: Optional[str] = None
-    server: Optional[str] = None
+    model: dict[str, Any] | None = None
+    sample_id: str | None = None
+    request_id: str | None = None
+    server: str | None = None
     timings: dict[str, float] = Field(default_factory=dict)
-    elapsed_ms: Optional[float] = None
+    elapsed_ms: float | None = None
     extra: dict[str, Any] = Field(default_factory=dict, repr=False)
 
     # --- construction ------------------------------------------------------------------------------------------
     @classmethod
-    def from_geojson(cls, doc: Union[dict, str, bytes], **fields) -> "MapPrediction":
+    def from_geojson(cls, doc: dict | str | bytes, **fields) -> MapPrediction:
         """Parse the service's FeatureCollection (dict or JSON text). Raises ValueError with the offending feature."""
         if isinstance(doc, (str, bytes, bytearray)):
             doc = json.loads(doc)
-        if not isinstance(doc, dict):
-            raise ValueError(f"prediction must be a JSON object, got {type(doc).__name__}")
-        if doc.get("type") != "FeatureCollection":
-            raise ValueError(f"prediction must be a GeoJSON FeatureCollection, got type={doc.get('type')!r}")
-        feats = doc.get("features")
-        if not isinstance(feats, list):
-            raise ValueError("FeatureCollection has no 'features' list")
-        elements = [_parse_feature(f, i) for i, f in enumerate(feats)]
-        frame = doc.get("frame")
-        if frame is not None and not isinstance(frame, dict):
-            raise ValueError("'frame' must be an object")
-        model = doc.get("model")
+        decoded = G.decode_feature_collection(doc)
+        elements = [PredictedElement(**e) for e in decoded.elements]
+        frame = decoded.frame
+        model = decoded.model
         if model is not None and not isinstance(model, dict):
             model = {"name": str(model)}
-        sid = doc.get("sample_id")
-        extra = {k: v for k, v in doc.items() if k not in ("type", "features", "frame", "model", "sample_id")}
+        sid = decoded.sample_id
+        extra = decoded.members
         return cls(
             elements=elements,
             frame=frame if frame is not None else dict(EGO_FRAME),
@@ -102,7 +93,7 @@ class MapPrediction(BaseModel):
         )
 
     @classmethod
-    def from_file(cls, path: Union[str, Path]) -> "MapPrediction":
+    def from_file(cls, path: str | Path) -> MapPrediction:
         p = Path(path)
         try:
             return cls.from_geojson(p.read_bytes())
@@ -111,15 +102,13 @@ class MapPrediction(BaseModel):
 
     # --- views -------------------------------------------------------------------------------------------------
     @property
-    def model_info(self) -> Optional[ModelInfo]:
+    def model_info(self) -> ModelInfo | None:
         return None if self.model is None else ModelInfo.model_validate(self.model)
 
-    def filter(self, score_threshold: float = 0.0, categories=None) -> "MapPrediction":
+    def filter(self, score_threshold: float = 0.0, categories=None) -> MapPrediction:
         """A copy keeping the elements with score >= score_threshold (and in `categories`, if given)."""
         keep = [
-            e
-            for e in self.elements
-            if e.score >= score_threshold and (categories is None or e.category in categories)
+            e for e in self.elements if e.score >= score_threshold and (categories is None or e.category in categories)
         ]
         return self.model_copy(update={"elements": keep})
 
@@ -134,10 +123,10 @@ class MapPrediction(BaseModel):
         doc["features"] = [_element_feature(e) for e in self.elements]
         return doc
 
-    def to_json(self, indent: Optional[int] = None) -> str:
+    def to_json(self, indent: int | None = None) -> str:
         return json.dumps(self.to_geojson(), indent=indent, allow_nan=False)
 
-    def render(self, path: Union[str, Path, None] = None, **kwargs) -> Optional[bytes]:
+    def render(self, path: str | Path | None = None, **kwargs) -> bytes | None:
         """BEV picture (see `scalablemap.client.render.render_bev`): PNG bytes, or None after saving to `path`."""
         from scalablemap.client.render import render_bev, to_png
 
@@ -148,89 +137,17 @@ class MapPrediction(BaseModel):
         return None
 
 
-def _category(props: dict, where: str) -> str:
-    cat = props.get("category", props.get("class", props.get("label")))
-    if isinstance(cat, bool):
-        raise ValueError(f"{where}: bad category {cat!r}")
-    if isinstance(cat, int):
-        if not 0 <= cat < len(CLASSES):
-            raise ValueError(f"{where}: class index {cat} out of range 0..{len(CLASSES) - 1}")
-        return CLASSES[cat]
-    if cat not in CLASSES:
-        raise ValueError(f"{where}: unknown category {cat!r}; expected one of {list(CLASSES)}")
-    return cat
-
-
-def _xy_list(coords: Any, where: str) -> list[tuple[float, float]]:
-    if not isinstance(coords, list) or len(coords) < 2:
-        raise ValueError(f"{where}: needs a list of at least 2 positions")
-    out = []
-    for j, p in enumerate(coords):
-        if not isinstance(p, (list, tuple)) or not 2 <= len(p) <= 3:
-            raise ValueError(f"{where}: position {j} must be [x, y] or [x, y, z]")
-        x, y = float(p[0]), float(p[1])
-        if not (math.isfinite(x) and math.isfinite(y)):
-            raise ValueError(f"{where}: position {j} is not finite")
-        out.append((x, y))
-    return out
-
-
-def _parse_feature(f: Any, i: int) -> PredictedElement:
-    where = f"features[{i}]"
-    if not isinstance(f, dict) or f.get("type") != "Feature":
-        raise ValueError(f"{where}: not a GeoJSON Feature")
-    props = f.get("properties") or {}
-    geom = f.get("geometry")
-    if not isinstance(props, dict) or not isinstance(geom, dict):
-        raise ValueError(f"{where}: needs 'geometry' and 'properties' objects")
-    gtype = geom.get("type")
-    coords = geom.get("coordinates")
-    if gtype == "LineString":
-        pts = _xy_list(coords, f"{where}.geometry")
-        closed = bool(props.get("closed", False))
-    elif gtype == "Polygon":
-        if not isinstance(coords, list) or not coords:
-            raise ValueError(f"{where}.geometry: Polygon without rings")
-        pts = _xy_list(coords[0], f"{where}.geometry ring 0")
-        closed = True
-    else:
-        raise ValueError(f"{where}: geometry type {gtype!r} is not LineString or Polygon")
-    if closed and pts[0] != pts[-1]:
-        pts.append(pts[0])
-    score = props.get("score", 1.0)
-    qid = props.get("query_id")
-    try:
-        return PredictedElement(
-            category=_category(props, where),
-            score=float(score),
-            points=pts,
-            closed=closed,
-            query_id=None if qid is None else int(qid),
-            id=f.get("id") if isinstance(f.get("id"), (int, str)) and not isinstance(f.get("id"), bool) else None,
-            properties={k: v for k, v in props.items() if k not in _KNOWN_PROPS},
-        )
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: {e}") from e
-
-
 def _element_feature(e: PredictedElement) -> dict:
-    pts = [[float(x), float(y)] for x, y in e.points]
-    if e.closed:
-        if pts[0] != pts[-1]:
-            pts.append(pts[0])
-        geom = ({"type": "Polygon", "coordinates": [pts]} if len(pts) >= 4
-                else {"type": "LineString", "coordinates": pts})
-    else:
-        geom = {"type": "LineString", "coordinates": pts}
-    props: dict[str, Any] = dict(e.properties)
-    props.update({"category": e.category, "score": float(e.score), "closed": bool(e.closed)})
-    if e.query_id is not None:
-        props["query_id"] = int(e.query_id)
-    feat: dict[str, Any] = {"type": "Feature"}
-    if e.id is not None:
-        feat["id"] = e.id
-    feat.update({"geometry": geom, "properties": props})
-    return feat
+    """One element as the profile's Feature (positions as given, `properties.closed` kept for a round trip)."""
+    el = {
+        "category": e.category,
+        "score": e.score,
+        "points": e.points,
+        "closed": e.closed,
+        "query_id": e.query_id,
+        "properties": e.properties,
+    }
+    return G.encode_feature(el, id=e.id, closed_property=True)
 
 
 # --- timing headers ------------------------------------------------------------------------------------------

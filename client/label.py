@@ -30,15 +30,17 @@ import sys
 import time
 import unicodedata
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Optional, Sequence, TextIO
+from typing import TextIO
 
 from scalablemap.client import _constants as C
 from scalablemap.client._async import AsyncMapClient
 from scalablemap.client._errors import APIStatusError, MapClientError
-from scalablemap.client._manifest import count_manifest_lines, iter_manifest_lines, resolve_image_paths
+from scalablemap.client._manifest import resolve_image_paths
+from scalablemap.formats.manifest import ManifestError, count_manifest_lines, iter_manifest_lines
 
 INDEX_NAME = "index.jsonl"
 FAILURES_NAME = "failures.jsonl"
@@ -48,8 +50,16 @@ _TMP_RE = re.compile(r"^\..+\.tmp$")
 
 # --- file names ----------------------------------------------------------------------------------------------------
 _SAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
-_WINDOWS_RESERVED = {"CON", "PRN", "AUX", "NUL", "CONIN$", "CONOUT$",
-                     *(f"COM{i}" for i in range(10)), *(f"LPT{i}" for i in range(10))}
+_WINDOWS_RESERVED = {
+    "CON",
+    "PRN",
+    "AUX",
+    "NUL",
+    "CONIN$",
+    "CONOUT$",
+    *(f"COM{i}" for i in range(10)),
+    *(f"LPT{i}" for i in range(10)),
+}
 _MAX_STEM = 120
 _HASH_SEP = "~"  # never produced by the sanitiser, so a name with it always carries a hash
 
@@ -176,7 +186,7 @@ class LabelUsageError(Exception):
 
 
 # --- progress ------------------------------------------------------------------------------------------------------
-def _fmt_eta(seconds: Optional[float]) -> str:
+def _fmt_eta(seconds: float | None) -> str:
     if seconds is None or seconds != seconds or seconds == float("inf"):
         return "--:--"
     s = int(seconds)
@@ -186,8 +196,9 @@ def _fmt_eta(seconds: Optional[float]) -> str:
 class Progress:
     """A plain-text progress bar on stderr: samples/s (over this run's labelled samples) and ETA."""
 
-    def __init__(self, total: Optional[int], stream: TextIO = sys.stderr, *, enabled: bool = True,
-                 interval: Optional[float] = None):
+    def __init__(
+        self, total: int | None, stream: TextIO = sys.stderr, *, enabled: bool = True, interval: float | None = None
+    ):
         self.total = total
         self.stream = stream
         self.enabled = enabled
@@ -217,8 +228,7 @@ class Progress:
             head = f"[{bar}] {seen}/{self.total} {frac * 100:5.1f}%"
         else:
             head, eta = f"{seen}", "--:--"
-        return (f"{head}  {rate:6.2f} samples/s  ETA {eta}  "
-                f"ok {c['ok']}  skipped {c['skipped']}  failed {c['failed']}")
+        return f"{head}  {rate:6.2f} samples/s  ETA {eta}  ok {c['ok']}  skipped {c['skipped']}  failed {c['failed']}"
 
     def maybe_draw(self, force: bool = False) -> None:
         if not self.enabled:
@@ -285,11 +295,13 @@ class _Job:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
 def _reason(exc: BaseException) -> dict:
     doc = {"error": type(exc).__name__, "reason": str(exc)}
+    if isinstance(exc, ManifestError) and exc.field:
+        doc["field"] = exc.field
     if isinstance(exc, APIStatusError):
         doc["status"] = exc.status_code
         if exc.errors:
@@ -303,14 +315,14 @@ async def label_manifest(
     out_dir: Path,
     *,
     concurrency: int = 8,
-    api_key: Optional[str] = None,
+    api_key: str | None = None,
     retries: int = C.DEFAULT_MAX_RETRIES,
-    timeout: Optional[float] = C.DEFAULT_TIMEOUT,
-    score_threshold: Optional[float] = None,
-    max_elements: Optional[int] = None,
-    progress: Optional[Progress] = None,
-    client: Optional[AsyncMapClient] = None,
-    stop: Optional[asyncio.Event] = None,
+    timeout: float | None = C.DEFAULT_TIMEOUT,
+    score_threshold: float | None = None,
+    max_elements: int | None = None,
+    progress: Progress | None = None,
+    client: AsyncMapClient | None = None,
+    stop: asyncio.Event | None = None,
 ) -> LabelSummary:
     """Label every sample of `manifest` into `out_dir` (see the module docstring). `client` overrides the one
     built from `servers` (tests pass a transport this way); setting `stop` ends the run after the in-flight
@@ -346,7 +358,7 @@ async def label_manifest(
             if progress is not None:
                 progress.add(what)
 
-        def fail(line_no: int, sample_id: Optional[str], exc: BaseException) -> None:
+        def fail(line_no: int, sample_id: str | None, exc: BaseException) -> None:
             failures.write({"sample_id": sample_id, "line": line_no, **_reason(exc), "time": _now()})
             count("failed")
 
@@ -364,8 +376,17 @@ async def label_manifest(
                 path = output_path(out_dir, sid)
                 if path.exists():
                     if sid not in indexed:  # written just before a crash, index line lost
-                        index.write({"sample_id": sid, "file": path.name, "status": "ok", "server": None,
-                                     "ms": None, "recovered": True, "time": _now()})
+                        index.write(
+                            {
+                                "sample_id": sid,
+                                "file": path.name,
+                                "status": "ok",
+                                "server": None,
+                                "ms": None,
+                                "recovered": True,
+                                "time": _now(),
+                            }
+                        )
                         indexed.add(sid)
                         summary.recovered += 1
                     count("skipped")
@@ -374,8 +395,9 @@ async def label_manifest(
                     count("skipped")
                     continue
                 in_flight.add(sid)
-                await queue.put(_Job(ml.line_no, sid, path, resolve_image_paths(sample, manifest),
-                                     sample.calibration()))
+                await queue.put(
+                    _Job(ml.line_no, sid, path, resolve_image_paths(sample, manifest), sample.calibration())
+                )
 
         async def work() -> None:
             while True:
@@ -395,17 +417,32 @@ async def label_manifest(
         async def handle(job: _Job) -> None:
             t = time.perf_counter()
             try:
-                pred = await client.predict(job.images, job.calibration, sample_id=job.sample_id,
-                                            score_threshold=score_threshold, max_elements=max_elements)
+                pred = await client.predict(
+                    job.images,
+                    job.calibration,
+                    sample_id=job.sample_id,
+                    score_threshold=score_threshold,
+                    max_elements=max_elements,
+                )
                 data = json.dumps(pred.to_geojson(), ensure_ascii=False, allow_nan=False).encode("utf-8")
                 await asyncio.to_thread(write_atomic, job.path, data)
-            except Exception as e:  # noqa: BLE001 - a failed sample is logged and must not stop the run
+            except Exception as e:
                 fail(job.line_no, job.sample_id, e)
                 return
             ms = round((time.perf_counter() - t) * 1000.0, 1)
-            index.write({"sample_id": job.sample_id, "file": job.path.name, "status": "ok", "server": pred.server,
-                         "ms": ms, "request_id": pred.request_id, "elements": len(pred.elements),
-                         "line": job.line_no, "time": _now()})
+            index.write(
+                {
+                    "sample_id": job.sample_id,
+                    "file": job.path.name,
+                    "status": "ok",
+                    "server": pred.server,
+                    "ms": ms,
+                    "request_id": pred.request_id,
+                    "elements": len(pred.elements),
+                    "line": job.line_no,
+                    "time": _now(),
+                }
+            )
             indexed.add(job.sample_id)
             summary.by_server[pred.server] += 1
             count("ok")
@@ -437,17 +474,30 @@ async def label_manifest(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Label a dataset manifest through one or more ScalableMap servers: one GeoJSON per sample (ego frame: "
-        "x forward, y left, z up, metres) written atomically, an index.jsonl, a failures.jsonl; resumable.")
+        "x forward, y left, z up, metres) written atomically, an index.jsonl, a failures.jsonl; resumable."
+    )
     parser.add_argument("--manifest", required=True, type=Path, help="manifest.jsonl (ground truth is ignored)")
-    parser.add_argument("--server", required=True, action="append", metavar="URL",
-                        help="server base URL; repeat for several (round robin with failover)")
+    parser.add_argument(
+        "--server",
+        required=True,
+        action="append",
+        metavar="URL",
+        help="server base URL; repeat for several (round robin with failover)",
+    )
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     parser.add_argument("--concurrency", type=int, default=8, help="requests in flight (default 8)")
-    parser.add_argument("--api-key", default=os.environ.get("SCALABLEMAP_API_KEY"),
-                        help="sent as 'Authorization: Bearer K' (default $SCALABLEMAP_API_KEY)")
+    parser.add_argument(
+        "--api-key",
+        default=os.environ.get("SCALABLEMAP_API_KEY"),
+        help="sent as 'Authorization: Bearer K' (default $SCALABLEMAP_API_KEY)",
+    )
     parser.add_argument("--retries", type=int, default=5, help="retries per sample after the first try (default 5)")
-    parser.add_argument("--timeout", type=float, default=C.DEFAULT_TIMEOUT,
-                        help=f"per-try timeout in seconds (default {C.DEFAULT_TIMEOUT:g})")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=C.DEFAULT_TIMEOUT,
+        help=f"per-try timeout in seconds (default {C.DEFAULT_TIMEOUT:g})",
+    )
     parser.add_argument("--score-threshold", type=float, default=None, help="server-side score filter")
     parser.add_argument("--max-elements", type=int, default=None, help="server-side cap on elements per sample")
     parser.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
@@ -469,9 +519,18 @@ def main(args: argparse.Namespace) -> int:
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, _on_signal, stop, loop, sig)
         return await label_manifest(
-            args.manifest, args.server, args.out, concurrency=args.concurrency, api_key=args.api_key,
-            retries=args.retries, timeout=args.timeout, score_threshold=args.score_threshold,
-            max_elements=args.max_elements, progress=progress, stop=stop)
+            args.manifest,
+            args.server,
+            args.out,
+            concurrency=args.concurrency,
+            api_key=args.api_key,
+            retries=args.retries,
+            timeout=args.timeout,
+            score_threshold=args.score_threshold,
+            max_elements=args.max_elements,
+            progress=progress,
+            stop=stop,
+        )
 
     try:
         summary = asyncio.run(run())
@@ -487,10 +546,22 @@ def _on_signal(stop: asyncio.Event, loop: asyncio.AbstractEventLoop, sig: int) -
     cleaned up by the next run)."""
     if stop.is_set():
         os._exit(130)
-    print(f"\nscalablemap label: {signal.Signals(sig).name}: finishing the samples in flight "
-          "(again to abort)", file=sys.stderr)
+    print(
+        f"\nscalablemap label: {signal.Signals(sig).name}: finishing the samples in flight (again to abort)",
+        file=sys.stderr,
+    )
     stop.set()
 
 
-__all__ = ["LabelSummary", "Progress", "add_arguments", "label_manifest", "load_index", "main", "output_path",
-           "remove_temp_files", "safe_name", "write_atomic"]
+__all__ = [
+    "LabelSummary",
+    "Progress",
+    "add_arguments",
+    "label_manifest",
+    "load_index",
+    "main",
+    "output_path",
+    "remove_temp_files",
+    "safe_name",
+    "write_atomic",
+]

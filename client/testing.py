@@ -3,8 +3,10 @@
 For tests of code that calls the service (your labeling pipeline, the client's own tests): it validates a
 `POST /v1/predict` like the service does (six JPEG/PNG image parts named by camera plus the `calibration` JSON part,
 checked with `scalablemap.schema.Calibration`), and answers a deterministic fake map in the ego frame (x forward,
-y left, metres): two dividers, two boundaries and a ped crossing whose positions depend on the sample id. Errors
-are problem+json. `GET /healthz`, `/readyz`, `/v1/model` answer as the service does.
+y left, metres): two dividers, two boundaries and a ped crossing whose positions depend on the sample id. The
+answer is encoded by the service's encoder (`scalablemap.formats.geojson`) and errors are problem+json in the
+service's shape, `errors: [{field, message}]` (`scalablemap.formats.problem`). `GET /healthz`, `/readyz`,
+`/v1/model` answer as the service does.
 
     with StandInServer(delay=0.01) as srv:
         MapClient(srv.url).predict(images, calibration)
@@ -23,22 +25,31 @@ import json
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Optional
+from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
 from PIL import Image
 from pydantic import ValidationError
 
-from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
+from scalablemap.formats import geojson as G
+from scalablemap.formats.manifest import write_manifest_lines
+from scalablemap.formats.problem import PROBLEM_MEDIA_TYPE, field_error, problem_document, pydantic_errors
+from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.schema import Calibration
 
-MODEL_INFO = {"name": "stand-in", "version": "0.0", "preset": "none", "checkpoint_sha256": "0" * 64,
-              "config_sha256": "stand-in", "x_range": [-60.0, 60.0], "y_range": [-15.0, 15.0]}
+MODEL_INFO = {
+    "name": "stand-in",
+    "version": "0.0",
+    "preset": "none",
+    "checkpoint_sha256": "0" * 64,
+    "config_sha256": "stand-in",
+    "x_range": [-60.0, 60.0],
+    "y_range": [-15.0, 15.0],
+}
 
 
-def fake_prediction(sample_id: Optional[str], score_threshold: float = 0.0,
-                    max_elements: Optional[int] = None) -> dict:
-    """The stand-in's deterministic answer for a sample id (a FeatureCollection in ego metres)."""
+def _fake_elements(sample_id: str | None) -> list[dict]:
+    """The stand-in's deterministic elements for a sample id, best first (ego metres)."""
     h = int(hashlib.sha256((sample_id or "").encode()).hexdigest()[:8], 16)
     off = (h % 100) / 100.0  # 0 .. 0.99 m lateral offset
     xc = 8.0 + (h >> 8) % 20  # crossing 8..27 m ahead
@@ -50,25 +61,28 @@ def fake_prediction(sample_id: Optional[str], score_threshold: float = 0.0,
         ("ped_crossing", 0.72, [[xc, -5.0], [xc, 5.0], [xc + 4.0, 5.0], [xc + 4.0, -5.0], [xc, -5.0]], True),
         ("divider", 0.12, [[30.0, -9.0], [45.0, -9.5]], False),
     ]
-    feats = []
-    for q, (cat, score, pts, closed) in enumerate(elems):
-        if score < score_threshold:
-            continue
-        geom = {"type": "Polygon", "coordinates": [pts]} if closed else {"type": "LineString", "coordinates": pts}
-        feats.append({"type": "Feature", "geometry": geom,
-                      "properties": {"category": cat, "score": score, "query_id": q, "closed": closed}})
+    return [
+        {"category": cat, "score": score, "points": pts, "closed": closed, "query_id": q}
+        for q, (cat, score, pts, closed) in enumerate(elems)
+    ]
+
+
+def fake_prediction(sample_id: str | None, score_threshold: float = 0.0, max_elements: int | None = None) -> dict:
+    """The stand-in's deterministic answer for a sample id: the service's FeatureCollection (same profile, same
+    encoder, `scalablemap.formats.geojson`) in ego metres."""
+    elems = [e for e in _fake_elements(sample_id) if e["score"] >= score_threshold]
     if max_elements is not None:
-        feats = feats[:max_elements]
-    return {"type": "FeatureCollection", "frame": dict(EGO_FRAME), "model": dict(MODEL_INFO),
-            "sample_id": sample_id, "features": feats}
+        elems = elems[:max_elements]
+    return G.feature_collection(elems, model_info=dict(MODEL_INFO), sample_id=sample_id)
 
 
-def _parse_multipart(content_type: str, body: bytes) -> dict[str, tuple[Optional[str], bytes]]:
+def _parse_multipart(content_type: str, body: bytes) -> dict[str, tuple[str | None, bytes]]:
     msg = email.parser.BytesParser(policy=email.policy.HTTP).parsebytes(
-        b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body)
+        b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body
+    )
     if not msg.is_multipart():
         raise ValueError("body is not multipart/form-data")
-    parts: dict[str, tuple[Optional[str], bytes]] = {}
+    parts: dict[str, tuple[str | None, bytes]] = {}
     for part in msg.iter_parts():
         name = part.get_param("name", header="content-disposition")
         if not name:
@@ -80,13 +94,13 @@ def _parse_multipart(content_type: str, body: bytes) -> dict[str, tuple[Optional
 
 
 class _Handler(BaseHTTPRequestHandler):
-    server: "_HTTPServer"
+    server: _HTTPServer
     protocol_version = "HTTP/1.1"
 
     def log_message(self, *args) -> None:  # quiet
         pass
 
-    def _send(self, status: int, doc: dict, *, ctype: str = "application/json", headers: Optional[dict] = None):
+    def _send(self, status: int, doc: dict, *, ctype: str = "application/json", headers: dict | None = None):
         body = json.dumps(doc).encode()
         self.send_response(status)
         self.send_header("Content-Type", ctype)
@@ -99,13 +113,14 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(body)
 
-    def _problem(self, status: int, title: str, detail: str, errors=None, headers=None):
-        doc = {"type": "about:blank", "title": title, "status": status, "detail": detail}
-        if errors is not None:
-            doc["errors"] = errors
-        self._send(status, doc, ctype="application/problem+json", headers=headers)
+    def _problem(self, status: int, slug: str, detail: str, errors=None, headers=None):
+        """A problem+json answer in the service's shape (`scalablemap.formats.problem`)."""
+        doc = problem_document(
+            status, slug, detail, urlsplit(self.path).path, errors, request_id=self.headers.get("X-Request-Id")
+        )
+        self._send(status, doc, ctype=PROBLEM_MEDIA_TYPE, headers=headers)
 
-    def do_GET(self) -> None:  # noqa: N802
+    def do_GET(self) -> None:
         st = self.server.state
         st.record(self)
         path = urlsplit(self.path).path
@@ -115,57 +130,81 @@ class _Handler(BaseHTTPRequestHandler):
             if st.ready:
                 self._send(200, {"status": "ready"})
             else:
-                self._problem(503, "Service Unavailable", "model not loaded", headers={"Retry-After": "1"})
+                self._problem(
+                    503, "not-ready", "the model is not ready: model not loaded", headers={"Retry-After": "1"}
+                )
         elif path == "/v1/model":
             self._send(200, dict(MODEL_INFO))
         else:
-            self._problem(404, "Not Found", f"no route {path}")
+            self._problem(404, "not-found", f"no route {path}")
 
-    def do_POST(self) -> None:  # noqa: N802
+    def do_POST(self) -> None:
         st = self.server.state
         st.record(self)
         url = urlsplit(self.path)
         length = int(self.headers.get("Content-Length") or 0)
         body = self.rfile.read(length)
         if url.path != "/v1/predict":
-            return self._problem(404, "Not Found", f"no route {url.path}")
+            return self._problem(404, "not-found", f"no route {url.path}")
         if st.api_key is not None and self.headers.get("Authorization") != f"Bearer {st.api_key}":
-            return self._problem(401, "Unauthorized", "missing or wrong API key")
+            return self._problem(
+                401,
+                "unauthorized",
+                "a valid API key is required (Authorization: Bearer <key>)",
+                [field_error("header.Authorization", "missing or invalid bearer token")],
+                headers={"WWW-Authenticate": 'Bearer realm="scalablemap"'},
+            )
         forced = st.next_forced_status()
         if forced is not None:
-            return self._problem(forced, "Injected", "injected failure", headers={"Retry-After": "0.01"})
+            return self._problem(forced, "injected", "injected failure", headers={"Retry-After": "0.01"})
         ctype = self.headers.get("Content-Type", "")
         if not ctype.startswith("multipart/form-data"):
-            return self._problem(415, "Unsupported Media Type", "send multipart/form-data")
+            return self._problem(
+                415,
+                "unsupported-media-type",
+                "Content-Type must be multipart/form-data",
+                [field_error("header.Content-Type", "expected multipart/form-data")],
+            )
         try:
             parts = _parse_multipart(ctype, body)
         except ValueError as e:
-            return self._problem(400, "Bad Request", str(e))
-        errors = []
-        missing = [c for c in CAMERA_ORDER if c not in parts]
-        unknown = sorted(set(parts) - set(CAMERA_ORDER) - {"calibration"})
-        if missing or unknown:
-            errors.append({"loc": ["body"], "msg": f"missing parts {missing}, unknown parts {unknown}"})
+            return self._problem(
+                400, "malformed-multipart", f"malformed multipart body: {e}", [field_error("body", str(e))]
+            )
+        errors = [field_error(c, "missing image part") for c in CAMERA_ORDER if c not in parts]
+        if "calibration" not in parts:
+            errors.append(field_error("calibration", "missing calibration part (JSON)"))
+        errors += [
+            field_error(n, f"unknown part; expected {', '.join(CAMERA_ORDER)} and calibration")
+            for n in sorted(set(parts) - set(CAMERA_ORDER) - {"calibration"})
+        ]
+        if errors:
+            return self._problem(
+                422, "invalid-parts", "the request's parts are not exactly the six cameras and the calibration", errors
+            )
         for cam in CAMERA_ORDER:
-            data = parts.get(cam, (None, b""))[1]
-            if cam in parts and not (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n"):
-                errors.append({"loc": ["body", cam], "msg": "not a JPEG or PNG image"})
-            elif cam in parts:
-                try:
-                    with Image.open(io.BytesIO(data)) as im:
-                        im.load()
-                except (OSError, ValueError) as e:
-                    errors.append({"loc": ["body", cam], "msg": f"undecodable image: {e}"})
-        sample_id = None
+            data = parts[cam][1]
+            if not (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n"):
+                errors.append(field_error(cam, "not a JPEG or PNG image"))
+                continue
+            try:
+                with Image.open(io.BytesIO(data)) as im:
+                    im.load()
+            except (OSError, ValueError) as e:
+                errors.append(field_error(cam, f"corrupt or unsupported image data: {e}"))
+        if errors:
+            return self._problem(422, "invalid-image", f"{errors[0]['field']} could not be decoded", errors)
         try:
             calib = Calibration.model_validate_json(parts["calibration"][1])
-            sample_id = calib.sample_id
-        except KeyError:
-            errors.append({"loc": ["body", "calibration"], "msg": "missing"})
         except ValidationError as e:
-            errors.append({"loc": ["body", "calibration"], "msg": str(e)})
-        if errors:
-            return self._problem(422, "Unprocessable Entity", "invalid request", errors=errors)
+            errs = pydantic_errors(e.errors(include_url=False, include_input=False), prefix="calibration")
+            return self._problem(
+                422,
+                "invalid-calibration",
+                "calibration failed validation: " + "; ".join(f"{x['field']}: {x['message']}" for x in errs[:5]),
+                errs,
+            )
+        sample_id = calib.sample_id
         q = parse_qs(url.query)
         thr = float(q.get("score_threshold", ["0"])[0])
         mx = int(q["max_elements"][0]) if "max_elements" in q else None
@@ -179,7 +218,7 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 class _State:
-    def __init__(self, delay: float, api_key: Optional[str], ready: bool):
+    def __init__(self, delay: float, api_key: str | None, ready: bool):
         self.delay = delay
         self.api_key = api_key
         self.ready = ready
@@ -190,10 +229,15 @@ class _State:
 
     def record(self, handler: BaseHTTPRequestHandler) -> None:
         with self._lock:
-            self.requests.append({"method": handler.command, "path": handler.path,
-                                  "headers": {k.lower(): v for k, v in handler.headers.items()}})
+            self.requests.append(
+                {
+                    "method": handler.command,
+                    "path": handler.path,
+                    "headers": {k.lower(): v for k, v in handler.headers.items()},
+                }
+            )
 
-    def next_forced_status(self) -> Optional[int]:
+    def next_forced_status(self) -> int | None:
         with self._lock:
             return self.forced.pop(0) if self.forced else None
 
@@ -242,10 +286,10 @@ class StandInServer:
     """A stand-in service on 127.0.0.1 in a background thread. `fail_next(503, 503)` injects statuses;
     `.requests` records what arrived; `stop()` closes the socket (connections are then refused)."""
 
-    def __init__(self, port: int = 0, *, delay: float = 0.0, api_key: Optional[str] = None, ready: bool = True):
+    def __init__(self, port: int = 0, *, delay: float = 0.0, api_key: str | None = None, ready: bool = True):
         self._httpd = _HTTPServer(("127.0.0.1", port), _Handler)
         self._httpd.state = _State(delay, api_key, ready)
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
 
     @property
     def state(self) -> _State:
@@ -264,9 +308,8 @@ class StandInServer:
         with self.state._lock:
             self.state.forced.extend(statuses)
 
-    def start(self) -> "StandInServer":
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
-                                        daemon=True)
+    def start(self) -> StandInServer:
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
         self._thread.start()
         return self
 
@@ -278,20 +321,19 @@ class StandInServer:
         if self._thread is not None:
             self._thread.join(timeout=5)
 
-    def __enter__(self) -> "StandInServer":
+    def __enter__(self) -> StandInServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()
 
 
-def write_synthetic_manifest(folder, n: int, *, image_size: tuple[int, int] = (64, 36), ids=None,
-                             with_vectors: bool = True) -> "Path":
+def write_synthetic_manifest(
+    folder, n: int, *, image_size: tuple[int, int] = (64, 36), ids=None, with_vectors: bool = True
+) -> Path:
     """A small dataset folder for tests: `manifest.jsonl` with `n` samples (ids `ids` or sample-0000, ...) that
     share six tiny JPEGs under `images/`, the nuScenes n015 rig rescaled to `image_size`, and (optionally) GT
     vectors near the stand-in's answer. Returns the manifest path."""
-    from pathlib import Path
-
     import numpy as np
     from PIL import Image
 
@@ -314,22 +356,28 @@ def write_synthetic_manifest(folder, n: int, *, image_size: tuple[int, int] = (6
         K = [[K[0][0] * s[0], 0.0, K[0][2] * s[0]], [0.0, K[1][1] * s[1], K[1][2] * s[1]], [0.0, 0.0, 1.0]]
         cams[cam] = {"intrinsics": K, "sensor2ego": rig["cameras"][cam]["sensor2ego"]}
     ids = list(ids) if ids is not None else [f"sample-{i:04d}" for i in range(n)]
-    path = root / "manifest.jsonl"
-    with path.open("w", encoding="utf-8") as f:
+
+    def lines():
         for sid in ids[:n]:
             line = {"sample_id": sid, "images": images, "cameras": cams}
             if with_vectors:
-                gt = fake_prediction(sid)["features"][:5]
                 line["vectors"] = [
-                    {"category": ft["properties"]["category"],
-                     "points": [[x + 0.3, y - 0.2] for x, y in (ft["geometry"]["coordinates"][0]
-                                if ft["geometry"]["type"] == "Polygon" else ft["geometry"]["coordinates"])],
-                     "closed": ft["properties"]["closed"]} for ft in gt]
-            f.write(json.dumps(line) + "\n")
+                    {
+                        "category": e["category"],
+                        "points": [[x + 0.3, y - 0.2] for x, y in e["points"]],
+                        "closed": e["closed"],
+                    }
+                    for e in _fake_elements(sid)[:5]
+                ]
+            yield line
+
+    path = root / "manifest.jsonl"
+    with path.open("w", encoding="utf-8") as f:
+        write_manifest_lines(f, lines())
     return path
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="stand-in ScalableMap service (fake predictions, same wire format)")
     p.add_argument("--port", type=int, default=8123)
     p.add_argument("--delay", type=float, default=0.0, help="seconds per prediction")

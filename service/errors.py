@@ -4,39 +4,29 @@ Body: {type, title, status, detail, instance, request_id, errors: [{field, messa
 offending input: a multipart part (`CAM_FRONT`, `calibration`), a path inside the calibration JSON
 (`calibration.cameras.CAM_BACK.intrinsics`), a query parameter (`query.score_threshold`), a header
 (`header.X-Request-Timeout-Ms`) or `body`.
+The shape is owned by `scalablemap.formats.problem`; this module adds the FastAPI handlers and responses.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Iterable, Optional
+from collections.abc import Iterable
 
-import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
+from scalablemap.formats.problem import (
+    PROBLEM_MEDIA_TYPE,
+    PROBLEM_TYPE_BASE,
+    field_error,
+    problem_bytes,
+    pydantic_errors,
+    title_for,
+)
+
 log = logging.getLogger("scalablemap.service")
-
-PROBLEM_TYPE_BASE = "https://scalablemap.dev/problems/"
-PROBLEM_MEDIA_TYPE = "application/problem+json"
-
-_TITLES = {
-    400: "Bad Request",
-    401: "Unauthorized",
-    403: "Forbidden",
-    404: "Not Found",
-    405: "Method Not Allowed",
-    406: "Not Acceptable",
-    408: "Request Timeout",
-    413: "Content Too Large",
-    415: "Unsupported Media Type",
-    422: "Unprocessable Content",
-    500: "Internal Server Error",
-    503: "Service Unavailable",
-    504: "Gateway Timeout",
-}
 
 
 class ProblemError(Exception):
@@ -47,21 +37,17 @@ class ProblemError(Exception):
         status: int,
         slug: str,
         detail: str,
-        errors: Optional[Iterable[dict]] = None,
-        headers: Optional[dict] = None,
-        title: Optional[str] = None,
+        errors: Iterable[dict] | None = None,
+        headers: dict | None = None,
+        title: str | None = None,
     ):
         self.status = status
         self.slug = slug
         self.detail = detail
         self.errors = list(errors or [])
         self.headers = dict(headers or {})
-        self.title = title or _TITLES.get(status, "Error")
+        self.title = title or title_for(status)
         super().__init__(detail)
-
-
-def field_error(field: str, message: str) -> dict:
-    return {"field": field, "message": message}
 
 
 def problem_body(
@@ -69,31 +55,21 @@ def problem_body(
     slug: str,
     detail: str,
     instance: str = "",
-    errors: Optional[list] = None,
-    title: Optional[str] = None,
-    request_id: Optional[str] = None,
+    errors: list | None = None,
+    title: str | None = None,
+    request_id: str | None = None,
 ) -> bytes:
-    body = {
-        "type": PROBLEM_TYPE_BASE + slug,
-        "title": title or _TITLES.get(status, "Error"),
-        "status": status,
-        "detail": detail,
-        "instance": instance,
-    }
-    if request_id:
-        body["request_id"] = request_id
-    body["errors"] = errors or []
-    return orjson.dumps(body)
+    return problem_bytes(status, slug, detail, instance, errors, title, request_id)
 
 
 def problem_response(
     status: int,
     slug: str,
     detail: str,
-    request: Optional[Request] = None,
-    errors: Optional[list] = None,
-    headers: Optional[dict] = None,
-    title: Optional[str] = None,
+    request: Request | None = None,
+    errors: list | None = None,
+    headers: dict | None = None,
+    title: str | None = None,
 ) -> Response:
     instance = request.url.path if request is not None else ""
     rid = getattr(request.state, "request_id", None) if request is not None else None
@@ -103,28 +79,6 @@ def problem_response(
         media_type=PROBLEM_MEDIA_TYPE,
         headers=headers,
     )
-
-
-def _loc_to_field(loc) -> str:
-    parts = [str(p) for p in loc]
-    if parts and parts[0] in ("query", "header", "path", "cookie"):
-        return ".".join(parts)
-    if parts and parts[0] == "body":
-        return ".".join(parts) if len(parts) > 1 else "body"
-    return ".".join(parts) or "request"
-
-
-def pydantic_errors(errors, prefix: str = "") -> list[dict]:
-    """pydantic / FastAPI error dicts -> [{field, message}] with dotted field paths."""
-    out = []
-    for e in errors:
-        loc = list(e.get("loc", ()))
-        field = _loc_to_field(loc) if not prefix else ".".join([prefix] + [str(p) for p in loc])
-        msg = str(e.get("msg", "invalid value"))
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, ") :]
-        out.append(field_error(field, msg))
-    return out
 
 
 def install_handlers(app: FastAPI) -> None:
@@ -141,9 +95,7 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
         slug = {404: "not-found", 405: "method-not-allowed"}.get(exc.status_code, "http-error")
-        return problem_response(
-            exc.status_code, slug, str(exc.detail), request, headers=getattr(exc, "headers", None)
-        )
+        return problem_response(exc.status_code, slug, str(exc.detail), request, headers=getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
     async def _unhandled(request: Request, exc: Exception):  # pragma: no cover - defensive
@@ -153,6 +105,7 @@ def install_handlers(app: FastAPI) -> None:
 
 __all__ = [
     "PROBLEM_MEDIA_TYPE",
+    "PROBLEM_TYPE_BASE",
     "ProblemError",
     "field_error",
     "install_handlers",

@@ -29,17 +29,50 @@ from scalablemap.client.label import (
 )
 from scalablemap.client.testing import StandInServer, write_synthetic_manifest
 
-TRICKY = ["../../etc/passwd", "/abs/path", "a/b", "a\\b", "..", ".", "...", "", "CON", "con.txt", "nul", "LPT1.x",
-          "x\x00y", "tab\there", "new\nline", " lead", "trail. ", "-rf", ".hidden", "a~b", "Scene-1", "scene-1",
-          "ünïcødé", "日本", "a" * 600, "a" * 599 + "b", "ok_name-1.2", "a_b", "a/b/", "C:\\x", "~"]
+TRICKY = [
+    "../../etc/passwd",
+    "/abs/path",
+    "a/b",
+    "a\\b",
+    "..",
+    ".",
+    "...",
+    "",
+    "CON",
+    "con.txt",
+    "nul",
+    "LPT1.x",
+    "x\x00y",
+    "tab\there",
+    "new\nline",
+    " lead",
+    "trail. ",
+    "-rf",
+    ".hidden",
+    "a~b",
+    "Scene-1",
+    "scene-1",
+    "ünïcødé",
+    "日本",
+    "a" * 600,
+    "a" * 599 + "b",
+    "ok_name-1.2",
+    "a_b",
+    "a/b/",
+    "C:\\x",
+    "~",
+]
 
 
 # --- names ---------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("sid, expected", [
-    ("scene-0001_ab12", "scene-0001_ab12"),               # unchanged: no hash
-    ("4f1c9e0a2b7d", "4f1c9e0a2b7d"),
-    ("n015-2018-07-24.frame_07", "n015-2018-07-24.frame_07"),
-])
+@pytest.mark.parametrize(
+    "sid, expected",
+    [
+        ("scene-0001_ab12", "scene-0001_ab12"),  # unchanged: no hash
+        ("4f1c9e0a2b7d", "4f1c9e0a2b7d"),
+        ("n015-2018-07-24.frame_07", "n015-2018-07-24.frame_07"),
+    ],
+)
 def test_safe_name_keeps_clean_ids(sid, expected):
     assert safe_name(sid) == expected
 
@@ -166,7 +199,9 @@ def test_failures_are_logged_and_do_not_stop_the_run(tmp_path):
     f0 = next(f for f in fails if f["sample_id"] == "s0")
     assert f0["status"] == 422 and f0["error"] == "UnprocessableEntityError"
     assert "missing.jpg" in next(f for f in fails if f["sample_id"] == "s2")["reason"]
-    assert any("not valid JSON" in f["reason"] for f in fails)
+    assert any("invalid JSON" in f["reason"] for f in fails)
+    bad = next(f for f in fails if f["sample_id"] == "bad-line")  # the manifest's error names line and field
+    assert bad["line"] == 5 and bad["field"] and f"line 5, field {bad['field']}" in bad["reason"]
     assert all("line" in f for f in fails)
     # the rerun only retries what failed (the two bad lines stay bad)
     with StandInServer() as srv:
@@ -218,8 +253,21 @@ def test_progress_line():
 
 
 def test_cli_usage_errors(tmp_path, capsys):
-    assert cli_main(["label", "--manifest", str(tmp_path / "nope.jsonl"), "--server", "http://127.0.0.1:9",
-                     "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert (
+        cli_main(
+            [
+                "label",
+                "--manifest",
+                str(tmp_path / "nope.jsonl"),
+                "--server",
+                "http://127.0.0.1:9",
+                "--out",
+                str(tmp_path / "o"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "does not exist" in capsys.readouterr().err
     m = write_synthetic_manifest(tmp_path / "ds", 1)
     assert cli_main(["label", "--manifest", str(m), "--server", "ftp://x", "--out", str(tmp_path / "o")]) == 2
@@ -233,8 +281,20 @@ def test_cli_label_and_exit_status(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 0 and "labelled 5" in err and "samples/s" in err
     # a dead server: everything fails after retries, exit 1
-    rc = cli_main(["label", "--manifest", str(write_synthetic_manifest(tmp_path / "ds2", 2, ids=["x", "y"])),
-                   "--server", "http://127.0.0.1:9", "--out", str(out), "--retries", "0", "--quiet"])
+    rc = cli_main(
+        [
+            "label",
+            "--manifest",
+            str(write_synthetic_manifest(tmp_path / "ds2", 2, ids=["x", "y"])),
+            "--server",
+            "http://127.0.0.1:9",
+            "--out",
+            str(out),
+            "--retries",
+            "0",
+            "--quiet",
+        ]
+    )
     assert rc == 1
 
 
@@ -242,8 +302,19 @@ def test_sigkill_midway_then_rerun_exactly_once(tmp_path):
     ids = [f"k{i:03d}" for i in range(60)]
     m = write_synthetic_manifest(tmp_path / "ds", len(ids), ids=ids)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "scalablemap.cli", "label", "--manifest", str(m), "--out", str(out),
-           "--concurrency", "4", "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "scalablemap.cli",
+        "label",
+        "--manifest",
+        str(m),
+        "--out",
+        str(out),
+        "--concurrency",
+        "4",
+        "--quiet",
+    ]
     with StandInServer(delay=0.03) as a, StandInServer(delay=0.03) as b:
         servers = ["--server", a.url, "--server", b.url]
         proc = subprocess.Popen(cmd + servers, stderr=subprocess.PIPE)
@@ -272,8 +343,19 @@ def test_sigterm_finishes_in_flight_then_exits_1(tmp_path):
     ids = [f"t{i:03d}" for i in range(40)]
     m = write_synthetic_manifest(tmp_path / "ds", len(ids), ids=ids)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "scalablemap.cli", "label", "--manifest", str(m), "--out", str(out),
-           "--concurrency", "3", "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "scalablemap.cli",
+        "label",
+        "--manifest",
+        str(m),
+        "--out",
+        str(out),
+        "--concurrency",
+        "3",
+        "--quiet",
+    ]
     with StandInServer(delay=0.05) as srv:
         proc = subprocess.Popen(cmd + ["--server", srv.url], stderr=subprocess.PIPE, text=True)
         idx = out / INDEX_NAME

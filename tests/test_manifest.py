@@ -47,13 +47,13 @@ def test_error_names_line_and_field(tmp_path):
         list(read_manifest(path))
     assert e.value.line_no == 3
     assert e.value.field.startswith("cameras.CAM_BACK.intrinsics")
-    assert "manifest.jsonl:3" in str(e.value)
+    assert "manifest.jsonl line 3, field cameras.CAM_BACK.intrinsics" in str(e.value)
 
 
 def test_invalid_json_and_duplicates(tmp_path):
     path = tmp_path / "manifest.jsonl"
     path.write_text(json.dumps(_sample("a")) + "\n{not json\n")
-    with pytest.raises(ManifestError, match=r"manifest.jsonl:2: invalid JSON"):
+    with pytest.raises(ManifestError, match=r"manifest.jsonl line 2: invalid JSON"):
         list(read_manifest(path))
     path.write_text(json.dumps(_sample("a")) + "\n" + json.dumps(_sample("a")) + "\n")
     with pytest.raises(ManifestError, match="duplicate sample_id") as e:
@@ -63,7 +63,10 @@ def test_invalid_json_and_duplicates(tmp_path):
 
 def test_bad_vector_field_path(tmp_path):
     s = _sample()
-    s["vectors"] = [{"category": "divider", "points": [[0, 0], [1, 1]]}, {"category": "lane", "points": [[0, 0], [1, 1]]}]
+    s["vectors"] = [
+        {"category": "divider", "points": [[0, 0], [1, 1]]},
+        {"category": "lane", "points": [[0, 0], [1, 1]]},
+    ]
     path = tmp_path / "manifest.jsonl"
     path.write_text(json.dumps(s) + "\n")
     with pytest.raises(ManifestError) as e:

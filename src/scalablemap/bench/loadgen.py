@@ -45,11 +45,13 @@ def build_multipart(images: dict[str, bytes], calibration: dict) -> tuple[bytes,
 
 def load_sample(sample_dir: str) -> tuple[dict[str, bytes], dict]:
     """Read the first sample of a dataset folder: (camera -> JPEG bytes, calibration dict)."""
+    from scalablemap.formats.manifest import read_manifest
+
     root = Path(sample_dir)
-    line = (root / "manifest.jsonl").read_text().splitlines()[0]
-    s = json.loads(line)
-    images = {cam: (root / rel).read_bytes() for cam, rel in s["images"].items()}
-    calib = {"cameras": s["cameras"], "sample_id": s["sample_id"]}
+    _, sample = next(read_manifest(root / "manifest.jsonl"))
+    images = {cam: (root / rel).read_bytes() for cam, rel in sample.images.items()}
+    doc = sample.model_dump(mode="json")
+    calib = {"cameras": doc["cameras"], "sample_id": doc["sample_id"]}
     return images, calib
 
 

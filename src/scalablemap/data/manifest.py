@@ -1,5 +1,9 @@
 """Dataset manifest (`manifest.jsonl`), `dataset.json` and the drivable-area PNG convention (torch-free).
 
+The manifest's reader and writer are `scalablemap.formats.manifest` (re-exported here: `read_manifest`,
+`write_manifest`, `parse_manifest_line`, `sample_to_json`, `ManifestError`); this module adds `dataset.json`,
+the drivable PNG and the image / mask paths of a sample.
+
 A dataset folder holds `manifest.jsonl` (one `scalablemap.schema.ManifestSample` JSON object per line, paths
 relative to the folder), an optional `dataset.json` ({"x_range", "y_range", "range", "frame", "generator", ...})
 and the image / mask files. All coordinates are in the nuScenes ego frame (x forward, y left, z up, metres,
@@ -14,106 +18,26 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
-from pydantic import ValidationError
 
-from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
+from scalablemap.formats.manifest import (
+    MANIFEST_NAME,
+    ManifestError,
+    parse_manifest_line,
+    read_manifest,
+    sample_to_json,
+    write_manifest,
+)
+from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME, cell_centres
 from scalablemap.schema import ManifestSample
 
-MANIFEST_NAME = "manifest.jsonl"
 DATASET_INFO_NAME = "dataset.json"
 
 RANGES = {
     "long": {"x_range": (-60.0, 60.0), "y_range": (-15.0, 15.0)},
     "regular": {"x_range": (-30.0, 30.0), "y_range": (-15.0, 15.0)},
 }
-
-
-class ManifestError(ValueError):
-    """A malformed manifest line or dataset file; the message names the file, line and field."""
-
-    def __init__(self, path, line_no: int | None, field: str | None, message: str):
-        self.path = str(path)
-        self.line_no = line_no
-        self.field = field
-        where = self.path if line_no is None else f"{self.path}:{line_no}"
-        what = f" field '{field}'" if field else ""
-        super().__init__(f"{where}:{what} {message}")
-
-
-def _loc_to_str(loc) -> str:
-    parts = []
-    for p in loc:
-        if isinstance(p, int):
-            parts.append(f"[{p}]")
-        else:
-            parts.append(("." if parts else "") + str(p))
-    return "".join(parts)
-
-
-def parse_manifest_line(text: str, path="<string>", line_no: int = 1) -> ManifestSample:
-    """Parse one manifest line; raises ManifestError naming path, line and the offending field."""
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ManifestError(path, line_no, None, f"invalid JSON ({e.msg} at column {e.colno})") from None
-    if not isinstance(obj, dict):
-        raise ManifestError(path, line_no, None, f"expected a JSON object, got {type(obj).__name__}")
-    try:
-        return ManifestSample.model_validate(obj)
-    except ValidationError as e:
-        err = e.errors()[0]
-        field = _loc_to_str(err.get("loc", ())) or None
-        more = f" (and {len(e.errors()) - 1} more error(s))" if len(e.errors()) > 1 else ""
-        raise ManifestError(path, line_no, field, f"{err.get('msg', 'invalid value')}{more}") from None
-
-
-def read_manifest(path) -> Iterator[tuple[int, ManifestSample]]:
-    """Stream (line_no, ManifestSample) from a manifest.jsonl (or a dataset folder holding one).
-
-    Blank lines are skipped; line numbers are 1-based. Duplicate sample ids raise ManifestError.
-    """
-    path = Path(path)
-    if path.is_dir():
-        path = path / MANIFEST_NAME
-    if not path.is_file():
-        raise ManifestError(path, None, None, "manifest file not found")
-    seen: dict[str, int] = {}
-    with path.open("r", encoding="utf-8") as f:
-        for line_no, line in enumerate(f, start=1):
-            if not line.strip():
-                continue
-            sample = parse_manifest_line(line, path, line_no)
-            if sample.sample_id in seen:
-                raise ManifestError(
-                    path, line_no, "sample_id", f"duplicate sample_id {sample.sample_id!r} (first on line {seen[sample.sample_id]})"
-                )
-            seen[sample.sample_id] = line_no
-            yield line_no, sample
-
-
-def sample_to_json(sample) -> str:
-    """One compact JSON line for a ManifestSample or a dict (validated)."""
-    if not isinstance(sample, ManifestSample):
-        sample = ManifestSample.model_validate(sample)
-    return sample.model_dump_json(exclude_none=True)
-
-
-def write_manifest(path, samples: Iterable) -> int:
-    """Write ManifestSamples (or dicts) to a manifest.jsonl; returns the number of lines written."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / MANIFEST_NAME
-    n = 0
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("w", encoding="utf-8") as f:
-        for s in samples:
-            f.write(sample_to_json(s) + "\n")
-            n += 1
-    tmp.replace(path)
-    return n
 
 
 def _check_range(v, path, name):
@@ -146,6 +70,19 @@ def load_dataset_info(root) -> dict | None:
     return info
 
 
+def dataset_range(root) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """(x_range, y_range) that a dataset folder's `dataset.json` names, or None when there is no dataset.json or
+    it names no range (neither `range` nor `x_range` / `y_range`); validated as `load_dataset_info` does."""
+    path = Path(root) / DATASET_INFO_NAME
+    if not path.is_file():
+        return None
+    info = load_dataset_info(root)
+    raw = json.loads(path.read_text(encoding="utf-8"))
+    if not any(k in raw for k in ("range", "x_range", "y_range")):
+        return None
+    return info["x_range"], info["y_range"]
+
+
 def write_dataset_info(root, x_range, y_range, range_name: str, generator: str, **extra) -> Path:
     """Write `dataset.json` (frame = the ego frame description)."""
     info = {
@@ -167,8 +104,8 @@ def _resize_nearest(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     h, w = a.shape
     if (h, w) == (H, W):
         return a
-    rows = np.minimum(((np.arange(H) + 0.5) * h / H).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(W) + 0.5) * w / W).astype(np.int64), w - 1)
+    rows = np.minimum(cell_centres(H, 0, h).astype(np.int64), h - 1)  # the source cell under each centre
+    cols = np.minimum(cell_centres(W, 0, w).astype(np.int64), w - 1)
     return a[rows[:, None], cols[None, :]]
 
 
@@ -224,6 +161,7 @@ __all__ = [
     "RANGES",
     "ManifestError",
     "bev_to_drivable_png",
+    "dataset_range",
     "drivable_png_to_bev",
     "load_dataset_info",
     "parse_manifest_line",

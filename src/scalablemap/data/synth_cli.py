@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from scalablemap.data.manifest import RANGES, sample_to_json, write_dataset_info
+from scalablemap.data.manifest import RANGES, write_dataset_info
+from scalablemap.formats.manifest import MANIFEST_NAME, sample_to_json
 from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
 
 log = logging.getLogger("scalablemap.synth")
@@ -42,10 +43,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="output dataset folder")
     p.add_argument("--samples", type=int, default=100, help="number of samples (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed; sample i depends only on (seed, i)")
-    p.add_argument("--range", choices=sorted(RANGES), default="long", help="GT range: long (x +-60 m) or regular (+-30 m)")
+    p.add_argument(
+        "--range", choices=sorted(RANGES), default="long", help="GT range: long (x +-60 m) or regular (+-30 m)"
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--preview", action="store_true", help="also write PNG previews with the GT projected")
-    p.add_argument("--image-size", type=_parse_size, default=(1600, 900), help="camera image size WxH (default 1600x900)")
+    p.add_argument(
+        "--image-size", type=_parse_size, default=(1600, 900), help="camera image size WxH (default 1600x900)"
+    )
     p.add_argument("--jitter", action="store_true", help="small per-sample calibration perturbations")
     p.add_argument("--start", type=int, default=0, help="first sample index (to extend a dataset)")
 
@@ -127,7 +132,7 @@ def _write_sample(job) -> str:
 
 def _commit_manifest(out: Path, tmp: Path, start: int) -> None:
     """Move the written lines into manifest.jsonl (appended when extending a dataset with --start > 0)."""
-    manifest = out / "manifest.jsonl"
+    manifest = out / MANIFEST_NAME
     if start > 0 and manifest.exists():
         with manifest.open("a", encoding="utf-8") as f:
             f.write(tmp.read_text(encoding="utf-8"))
@@ -136,8 +141,17 @@ def _commit_manifest(out: Path, tmp: Path, start: int) -> None:
         tmp.replace(manifest)
 
 
-def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers: int = 1, preview: bool = False,
-             image_size=(1600, 900), jitter: bool = False, start: int = 0) -> dict:
+def generate(
+    out,
+    samples: int,
+    seed: int = 0,
+    range_name: str = "long",
+    workers: int = 1,
+    preview: bool = False,
+    image_size=(1600, 900),
+    jitter: bool = False,
+    start: int = 0,
+) -> dict:
     """Write a synthetic dataset; returns {"samples", "seconds", "rate"} (samples per second)."""
     out = Path(out)
     for cam in CAMERA_ORDER:
@@ -146,15 +160,23 @@ def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers
     if preview:
         (out / "preview").mkdir(parents=True, exist_ok=True)
     r = RANGES[range_name]
-    write_dataset_info(out, r["x_range"], r["y_range"], range_name, "scalablemap.synth", seed=seed,
-                       image_size=list(image_size), jitter=jitter)
+    write_dataset_info(
+        out,
+        r["x_range"],
+        r["y_range"],
+        range_name,
+        "scalablemap.synth",
+        seed=seed,
+        image_size=list(image_size),
+        jitter=jitter,
+    )
     jobs = [(str(out), seed, i, tuple(image_size), jitter, range_name, preview) for i in range(start, start + samples)]
     t0 = time.perf_counter()
-    tmp = out / "manifest.jsonl.tmp"
+    tmp = out / (MANIFEST_NAME + ".tmp")
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     done = 0
     try:
-        with tmp.open("w", encoding="utf-8") as f, (ctx.Pool(workers) if workers > 1 else nullcontext()) as pool:
+        with tmp.open("w", encoding="utf-8") as f, ctx.Pool(workers) if workers > 1 else nullcontext() as pool:
             # imap keeps the order, so the written part is always a contiguous run of samples
             lines = pool.imap(_work, jobs, chunksize=1) if pool is not None else map(_work, jobs)
             for line in lines:
@@ -166,7 +188,7 @@ def generate(out, samples: int, seed: int = 0, range_name: str = "long", workers
         # Keep the samples already written (they are complete) and say how to go on after the failing one.
         if done:
             _commit_manifest(out, tmp, start)
-            kept = f"the {done} samples before it ({start}..{start + done - 1}) are in {out / 'manifest.jsonl'}"
+            kept = f"the {done} samples before it ({start}..{start + done - 1}) are in {out / MANIFEST_NAME}"
         else:
             tmp.unlink(missing_ok=True)
             kept = "no sample of this run was added to the manifest"
@@ -184,14 +206,27 @@ def main(args) -> int:
         log.error("--samples must be >= 1")
         return 2
     try:
-        stats = generate(args.out, args.samples, args.seed, args.range, max(1, args.workers), args.preview,
-                         args.image_size, args.jitter, args.start)
+        stats = generate(
+            args.out,
+            args.samples,
+            args.seed,
+            args.range,
+            max(1, args.workers),
+            args.preview,
+            args.image_size,
+            args.jitter,
+            args.start,
+        )
     except SynthError as e:
         log.error("synth: %s", e)
         return 1
     log.info(
         "wrote %d samples to %s in %.1f s (%.2f samples/s); frame: %s (%s)",
-        stats["samples"], args.out, stats["seconds"], stats["rate"], EGO_FRAME["description"],
+        stats["samples"],
+        args.out,
+        stats["seconds"],
+        stats["rate"],
+        EGO_FRAME["description"],
         "x forward, y left, z up, metres",
     )
     return 0

@@ -16,12 +16,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from scalablemap.data.manifest import RANGES as _DATASET_RANGES
+from scalablemap.data.manifest import dataset_range
+from scalablemap.formats.manifest import ManifestError, manifest_path, read_manifest
 from scalablemap.geometry import CLASSES, EGO_FRAME
 
-RANGES = {
-    "long": ((-60.0, 60.0), (-15.0, 15.0)),
-    "regular": ((-30.0, 30.0), (-15.0, 15.0)),
-}
+RANGES = {name: (r["x_range"], r["y_range"]) for name, r in _DATASET_RANGES.items()}
 
 
 class EvalError(RuntimeError):
@@ -33,69 +33,18 @@ class EvalError(RuntimeError):
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _manifest_samples(root: Path):
-    """(line_no, ManifestSample) of DIR/manifest.jsonl, through scalablemap.data.manifest when available."""
-    try:
-        from scalablemap.data.manifest import read_manifest
-    except ImportError:  # the data package is optional here: parse the lines ourselves
-        return _read_manifest_fallback(root / "manifest.jsonl")
-    return read_manifest(root)
-
-
-def _read_manifest_fallback(path: Path):
-    from pydantic import ValidationError
-
-    from scalablemap.schema import ManifestSample
-
-    if not path.is_file():
-        raise EvalError(f"{path}: manifest file not found")
-    with path.open("r", encoding="utf-8") as fh:
-        for line_no, text in enumerate(fh, start=1):
-            if not text.strip():
-                continue
-            try:
-                yield line_no, ManifestSample.model_validate_json(text)
-            except ValidationError as e:
-                err = e.errors()[0]
-                field = ".".join(str(p) for p in err.get("loc", ()))
-                raise EvalError(f"{path}:{line_no}: {field}: {err.get('msg', 'invalid value')}") from None
-
-
 def load_ground_truth(root) -> dict[str, list[dict]]:
-    """sample_id -> GT elements ({category, points, closed}) from a dataset folder's manifest."""
-    root = Path(root)
+    """sample_id -> GT elements ({category, points, closed}) from a dataset folder's manifest (ManifestError names
+    the line and field of a bad sample, a repeated id, or a sample without `vectors`)."""
+    path = manifest_path(root)
     gts: dict[str, list[dict]] = {}
-    for line_no, s in _manifest_samples(root):
+    for line_no, s in read_manifest(path):
         if s.vectors is None:
-            raise EvalError(f"{root / 'manifest.jsonl'}:{line_no}: vectors: sample {s.sample_id!r} has no GT vectors")
-        if s.sample_id in gts:
-            raise EvalError(f"{root / 'manifest.jsonl'}:{line_no}: sample_id: duplicate {s.sample_id!r}")
+            raise ManifestError(path, line_no, "vectors", f"sample {s.sample_id!r} has no GT vectors", s.sample_id)
         gts[s.sample_id] = [{"category": v.category, "points": v.points, "closed": v.closed} for v in s.vectors]
     if not gts:
-        raise EvalError(f"{root / 'manifest.jsonl'}: no samples")
+        raise ManifestError(path, None, None, "no samples")
     return gts
-
-
-def _dataset_range(root: Path):
-    path = root / "dataset.json"
-    if not path.is_file():
-        return None
-    try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise EvalError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
-    if not isinstance(info, dict):
-        raise EvalError(f"{path}: expected a JSON object")
-    if "x_range" not in info and "y_range" not in info:
-        name = info.get("range")
-        return RANGES[name] if name in RANGES else None
-    out = []
-    for key in ("x_range", "y_range"):
-        v = info.get(key, RANGES["long"][0 if key == "x_range" else 1])
-        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(c, (int, float)) for c in v) and v[0] < v[1]):
-            raise EvalError(f"{path}: {key}: must be [min, max] with min < max, got {v!r}")
-        out.append((float(v[0]), float(v[1])))
-    return tuple(out)
 
 
 def parse_range(text: str):
@@ -116,7 +65,7 @@ def resolve_range(args, root: Path, cfg=None):
     if getattr(args, "range", None):
         xr, yr = parse_range(args.range)
         return xr, yr, "--range"
-    ds = _dataset_range(root)
+    ds = dataset_range(root)
     if ds is not None:
         return ds[0], ds[1], "dataset.json"
     if cfg is not None:
@@ -255,8 +204,7 @@ def run(args) -> dict:
         unknown = [sid for sid in preds if sid not in gts]
         if unknown:
             raise EvalError(
-                f"{args.predictions}: {len(unknown)} sample id(s) not in {root / 'manifest.jsonl'}, "
-                f"e.g. {unknown[0]!r}"
+                f"{args.predictions}: {len(unknown)} sample id(s) not in {root / 'manifest.jsonl'}, e.g. {unknown[0]!r}"
             )
     x_range, y_range, source = resolve_range(args, root, cfg)
     result = evaluate(gts, preds, x_range=x_range, y_range=y_range)

@@ -1,0 +1,310 @@
+"""The service's GeoJSON profile, `scalablemap-ego/1`: the one encoder and decoder (numpy only).
+
+Profile (RFC 7946 syntax, NOT WGS 84): a FeatureCollection whose positions are [x, y] in the nuScenes ego frame,
+metres (x forward, y left), rounded to `decimals` by the service (3 = millimetres) so identical predictions
+serialise to identical bytes.
+- open elements -> LineString, vertices in the element's order (its direction);
+- closed elements -> Polygon with one ring, first position repeated last, wound counter-clockwise (the RFC 7946
+  exterior rule, in the right-handed x-forward/y-left plane); a closed element of fewer than three distinct
+  points stays a LineString;
+- properties: `category` (decoders also take `class`: a name or a class index), `score` in [0, 1], `query_id`;
+  `closed: true` marks a closed LineString; any other property is kept by the decoder;
+- `id` = rank (0 = best score);
+- foreign members: `profile`, `frame` (EGO_FRAME), `model`, `sample_id`; with an ego pose also `global_frame` and
+  `global_features` (the same features in the request's global frame, [x, y, z] metres, via the ego pose; still
+  not WGS 84: the project has no geodetic encoding). The service appends `timing` last unless asked not to.
+
+Decoding reads `features` only (ego metres); a Polygon contributes its exterior ring (holes are ignored), a z is
+dropped, a closed element's first point is repeated at its end. Every error is a `GeoJSONError` naming the field,
+e.g. `features[2].properties.score: score must be in [0, 1], got 1.5`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from scalablemap.geometry import CLASSES, EGO_FRAME, ego_to_global, orient_ring
+
+GEOJSON_PROFILE = "scalablemap-ego/1"
+EGO_FRAME_NAME = "ego"
+KNOWN_PROPERTIES = frozenset({"category", "class", "score", "query_id", "closed"})
+_TOP_MEMBERS = ("type", "features", "frame", "model", "sample_id")
+
+
+class GeoJSONError(ValueError):
+    """A document that does not follow the profile; `field` is the path of the offending member
+    (`features[2].geometry.coordinates[0]`, or "" for the whole document), `message` the problem."""
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        self.message = message
+        super().__init__(f"{field}: {message}" if field else message)
+
+
+# --- encoding ------------------------------------------------------------------------------------------------------
+def encode_geometry(points, closed: bool, decimals: int | None = None) -> dict:
+    """One element's points (P, 2) or (P, 3) -> a LineString or (closed, >= 4 positions) a counter-clockwise
+    Polygon ring. `decimals`: round the positions (None keeps them)."""
+    p = np.asarray(points, dtype=np.float64)
+    if decimals is not None:
+        p = np.round(p, decimals)
+    p = p + 0.0  # turns -0.0 into 0.0
+    if closed:
+        if not np.array_equal(p[0], p[-1]):
+            p = np.concatenate([p, p[:1]], axis=0)
+        if len(p) >= 4:
+            return {"type": "Polygon", "coordinates": [orient_ring(p, clockwise=False).tolist()]}
+    return {"type": "LineString", "coordinates": p.tolist()}
+
+
+def encode_feature(
+    element: Mapping,
+    *,
+    id: Any | None = None,
+    decimals: int | None = None,
+    score_decimals: int | None = None,
+    closed_property: bool = False,
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> dict:
+    """One element {"category", "score", "points", "closed", optional "query_id" and "properties" (kept, first)}
+    -> a Feature. `closed_property` adds `properties.closed` (so a closed LineString says so); `transform` maps
+    the (P, 2) points first (e.g. into the global frame)."""
+    pts = np.asarray(element["points"], dtype=np.float64)
+    if transform is not None:
+        pts = transform(pts)
+    closed = bool(element.get("closed", False))
+    props: dict[str, Any] = dict(element.get("properties") or {})
+    score = float(element["score"])
+    props["category"] = element["category"]
+    props["score"] = score if score_decimals is None else round(score, score_decimals)
+    if element.get("query_id") is not None:
+        props["query_id"] = int(element["query_id"])
+    if closed_property:
+        props["closed"] = closed
+    feat: dict[str, Any] = {"type": "Feature"}
+    if id is not None:
+        feat["id"] = id
+    feat["geometry"] = encode_geometry(pts, closed, decimals)
+    feat["properties"] = props
+    return feat
+
+
+def encode_features(
+    elements: Iterable[Mapping], *, decimals: int | None = 3, transform=None, closed_property: bool = False
+) -> list[dict]:
+    """Elements, best first -> Features with `id` = rank and the score rounded to 6 decimals."""
+    return [
+        encode_feature(
+            el, id=rank, decimals=decimals, score_decimals=6, closed_property=closed_property, transform=transform
+        )
+        for rank, el in enumerate(elements)
+    ]
+
+
+def global_frame(ego_pose) -> dict:
+    """The `global_frame` member for an ego pose (`scalablemap.schema.Pose`, ego -> global)."""
+    return {
+        "name": "global",
+        "description": "the client's global (map) frame, via the request's ego_pose (ego -> global); "
+        "positions [x, y, z] metres; ego points lie on the ground (ego z = 0)",
+        "units": "metres",
+        "ego_pose": {"translation": list(ego_pose.translation), "rotation": list(ego_pose.rotation)},
+    }
+
+
+def feature_collection(
+    elements: list,
+    *,
+    model_info: dict | None,
+    sample_id: str | None = None,
+    ego_pose=None,
+    decimals: int | None = 3,
+    closed_property: bool = False,
+) -> dict:
+    """The profile's FeatureCollection of post-processed elements ({"category", "score", "points" (P, 2) ego
+    metres, "closed", "query_id"}, best first). `model_info` is copied into `model`; an `ego_pose` adds
+    `global_frame` and `global_features`."""
+    doc = {
+        "type": "FeatureCollection",
+        "profile": GEOJSON_PROFILE,
+        "frame": EGO_FRAME,
+        "model": model_info,
+        "sample_id": sample_id,
+        "features": encode_features(elements, decimals=decimals, closed_property=closed_property),
+    }
+    if ego_pose is not None:
+        t, q = ego_pose.translation, ego_pose.rotation
+        doc["global_frame"] = global_frame(ego_pose)
+        doc["global_features"] = encode_features(
+            elements, decimals=decimals, closed_property=closed_property, transform=lambda p: ego_to_global(p, t, q)
+        )
+    return doc
+
+
+def dumps(doc: dict) -> bytes:
+    """Deterministic bytes (orjson, insertion-ordered keys), as the service sends them."""
+    import orjson  # the serve extra; the client and the stand-in use the stdlib json module
+
+    return orjson.dumps(doc)
+
+
+# --- decoding: value rules (shared with the evaluation's elements form) ---------------------------------------------
+def positions(value: Any, field: str, min_points: int = 2) -> list[list[float]]:
+    """A list of at least `min_points` positions [x, y] or [x, y, z] of finite numbers -> [[x, y], ...]."""
+    if not isinstance(value, list) or len(value) < min_points:
+        raise GeoJSONError(field, f"expected a list of at least {min_points} [x, y] positions")
+    out = []
+    for i, p in enumerate(value):
+        if not isinstance(p, (list, tuple)) or len(p) not in (2, 3):
+            raise GeoJSONError(f"{field}[{i}]", "expected a position [x, y] or [x, y, z]")
+        xy = []
+        for c in p[:2]:
+            if isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c):
+                raise GeoJSONError(f"{field}[{i}]", f"coordinates must be finite numbers, got {p!r}")
+            xy.append(float(c))
+        out.append(xy)
+    return out
+
+
+def category(value: Any, field: str) -> str:
+    """A class name of `CLASSES`, or its index."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        if not 0 <= value < len(CLASSES):
+            raise GeoJSONError(field, f"class index {value} out of range 0..{len(CLASSES) - 1}")
+        return CLASSES[value]
+    if not isinstance(value, str) or value not in CLASSES:
+        raise GeoJSONError(field, f"unknown category {value!r}; expected one of {list(CLASSES)}")
+    return value
+
+
+def score(value: Any, field: str) -> float:
+    """A finite number in [0, 1]."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise GeoJSONError(field, f"score must be a finite number, got {value!r}")
+    if not 0.0 <= value <= 1.0:
+        raise GeoJSONError(field, f"score must be in [0, 1], got {value!r}")
+    return float(value)
+
+
+def closed_flag(value: Any, field: str) -> bool:
+    if not isinstance(value, bool):
+        raise GeoJSONError(field, f"closed must be true or false, got {value!r}")
+    return value
+
+
+def close_ring(points: list[list[float]]) -> list[list[float]]:
+    """The project's convention: a closed element repeats its first point at the end."""
+    return points if points[0] == points[-1] else [*points, list(points[0])]
+
+
+# --- decoding: documents -------------------------------------------------------------------------------------------
+@dataclass
+class DecodedCollection:
+    """A decoded FeatureCollection: the elements (dicts {"category", "score", "points" [[x, y], ...] ego metres,
+    "closed", "query_id", "id", "properties" (the other properties)}, in document order), the `frame`, `model` and
+    `sample_id` members as sent, and every other top-level member (`profile`, `global_frame`, ...) in order."""
+
+    elements: list[dict]
+    frame: dict | None = None
+    model: Any = None
+    sample_id: Any = None
+    members: dict = field(default_factory=dict)
+
+
+def decode_feature(feat: Any, index: int) -> dict:
+    """One Feature of `features` -> an element dict (see DecodedCollection); errors name `features[index]...`."""
+    f = f"features[{index}]"
+    if not isinstance(feat, dict):
+        raise GeoJSONError(f, "expected a Feature object")
+    if "type" in feat and feat["type"] != "Feature":
+        raise GeoJSONError(f"{f}.type", f"expected 'Feature', got {feat['type']!r}")
+    geom, props = feat.get("geometry"), feat.get("properties")
+    if props is None:
+        props = {}
+    if not isinstance(geom, dict):
+        raise GeoJSONError(f"{f}.geometry", "expected a geometry object")
+    if not isinstance(props, dict):
+        raise GeoJSONError(f"{f}.properties", "expected an object with category and score")
+    gtype, coords = geom.get("type"), geom.get("coordinates")
+    if gtype == "LineString":
+        pts = positions(coords, f"{f}.geometry.coordinates")
+        closed = closed_flag(props.get("closed", False), f"{f}.properties.closed")
+    elif gtype == "Polygon":
+        if not isinstance(coords, list) or not coords:
+            raise GeoJSONError(f"{f}.geometry.coordinates", "expected a list of rings")
+        pts = positions(coords[0], f"{f}.geometry.coordinates[0]", min_points=4)
+        if pts[0] != pts[-1]:
+            raise GeoJSONError(f"{f}.geometry.coordinates[0]", "a Polygon ring must end at its first position")
+        closed = True
+    else:
+        raise GeoJSONError(f"{f}.geometry.type", f"expected LineString or Polygon, got {gtype!r}")
+    if closed:
+        pts = close_ring(pts)
+    cat_key = "category" if "category" in props else "class"
+    if cat_key not in props:
+        raise GeoJSONError(f"{f}.properties.category", "missing")
+    if "score" not in props:
+        raise GeoJSONError(f"{f}.properties.score", "missing")
+    qid = props.get("query_id")
+    if qid is not None and (isinstance(qid, bool) or not isinstance(qid, int)):
+        raise GeoJSONError(f"{f}.properties.query_id", f"expected an integer, got {qid!r}")
+    fid = feat.get("id")
+    return {
+        "category": category(props[cat_key], f"{f}.properties.{cat_key}"),
+        "score": score(props["score"], f"{f}.properties.score"),
+        "points": pts,
+        "closed": closed,
+        "query_id": qid,
+        "id": fid if isinstance(fid, (int, str)) and not isinstance(fid, bool) else None,
+        "properties": {k: v for k, v in props.items() if k not in KNOWN_PROPERTIES},
+    }
+
+
+def decode_feature_collection(doc: Any) -> DecodedCollection:
+    """A profile FeatureCollection (a parsed JSON object) -> DecodedCollection. `type` may be left out; a `frame`
+    must be the ego frame. Raises GeoJSONError naming the field."""
+    if not isinstance(doc, dict):
+        raise GeoJSONError("", f"expected a JSON object, got {type(doc).__name__}")
+    if "type" in doc and doc["type"] != "FeatureCollection":
+        raise GeoJSONError("type", f"expected a GeoJSON FeatureCollection, got {doc['type']!r}")
+    frame = doc.get("frame")
+    if frame is not None:
+        if not isinstance(frame, dict):
+            raise GeoJSONError("frame", "expected an object")
+        if frame.get("name", EGO_FRAME_NAME) != EGO_FRAME_NAME:
+            raise GeoJSONError("frame.name", f"features must be in the ego frame, got {frame.get('name')!r}")
+    features = doc.get("features")
+    if not isinstance(features, list):
+        raise GeoJSONError("features", "expected a list of features")
+    return DecodedCollection(
+        elements=[decode_feature(ft, i) for i, ft in enumerate(features)],
+        frame=frame,
+        model=doc.get("model"),
+        sample_id=doc.get("sample_id"),
+        members={k: v for k, v in doc.items() if k not in _TOP_MEMBERS},
+    )
+
+
+__all__ = [
+    "GEOJSON_PROFILE",
+    "DecodedCollection",
+    "GeoJSONError",
+    "category",
+    "close_ring",
+    "closed_flag",
+    "decode_feature",
+    "decode_feature_collection",
+    "dumps",
+    "encode_feature",
+    "encode_features",
+    "encode_geometry",
+    "feature_collection",
+    "global_frame",
+    "positions",
+    "score",
+]
