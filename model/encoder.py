@@ -3,14 +3,16 @@
 Each layer runs (spatial cross-attention, norm, BEV deformable self-attention, norm, FFN, norm), post-norm.
 BEV grid (H, W): row r along x from x_range[0], column c along y from y_range[0]; flat index r * W + c.
 Spatial cross-attention (SCA) is computed densely for all cameras with per-sample masks and static shapes
-(fixes official quirk Q6: the official code reuses batch element 0's hit list for the whole batch).
+(fixes OD-08: the official code reuses batch element 0's hit list for the whole batch).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
+from scalablemap import geometry
 from scalablemap.model.config import ModelConfig
 from scalablemap.model.msda import MSDeformableAttention, deformable_init, ms_deform_attn, xavier_linear_
 
@@ -21,11 +23,7 @@ _FAR = -1e3  # reference for anchors behind a camera: far outside the image, lik
 def bev_cell_centres(cfg: ModelConfig) -> torch.Tensor:
     """(H*W, 2) ego (x, y) metres of the BEV cell centres, flat index r * W + c."""
     H, W = cfg.bev_size
-    (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
-    xs = x0 + (torch.arange(H, dtype=torch.float64) + 0.5) * (x1 - x0) / H
-    ys = y0 + (torch.arange(W, dtype=torch.float64) + 0.5) * (y1 - y0) / W
-    gx, gy = torch.meshgrid(xs, ys, indexing="ij")  # (H, W)
-    return torch.stack([gx, gy], -1).view(H * W, 2).float()
+    return torch.from_numpy(geometry.bev_cell_centres(cfg.bev_size, cfg.x_range, cfg.y_range)).view(H * W, 2).float()
 
 
 def bev_anchor_points(cfg: ModelConfig) -> torch.Tensor:
@@ -44,8 +42,8 @@ def bev_anchor_points(cfg: ModelConfig) -> torch.Tensor:
 def bev_ref_2d(cfg: ModelConfig) -> torch.Tensor:
     """(H*W, 2) cell centres in grid_sample order: ((c + 0.5) / W, (r + 0.5) / H)."""
     H, W = cfg.bev_size
-    r, c = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
-    return torch.stack([(c + 0.5) / W, (r + 0.5) / H], -1).view(H * W, 2)
+    uv = geometry.bev_cell_centres(cfg.bev_size)  # (H, W, 2) normalised (u, v)
+    return torch.from_numpy(np.ascontiguousarray(uv[..., ::-1])).view(H * W, 2).float()
 
 
 def image_scale(padded_size: tuple[int, int]) -> torch.Tensor:
@@ -194,7 +192,7 @@ class PositionEncoder(nn.Module):
         self.row_embed = nn.Embedding(H, C // 2)
         self.col_embed = nn.Embedding(W, C // 2)
         self.cams_embeds = nn.Parameter(torch.empty(self.num_cams, C))
-        self.level_embeds = nn.Parameter(torch.empty(1, C))  # one level; the official 4 rows used only row 0 (Q14)
+        self.level_embeds = nn.Parameter(torch.empty(1, C))  # one level; the official 4 rows used only row 0 (OD-11)
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.num_encoder_layers))
         self.register_buffer("anchors", bev_anchor_points(cfg), persistent=False)  # (HW, Z, 4)
         self.register_buffer("ref_2d", bev_ref_2d(cfg)[None], persistent=False)  # (1, HW, 2)

@@ -12,14 +12,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from scalablemap import geometry
 from scalablemap.model.config import ModelConfig
 
 
 def bev_norm_centres(bev_size: tuple[int, int]) -> torch.Tensor:
     """(H*W, 2) normalised cell centres (u, v) = ((r + 0.5) / H, (c + 0.5) / W), flat index r * W + c."""
     H, W = bev_size
-    r, c = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
-    return torch.stack([(r + 0.5) / H, (c + 0.5) / W], -1).view(H * W, 2)
+    return torch.from_numpy(geometry.bev_cell_centres(bev_size)).view(H * W, 2).float()
 
 
 class SGFF(nn.Module):

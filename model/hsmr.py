@@ -1,6 +1,6 @@
 """Hierarchical sparse map representation (HSMR) ground truth, numpy only.
 
-Algorithms (official-scalablemap.md §9.2 - §9.3), each a small pure function:
+Algorithms (docs/official-differences.md, OD-17 to OD-20), each a small pure function:
 - `rdp_mask(points, eps)`: Ramer-Douglas-Peucker simplification (point-to-segment distance), returns the kept mask.
 - `allocate_points(ratios, n)`: highest-averages apportionment of n added points over segments (official `allocate`).
 - `hsmr_points(points, num_points, eps)`: the fixed-count HSMR points with "original vertex" flags.
@@ -13,6 +13,8 @@ All coordinates are metres (any 2-D frame). A closed element repeats its first p
 from __future__ import annotations
 
 import numpy as np
+
+from scalablemap import geometry
 
 # Padding value of unused orders (official: -10000 m). Never matches: the matcher also masks it out.
 ORDER_PAD = -10000.0
@@ -104,17 +106,7 @@ def allocate_points(ratios, n: int) -> np.ndarray:
 
 def interpolate_polyline(points, stations) -> np.ndarray:
     """Points at arc-length stations (clamped to [0, L]) along a polyline, like shapely's `interpolate`."""
-    p = np.asarray(points, dtype=np.float64)
-    s = np.asarray(stations, dtype=np.float64)
-    if len(p) == 1:
-        return np.repeat(p, len(s), axis=0)
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)  # (N-1,)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])  # (N,)
-    s = np.clip(s, 0.0, cum[-1])
-    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    frac = (s - cum[idx]) / np.maximum(seg[idx], 1e-12)
-    frac = np.clip(frac, 0.0, 1.0)
-    return p[idx] + frac[:, None] * (p[idx + 1] - p[idx])
+    return geometry.interpolate_polyline(points, stations)
 
 
 def is_closed(points, tol: float = 1e-6) -> bool:
@@ -129,13 +121,13 @@ def endpoint_flags(n: int) -> np.ndarray:
 
 
 def hsmr_points(points, num_points: int = 17, eps: float = 0.05, interpolate_on: str = "original"):
-    """HSMR ground truth of one polyline (official-scalablemap.md §9.2).
+    """HSMR ground truth of one polyline (OD-17, OD-18).
 
     Args:
         points: (N, 2) metres; closed rings repeat the first point at the end.
         num_points: F, the fixed output count (any F >= 2).
         eps: RDP tolerance in metres.
-        interpolate_on: "original" keeps quirk Q8 (simplified arc-length stations evaluated on the original line,
+        interpolate_on: "original" keeps OD-17 (simplified arc-length stations evaluated on the original line,
             ratios over the original length, as the official code); "simplified" evaluates them on the simplified
             line, so flagged points are exactly the RDP vertices.
     Returns:
@@ -195,13 +187,13 @@ def num_orders_for(num_points: int) -> int:
 
 
 def permutation_orders(points, flags, closed: bool, num_orders: int | None = None):
-    """Permutation-equivalent orders of one instance (official-scalablemap.md §9.3).
+    """Permutation-equivalent orders of one instance (OD-19, OD-20).
 
     - open: 2 orders, forward and reversed (flags reversed together with the points);
     - closed (last == first): every cyclic start over the F - 1 unique points in BOTH orientations, 2 (F - 1)
-      orders. This deliberately departs from quirk Q3 (one orientation, 16 orders): we follow the issue, so a
+      orders. This deliberately departs from the official single orientation (OD-19: 16 orders), so a
       counter-clockwise prediction of a clockwise ring also matches at zero cost. Order 0 is the input, order
-      F - 1 is the reversed input (same start). The start and closing flags are forced to True (quirk Q9, kept).
+      F - 1 is the reversed input (same start). The start and closing flags are forced to True (OD-20, kept).
     Padding orders hold ORDER_PAD and have mask False.
 
     Returns: orders (S, F, 2) float64, order_flags (S, F) bool, mask (S,) bool, with S = num_orders.

@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from shapely.geometry import LineString, Polygon, box
-from shapely.geometry.polygon import orient
-from shapely.ops import linemerge
 
+from scalablemap import shapes
 from scalablemap.model import hsmr
 from scalablemap.model.coords import denormalize, normalize  # noqa: F401  (re-exported for training code)
 
@@ -36,56 +34,24 @@ def _element_fields(v):
     return v.category, v.points, bool(getattr(v, "closed", False))
 
 
-def _line_parts(geom) -> list[np.ndarray]:
-    """LineString parts of a clipping result (points and empty parts dropped), merged at shared endpoints."""
-    if geom.is_empty:
-        return []
-    if geom.geom_type == "LineString":
-        lines = [geom]
-    elif geom.geom_type in ("MultiLineString", "GeometryCollection"):
-        lines = [g for g in geom.geoms if g.geom_type in ("LineString", "LinearRing") and not g.is_empty]
-        if len(lines) > 1:
-            merged = linemerge(lines)
-            lines = list(merged.geoms) if merged.geom_type == "MultiLineString" else [merged]
-    else:
-        return []
-    return [np.asarray(g.coords, dtype=np.float64)[:, :2] for g in lines if g.length > _MIN_LENGTH]
-
-
 def clip_element(points, closed: bool, polygon: bool, x_range, y_range) -> list[tuple[np.ndarray, bool]]:
     """Clip one element to the range box. Returns a list of (points (N, 2), closed).
 
-    - polygon (ped crossings, closed): the polygon is intersected with the box; every resulting ring (exteriors
-      clockwise, holes counter-clockwise, the nuScenes/MapTR winding) is one closed instance;
+    - polygon (ped crossings, closed): the polygon is intersected with the box (`scalablemap.shapes.clip_polygon`:
+      a self-crossing ring is repaired first, every lobe kept); every resulting ring (exteriors clockwise, holes
+      counter-clockwise, the nuScenes/MapTR winding) is one closed instance;
     - otherwise (dividers, boundaries, incl. closed boundary rings) the polyline is clipped as a line; every part
       is its own instance (a ring that stays fully inside stays closed).
     """
     p = hsmr.dedupe_consecutive(points)
     if len(p) < 2:
         return []
-    x0, x1 = x_range
-    y0, y1 = y_range
-    inside = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
-    is_ring = hsmr.is_closed(p) and len(p) >= 4
-    if polygon and is_ring:
-        poly = Polygon(p)
-        if not poly.is_valid:
-            poly = poly.buffer(0)
-        if inside.all() and poly.geom_type == "Polygon":
-            clipped = poly
-        else:
-            clipped = poly.intersection(box(x0, y0, x1, y1))
-        polys = [g for g in getattr(clipped, "geoms", [clipped]) if g.geom_type == "Polygon" and not g.is_empty]
-        out = []
-        for g in polys:
-            g = orient(g, sign=-1.0)  # exterior clockwise, holes counter-clockwise
-            for ring in [g.exterior, *g.interiors]:
-                if ring.length > _MIN_LENGTH:
-                    out.append((np.asarray(ring.coords, dtype=np.float64)[:, :2], True))
-        return out
-    if inside.all():
-        return [(p, is_ring)] if hsmr.polyline_length(p) > _MIN_LENGTH else []
-    parts = _line_parts(LineString(p).intersection(box(x0, y0, x1, y1)))
+    if polygon and hsmr.is_closed(p) and len(p) >= 4:
+        rings = shapes.polygon_rings(shapes.clip_polygon(p, x_range, y_range), min_length=_MIN_LENGTH)
+        return [(ring, True) for ring in rings]  # exteriors clockwise, holes counter-clockwise
+    if shapes.inside_range(p, x_range, y_range):
+        return [(p, hsmr.is_closed(p) and len(p) >= 4)] if hsmr.polyline_length(p) > _MIN_LENGTH else []
+    parts = shapes.clip_lines(p, x_range, y_range, min_length=_MIN_LENGTH)
     return [(q, hsmr.is_closed(q)) for q in parts]
 
 
@@ -156,7 +122,7 @@ def build_targets(vectors, cfg) -> dict:
 
 
 def layer_indices(num_layer_points: int, num_points: int) -> torch.Tensor:
-    """Indices of the F GT points that supervise a layer with P points (§9.4): stride (F - 1)/(P - 1).
+    """Indices of the F GT points that supervise a layer with P points (OD-21): stride (F - 1)/(P - 1).
 
     P = 3 of 17 -> 0, 8, 16; 5 -> 0, 4, 8, 12, 16; 9 -> 0, 2, ..., 16. Non-integer strides round.
     """

@@ -24,6 +24,7 @@ from pydantic import ValidationError
 from python_multipart.multipart import MultipartParseError, MultipartParser, parse_options_header
 
 from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.imaging import draft_reduced
 from scalablemap.schema import Calibration
 
 from .errors import ProblemError, field_error, pydantic_errors
@@ -324,18 +325,10 @@ def decode_image(
         if w < 2 or h < 2:
             raise ProblemError(422, "invalid-image", f"{name} is {w}x{h}; too small",
                                [field_error(name, "image smaller than 2x2")])
-        src = (w, h)
         try:
-            if im.format == "JPEG" and target_size is not None:
-                th, tw = target_size
-                res = im.draft("RGB", (tw, th))
-                if res is not None:
-                    scale = w / res[1][2]
-                    rw, rh = im.size
-                    # The reduced grid covers ceil(W/s) * s original pixels: the intrinsics' grid scaled
-                    # by exactly 1/s, so report that virtual size to keep the projection exact.
-                    s = int(round(scale))
-                    src = (rw * s, rh * s)
+            # JPEGs at reduced scale; the size the intrinsics refer to is the reduced grid scaled by exactly s
+            # (ceil(W/s) * s), the rule of scalablemap.imaging, shared with the dataset
+            src = draft_reduced(im, target_size)
             im.load()
             if im.mode != "RGB":
                 im = im.convert("RGB")

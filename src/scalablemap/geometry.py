@@ -133,6 +133,110 @@ def ego_to_global(points_xy: np.ndarray, translation, rotation) -> np.ndarray:
     return xyz[:, :3]
 
 
+def signed_area(ring: np.ndarray) -> float:
+    """Shoelace area of a closed ring (K, >=2) whose last point repeats the first: > 0 counter-clockwise (x forward,
+    y left, seen from above), < 0 clockwise. The one winding test of the project."""
+    r = np.asarray(ring, dtype=np.float64)
+    x, y = r[:, 0], r[:, 1]
+    return 0.5 * float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))
+
+
+def orient_ring(ring: np.ndarray, clockwise: bool) -> np.ndarray:
+    """The closed ring wound as asked: clockwise (ground-truth exteriors, the nuScenes/MapTR convention) or
+    counter-clockwise (GeoJSON exteriors, RFC 7946). A degenerate ring (zero area) is returned as given."""
+    r = np.asarray(ring)
+    area = signed_area(r)
+    if area != 0.0 and (area < 0) != clockwise:
+        return r[::-1].copy()
+    return r
+
+
+# ---------------------------------------------------------------- grids and polylines (the one owner of each rule)
+
+
+def cell_centres(n: int, lo: float, hi: float, descending: bool = False) -> np.ndarray:
+    """(n,) float64 centres of n equal cells spanning [lo, hi]: lo + (i + 0.5) * (hi - lo) / n, or counted from hi
+    (hi - (i + 0.5) * (hi - lo) / n) when `descending` (a drivable PNG's rows and columns). The one cell-centre
+    rule; the order of the operations is part of it (every grid of the project agrees to the last bit)."""
+    step = (np.arange(n, dtype=np.float64) + 0.5) * (hi - lo) / n
+    return hi - step if descending else lo + step
+
+
+def bev_cell_centres(bev_size, x_range=(0.0, 1.0), y_range=(0.0, 1.0)) -> np.ndarray:
+    """(H, W, 2) float64 (x, y) of the BEV cell centres: row r along x from x_range[0], column c along y from
+    y_range[0], x = x0 + (r + 0.5) * (x1 - x0) / H, y = y0 + (c + 0.5) * (y1 - y0) / W. With the default unit
+    ranges these are the normalised centres (u, v) = ((r + 0.5) / H, (c + 0.5) / W). The model's torch grids are
+    converted from this array (`reshape(H * W, 2)` gives the flat index r * W + c)."""
+    H, W = int(bev_size[0]), int(bev_size[1])
+    xs = cell_centres(H, x_range[0], x_range[1])
+    ys = cell_centres(W, y_range[0], y_range[1])
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    return np.stack([gx, gy], -1)
+
+
+def interpolate_polylines(lines: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    """(K, V, 2) polylines (V >= 2) and (K, n) arc-length stations d >= 0 -> (K, n, 2) points, the one polyline
+    interpolation of the project (resampling for evaluation, HSMR and uniform training targets).
+
+    The walk of GEOS's length-indexed interpolation: the point lies on the first segment whose cumulative end
+    length exceeds d (zero-length segments are never chosen), at p0 + frac * (p1 - p0); d >= length gives the last
+    point exactly.
+    """
+    P = np.asarray(lines, dtype=np.float64)
+    seglen, cum = _segment_lengths(P)
+    return _walk(P, seglen, cum, np.asarray(stations, dtype=np.float64))
+
+
+def _segment_lengths(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, V, 2) -> segment lengths (K, V-1) and the cumulative end length of each segment (K, V-1)."""
+    seg = P[:, 1:] - P[:, :-1]
+    seglen = np.sqrt(seg[..., 0] * seg[..., 0] + seg[..., 1] * seg[..., 1])
+    return seglen, np.cumsum(seglen, axis=1)
+
+
+def _walk(P: np.ndarray, seglen: np.ndarray, cum: np.ndarray, d: np.ndarray) -> np.ndarray:
+    V = P.shape[1]
+    j = (cum[:, None, :] <= d[:, :, None]).sum(-1)  # (K, n) index of the segment holding d; V-1 = past the end
+    at_end = j >= V - 1
+    jj = np.minimum(j, V - 2)
+    start = np.where(jj > 0, np.take_along_axis(cum, np.maximum(jj - 1, 0), axis=1), 0.0)  # (K, n)
+    L = np.take_along_axis(seglen, jj, axis=1)  # (K, n)
+    frac = (d - start) / np.where(L > 0, L, 1.0)
+    p0 = np.take_along_axis(P, jj[..., None], axis=1)  # (K, n, 2)
+    p1 = np.take_along_axis(P, jj[..., None] + 1, axis=1)  # (K, n, 2)
+    out = p0 + frac[..., None] * (p1 - p0)
+    return np.where(at_end[..., None], P[:, -1:, :], out)
+
+
+def interpolate_polyline(points, stations) -> np.ndarray:
+    """(N, 2) polyline, (n,) arc-length stations (clamped to [0, length]) -> (n, 2) points, by
+    `interpolate_polylines`. A single point is repeated."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    s = np.maximum(np.asarray(stations, dtype=np.float64).reshape(-1), 0.0)
+    if len(p) == 1:
+        return np.repeat(p, len(s), axis=0)
+    return interpolate_polylines(p[None], s[None])[0]
+
+
+def resample_polylines(lines, n: int) -> np.ndarray:
+    """Each (V_i, 2) polyline (V_i >= 2) -> n points evenly spaced by arc length (linspace(0, length, n), both ends
+    included) -> (K, n, 2) float64. Lines are batched by vertex count."""
+    out = np.empty((len(lines), n, 2), dtype=np.float64)
+    by_len: dict[int, list[int]] = {}
+    for i, line in enumerate(lines):
+        by_len.setdefault(len(line), []).append(i)
+    for V, idx in by_len.items():
+        if V < 2:
+            raise ValueError("cannot resample a polyline with fewer than 2 points")
+        step = max(1, 4_000_000 // (n * V))  # bound the (K, n, V) comparison temporary
+        for s in range(0, len(idx), step):
+            chunk = idx[s : s + step]
+            P = np.stack([np.asarray(lines[i], dtype=np.float64) for i in chunk])
+            seglen, cum = _segment_lengths(P)
+            out[chunk] = _walk(P, seglen, cum, np.linspace(0.0, cum[:, -1], n, axis=1))
+    return out
+
+
 @lru_cache(maxsize=1)
 def _rig_json() -> str:
     return resources.files("scalablemap").joinpath("assets/nuscenes_rig.json").read_text()

@@ -22,6 +22,7 @@ from scalablemap.data.manifest import (
     sample_image_paths,
     sample_mask_path,
 )
+from scalablemap.imaging import draft_reduced
 from scalablemap.model.preprocess import preprocess_sample
 
 
@@ -29,12 +30,11 @@ def load_image(path, target_hw: tuple[int, int] | None = None) -> tuple[np.ndarr
     """Decode an image to uint8 (H, W, 3) RGB. Returns (array, source size (W, H) of the file).
 
     For JPEGs, PIL's `draft()` decodes at a reduced scale (1/2, 1/4, 1/8) when the target still gets at least
-    as many pixels; the caller passes the returned source size so the intrinsics stay right.
+    as many pixels; the caller passes the returned source size so the intrinsics stay right. Size rule:
+    `scalablemap.imaging.draft_reduced` (the service's too).
     """
     with Image.open(path) as im:
-        src = im.size  # (W, H)
-        if target_hw is not None and im.format == "JPEG":
-            im.draft("RGB", (int(target_hw[1]), int(target_hw[0])))
+        src = draft_reduced(im, target_hw)  # (W, H) the intrinsics refer to
         arr = np.array(im.convert("RGB"))  # writable copy
     return arr, (int(src[0]), int(src[1]))
 

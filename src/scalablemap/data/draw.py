@@ -11,111 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 
+# polyline densification and projection into a camera image have one owner, the core renderer
+from scalablemap.render import densify, project_polyline_to_image
+
+
 CLASS_COLORS = {
     "divider": (255, 140, 0),
     "ped_crossing": (0, 120, 255),
     "boundary": (230, 20, 60),
 }
-
-
-def _as_xyz(points_xy, z) -> np.ndarray:
-    P = np.asarray(points_xy, dtype=np.float64)
-    if P.ndim != 2 or P.shape[1] not in (2, 3):
-        raise ValueError(f"points must be (N, 2) or (N, 3), got shape {P.shape}")
-    if P.shape[1] == 2:
-        P = np.concatenate([P, np.full((P.shape[0], 1), float(z))], axis=1)
-    return P
-
-
-def densify(points: np.ndarray, step: float) -> np.ndarray:
-    """Insert vertices so no segment is longer than `step` (keeps the original vertices)."""
-    P = np.asarray(points, dtype=np.float64)
-    if len(P) < 2 or step <= 0:
-        return P
-    out = [P[:1]]
-    for a, b in zip(P[:-1], P[1:]):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
-        t = (np.arange(1, n + 1) / n)[:, None]
-        out.append(a + t * (b - a))
-    return np.concatenate(out)
-
-
-def _clip_segment_rect(p, q, w, h):
-    """Liang-Barsky clip of segment p->q to [0, w] x [0, h]; returns (t0, t1) or None."""
-    t0, t1 = 0.0, 1.0
-    dx, dy = q[0] - p[0], q[1] - p[1]
-    for pk, qk in ((-dx, p[0]), (dx, w - p[0]), (-dy, p[1]), (dy, h - p[1])):
-        if pk == 0:
-            if qk < 0:
-                return None
-        else:
-            r = qk / pk
-            if pk < 0:
-                t0 = max(t0, r)
-            else:
-                t1 = min(t1, r)
-            if t0 > t1:
-                return None
-    return t0, t1
-
-
-def project_polyline_to_image(points_xy_ego, ego2img, image_size, z: float = 0.0, z_near: float = 0.5,
-                              step: float | None = None) -> list[np.ndarray]:
-    """Project an ego-frame polyline into one camera; returns the visible pieces as (K, 2) pixel arrays.
-
-    Args:
-        points_xy_ego: (N, 2) ego points (lifted to height z) or (N, 3).
-        ego2img: (4, 4) ego -> image matrix of the image being drawn on.
-        image_size: (W, H) of that image; pieces are clipped to [0, W] x [0, H].
-        z_near: minimum camera depth in metres; parts nearer or behind the camera are cut off.
-        step: optional densification step in metres (not needed for a pinhole camera: lines stay lines).
-
-    Returns:
-        list of (K >= 2, 2) float arrays of (u, v) pixels, each a connected visible piece.
-    """
-    P = _as_xyz(points_xy_ego, z)
-    if step:
-        P = densify(P, step)
-    if len(P) < 2:
-        return []
-    M = np.asarray(ego2img, dtype=np.float64)
-    H = np.concatenate([P, np.ones((len(P), 1))], axis=1) @ M.T  # (N, 4): (u*d, v*d, d, 1)
-    W_img, H_img = float(image_size[0]), float(image_size[1])
-    pieces: list[list[np.ndarray]] = []
-    current: list[np.ndarray] = []
-
-    def flush():
-        nonlocal current
-        if len(current) >= 2:
-            pieces.append(current)
-        current = []
-
-    for a, b in zip(H[:-1], H[1:]):
-        da, db = a[2], b[2]
-        if da < z_near and db < z_near:
-            flush()
-            continue
-        # near-plane clip in homogeneous (linear in 3-D) coordinates, before dividing
-        if da < z_near:
-            a = a + (z_near - da) / (db - da) * (b - a)
-        elif db < z_near:
-            b = a + (z_near - da) / (db - da) * (b - a)
-        pa, pb = a[:2] / a[2], b[:2] / b[2]
-        clip = _clip_segment_rect(pa, pb, W_img, H_img)
-        if clip is None:
-            flush()
-            continue
-        t0, t1 = clip
-        s, e = pa + t0 * (pb - pa), pa + t1 * (pb - pa)
-        if current and np.allclose(current[-1], s, atol=1e-6):
-            current.append(e)
-        else:
-            flush()
-            current = [s, e]
-        if t1 < 1.0 or db < z_near:  # the polyline leaves the view here
-            flush()
-    flush()
-    return [np.array(p) for p in pieces]
 
 
 def project_points_to_image(points_xyz, ego2img, z_near: float = 0.5):

@@ -1,7 +1,7 @@
 """MapTR / ScalableMap ground-truth rules, applied to geometry already in the ego frame (shapely, torch-free).
 
 Ego frame: x forward, y left, z up, metres, origin at the rear axle on the ground. The patch is the axis box
-x_range x y_range. Rules (nuscenes-rig.md section 8, in our frame):
+x_range x y_range. Rules (OD-15 in docs/official-differences.md, in our frame):
 - divider: lines clipped to the patch; every part of a multi-line is an instance; direction as given.
 - ped_crossing: union of the clipped polygons; exteriors clockwise, holes counter-clockwise; rings intersected
   with the patch enlarged by 0.2 m (so they stay closed, first point repeated); linemerge; split.
@@ -16,61 +16,19 @@ from typing import Iterable
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, box
-from shapely.ops import linemerge, unary_union
+from shapely.ops import unary_union
+
+from scalablemap.geometry import cell_centres
+from scalablemap.shapes import clip_lines, polygon_rings, range_box
 
 MARGIN = 0.2
 
 
-def _parts(geom) -> list:
-    if geom is None or geom.is_empty:
-        return []
-    if hasattr(geom, "geoms"):
-        out = []
-        for g in geom.geoms:
-            out.extend(_parts(g))
-        return out
-    return [geom]
-
-
-def _lines(geom) -> list[LineString]:
-    """All LineString parts of a geometry (points dropped)."""
-    return [g for g in _parts(geom) if g.geom_type == "LineString" and len(g.coords) >= 2]
-
-
-def _ring_line(coords, clockwise: bool) -> LineString:
-    ring = LineString(coords)
-    # signed area via the shoelace formula: > 0 counter-clockwise
-    c = np.asarray(coords)
-    area = 0.5 * np.sum(c[:-1, 0] * c[1:, 1] - c[1:, 0] * c[:-1, 1])
-    is_ccw = area > 0
-    if is_ccw == clockwise:
-        ring = LineString(c[::-1])
-    return ring
-
-
-def _polygon_rings(geom) -> list[LineString]:
-    """Exterior rings clockwise, holes counter-clockwise (closed LineStrings)."""
-    rings = []
-    for poly in _parts(geom):
-        if poly.geom_type != "Polygon":
-            continue
-        rings.append(_ring_line(poly.exterior.coords, clockwise=True))
-        for hole in poly.interiors:
-            rings.append(_ring_line(hole.coords, clockwise=False))
-    return rings
-
-
-def _rings_to_vectors(rings, clip_box, category: str) -> list[dict]:
+def _rings_to_vectors(rings, x_range, y_range, margin: float, category: str) -> list[dict]:
     out = []
     for ring in rings:
-        clipped = ring.intersection(clip_box)
-        lines = _lines(clipped)
-        if not lines:
-            continue
-        merged = linemerge(lines) if len(lines) > 1 else lines[0]
-        for line in _lines(merged):
-            pts = [(float(x), float(y)) for x, y in line.coords]
+        for line in clip_lines(ring, x_range, y_range, margin=margin):
+            pts = [(float(x), float(y)) for x, y in line]
             closed = len(pts) >= 4 and np.allclose(pts[0], pts[-1])
             if closed:
                 pts[-1] = pts[0]
@@ -92,23 +50,21 @@ def extract_vectors(
         crossings: Polygons of pedestrian crossings.
         road_polygons: Polygons whose union is the road area (road segments and lanes).
     """
-    patch = box(x_range[0], y_range[0], x_range[1], y_range[1])
-    big = box(x_range[0] - MARGIN, y_range[0] - MARGIN, x_range[1] + MARGIN, y_range[1] + MARGIN)
-    small = box(x_range[0] + MARGIN, y_range[0] + MARGIN, x_range[1] - MARGIN, y_range[1] - MARGIN)
+    patch = range_box(x_range, y_range)
     out: list[dict] = []
     for line in dividers:
         if line is None or line.is_empty:
             continue
-        for part in _lines(line.intersection(patch)):
-            out.append({"category": "divider", "points": [(float(x), float(y)) for x, y in part.coords], "closed": False})
+        for part in clip_lines(line, x_range, y_range, merge=False):  # every part its own instance
+            out.append({"category": "divider", "points": [(float(x), float(y)) for x, y in part], "closed": False})
     polys = [p.intersection(patch) for p in crossings if p is not None and not p.is_empty]
     polys = [p for p in polys if not p.is_empty and p.is_valid]
     if polys:
-        out.extend(_rings_to_vectors(_polygon_rings(unary_union(polys)), big, "ped_crossing"))
+        out.extend(_rings_to_vectors(polygon_rings(unary_union(polys)), x_range, y_range, MARGIN, "ped_crossing"))
     roads = [p.intersection(patch) for p in road_polygons if p is not None and not p.is_empty]
     roads = [p for p in roads if not p.is_empty and p.is_valid]
     if roads:
-        out.extend(_rings_to_vectors(_polygon_rings(unary_union(roads)), small, "boundary"))
+        out.extend(_rings_to_vectors(polygon_rings(unary_union(roads)), x_range, y_range, -MARGIN, "boundary"))
     return out
 
 
@@ -125,8 +81,8 @@ def rasterize_polygons_png(polygons: Iterable, x_range, y_range, resolution: flo
         return np.zeros((rows, cols), np.uint8)
     area = unary_union(geoms)
     shapely.prepare(area)
-    xs = x_range[1] - (np.arange(rows) + 0.5) * (x_range[1] - x_range[0]) / rows
-    ys = y_range[1] - (np.arange(cols) + 0.5) * (y_range[1] - y_range[0]) / cols
+    xs = cell_centres(rows, x_range[0], x_range[1], descending=True)  # row 0 at the front
+    ys = cell_centres(cols, y_range[0], y_range[1], descending=True)  # column 0 at the left
     X, Y = np.meshgrid(xs, ys, indexing="ij")  # (rows, cols)
     inside = shapely.contains_xy(area, X.ravel(), Y.ravel()).reshape(rows, cols)
     return np.where(inside, 255, 0).astype(np.uint8)

@@ -23,6 +23,7 @@ from shapely.ops import unary_union
 
 from scalablemap.data.gt import extract_vectors, rasterize_polygons_png
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig, quat_to_rot, rot_to_quat
+from scalablemap.shapes import range_box
 
 ROAD_HALF_LENGTH = 260.0  # metres of road either side of the ego (cameras see far past the 60 m GT range)
 WHITE, YELLOW = "white", "yellow"
@@ -455,8 +456,7 @@ def scene_vectors(scene: Scene, x_range, y_range) -> list[dict]:
 
 
 def scene_drivable_png(scene: Scene, x_range, y_range, resolution: float = 0.15) -> np.ndarray:
-    return rasterize_polygons_png([scene.area.intersection(box(x_range[0], y_range[0], x_range[1], y_range[1]))],
-                                  x_range, y_range, resolution)
+    return rasterize_polygons_png([scene.area.intersection(range_box(x_range, y_range))], x_range, y_range, resolution)
 
 
 def rig_cameras(rng: np.random.Generator | None, image_size=(1600, 900), jitter: bool = False) -> dict:

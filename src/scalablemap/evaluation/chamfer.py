@@ -1,6 +1,6 @@
 """Chamfer-distance AP, the MapTR / ScalableMap protocol (numpy + shapely, no torch).
 
-Protocol (docs: /work/shared/reference/eval-protocol.md), kept from the official code unless noted:
+Protocol (OD-29 in docs/official-differences.md), kept from the official code unless noted:
 
 1. Per class, every GT and prediction polyline is resampled to 100 points evenly spaced by arc length
    (`resample_polylines`). Predictions with fewer than 2 points are dropped. Closed elements are polylines whose
@@ -14,14 +14,14 @@ Protocol (docs: /work/shared/reference/eval-protocol.md), kept from the official
    float32 eps, VOC "area" AP. AP_class = mean over thresholds, mAP = mean over classes.
 
 Deliberate choices, documented:
-- Score ties sort stably (input order: sample order, then the element order within the sample); the official
-  `np.argsort(-s)` is not stable, so tied scores may order differently there.
-- A class without GT has AP NaN (the official value is meaningless); mAP averages the classes that have GT and the
-  result lists them under "classes_without_gt".
-- Curves are computed in float64 by default; `ap_dtype=np.float32` mirrors the official float32 tp/fp arrays.
+- Score ties sort stably (OD-30; input order: sample order, then the element order within the sample); the
+  official `np.argsort(-s)` is not stable, so tied scores may order differently there.
+- A class without GT has AP NaN (OD-31; the official value is meaningless); mAP averages the classes that have GT
+  and the result lists them under "classes_without_gt".
+- Curves are computed in float64 by default (OD-32); `ap_dtype=np.float32` mirrors the official float32 tp/fp arrays.
 - GT is clipped to the evaluation range only where it extends beyond it (converters clip it already): lines and
   open elements as lines (pieces, line-merged), closed ped crossings as polygons (rings stay closed). Predictions
-  are never clipped to the range (parity: the official range filter always passes).
+  are never clipped to the range (OD-34; parity: the official range filter always passes).
 - Distance bands (extra metric, not in the papers): band "lo-hi" keeps the parts of GT and predictions with
   lo <= |x| <= hi (both sides of the ego, every y). Every element, closed or not, is clipped as a line, pieces with
   fewer than 2 points or zero length are dropped, each piece is its own instance (a prediction's pieces keep its
@@ -31,13 +31,13 @@ Deliberate choices, documented:
 from __future__ import annotations
 
 import math
-from collections import defaultdict
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import shapely
 from shapely import STRtree
 
+from scalablemap import geometry, shapes
 from scalablemap.geometry import CLASSES
 
 NUM_SAMPLE_POINTS = 100
@@ -54,44 +54,10 @@ _CHUNK = 256  # pairs per chamfer batch: 256 * 100 * 100 float64 = 20 MB per tem
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _resample_batch(P: np.ndarray, n: int) -> np.ndarray:
-    """(K, V, 2) polylines with V >= 2 -> (K, n, 2) points at linspace(0, length, n) along each line.
-
-    Same walk as GEOS's length-indexed interpolation: the point lies on the first segment whose cumulative end
-    length exceeds d (zero-length segments are never chosen), at p0 + frac * (p1 - p0); d >= length gives the end.
-    """
-    K, V, _ = P.shape
-    seg = P[:, 1:] - P[:, :-1]  # (K, V-1, 2)
-    seglen = np.sqrt(seg[..., 0] * seg[..., 0] + seg[..., 1] * seg[..., 1])  # (K, V-1)
-    cum = np.cumsum(seglen, axis=1)  # (K, V-1) cumulative end length of each segment
-    d = np.linspace(0.0, cum[:, -1], n, axis=1)  # (K, n)
-    j = (cum[:, None, :] <= d[:, :, None]).sum(-1)  # (K, n) index of the segment holding d; V-1 = past the end
-    at_end = j >= V - 1
-    jj = np.minimum(j, V - 2)
-    start = np.where(jj > 0, np.take_along_axis(cum, np.maximum(jj - 1, 0), axis=1), 0.0)  # (K, n)
-    L = np.take_along_axis(seglen, jj, axis=1)  # (K, n)
-    frac = (d - start) / np.where(L > 0, L, 1.0)
-    p0 = np.take_along_axis(P, jj[..., None], axis=1)  # (K, n, 2)
-    p1 = np.take_along_axis(P, jj[..., None] + 1, axis=1)  # (K, n, 2)
-    out = p0 + frac[..., None] * (p1 - p0)
-    out = np.where(at_end[..., None], P[:, -1:, :], out)
-    return out
-
-
 def resample_polylines(lines: Sequence[np.ndarray], n: int = NUM_SAMPLE_POINTS) -> np.ndarray:
-    """Resample each (V_i, 2) polyline (V_i >= 2) to n points evenly spaced by arc length -> (K, n, 2) float64."""
-    out = np.empty((len(lines), n, 2), dtype=np.float64)
-    by_len: dict[int, list[int]] = defaultdict(list)
-    for i, line in enumerate(lines):
-        by_len[len(line)].append(i)
-    for V, idx in by_len.items():
-        if V < 2:
-            raise ValueError("cannot resample a polyline with fewer than 2 points")
-        step = max(1, 4_000_000 // (n * V))  # bound the (K, n, V) comparison temporary
-        for s in range(0, len(idx), step):
-            chunk = idx[s : s + step]
-            out[chunk] = _resample_batch(np.stack([np.asarray(lines[i], dtype=np.float64) for i in chunk]), n)
-    return out
+    """Resample each (V_i, 2) polyline (V_i >= 2) to n points evenly spaced by arc length -> (K, n, 2) float64
+    (`scalablemap.geometry.resample_polylines`, the walk of GEOS's length-indexed interpolation)."""
+    return geometry.resample_polylines(lines, n)
 
 
 def chamfer_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -257,46 +223,6 @@ def _category(el: Any, where: str) -> int:
     return CLASSES.index(c)
 
 
-def _line_parts(geom) -> list[np.ndarray]:
-    """LineString-like parts of a clip result, as (V, 2) arrays with positive length."""
-    if geom is None or geom.is_empty:
-        return []
-    if geom.geom_type == "MultiLineString":
-        geom = shapely.line_merge(geom)
-    if geom.geom_type == "LineString":
-        parts = [geom]
-    elif geom.geom_type in ("MultiLineString", "GeometryCollection"):
-        parts = [g for g in geom.geoms if g.geom_type == "LineString"]
-    else:  # points from a tangential touch
-        parts = []
-    return [np.asarray(g.coords, dtype=np.float64)[:, :2] for g in parts if len(g.coords) >= 2 and g.length > 0]
-
-
-def _clip_lines(pts: np.ndarray, region) -> list[np.ndarray]:
-    return _line_parts(shapely.intersection(shapely.linestrings(pts), region))
-
-
-def _clip_polygon_ring(pts: np.ndarray, region) -> list[np.ndarray]:
-    poly = shapely.polygons(pts)
-    if not poly.is_valid:
-        poly = shapely.make_valid(poly)
-    inter = shapely.intersection(poly, region)
-    rings = []
-    for g in getattr(inter, "geoms", [inter]):
-        if g.geom_type == "Polygon" and not g.is_empty:
-            rings.append(np.asarray(g.exterior.coords, dtype=np.float64)[:, :2])
-    return rings
-
-
-def _inside(pts: np.ndarray, x_range, y_range) -> bool:
-    return bool(
-        pts[:, 0].min() >= x_range[0]
-        and pts[:, 0].max() <= x_range[1]
-        and pts[:, 1].min() >= y_range[0]
-        and pts[:, 1].max() <= y_range[1]
-    )
-
-
 class _Instances:
     """All instances of one role (GT or predictions) as flat lists: class, sample index, points, score."""
 
@@ -377,7 +303,6 @@ def _collect(gts, preds, x_range, y_range) -> tuple[list, _Instances, _Instances
         shown = ", ".join(repr(k) for k in unknown[:5])
         more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
         raise ValueError(f"predictions for {len(unknown)} sample id(s) not in the ground truth: {shown}{more}")
-    range_box = shapely.box(x_range[0], y_range[0], x_range[1], y_range[1])
     ped = CLASSES.index("ped_crossing")
     G, P = _Instances(), _Instances()
     for s, sid in enumerate(sample_ids):
@@ -388,13 +313,13 @@ def _collect(gts, preds, x_range, y_range) -> tuple[list, _Instances, _Instances
             if len(pts) < 2:
                 raise ValueError(f"{where}: a GT element needs at least 2 points")
             closed = bool(_get(el, "closed", False))
-            if _inside(pts, x_range, y_range):
+            if shapes.inside_range(pts, x_range, y_range):
                 G.add(c, s, pts, closed=closed)
             elif closed and c == ped:
-                for ring in _clip_polygon_ring(pts, range_box):
-                    G.add(c, s, ring, closed=True)
+                for poly in shapes.clip_polygon(pts, x_range, y_range):
+                    G.add(c, s, np.asarray(poly.exterior.coords, dtype=np.float64)[:, :2], closed=True)
             else:
-                for part in _clip_lines(pts, range_box):
+                for part in shapes.clip_lines(pts, x_range, y_range):
                     G.add(c, s, part)
         for e, el in enumerate(preds.get(sid) or []):
             where = f"prediction {sid!r} element {e}"

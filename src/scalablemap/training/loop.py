@@ -31,7 +31,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from scalablemap.model.config import ModelConfig
-from scalablemap.model.inference import as_float32
+from scalablemap.model.precision import as_float32
 from scalablemap.training.schedule import lr_factor
 
 STATE_FILE = "train_state.safetensors"
