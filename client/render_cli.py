@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from scalablemap.client.render import render_figure
+    from scalablemap.render import render_figure
 
     try:
         try:

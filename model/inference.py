@@ -28,6 +28,7 @@ import torch
 
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
 from scalablemap.model.config import ModelConfig, get_preset
+from scalablemap.model.precision import as_float32
 from scalablemap.model.preprocess import InputBuilder, collate, preprocess_sample
 from scalablemap.schema import Calibration
 
@@ -39,17 +40,6 @@ warnings.filterwarnings("ignore", message="The given NumPy array is not writable
 
 BATCH_MODES = ("auto", "batched", "sequential")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-
-
-def as_float32(v):
-    """Autocast outputs (nested dicts / lists of tensors) back to float32 for post-processing."""
-    if torch.is_tensor(v):
-        return v.float() if v.is_floating_point() else v
-    if isinstance(v, list):
-        return [as_float32(x) for x in v]
-    if isinstance(v, dict):
-        return {k: as_float32(x) for k, x in v.items()}
-    return v
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -88,6 +78,10 @@ class Predictor:
             compute dtype (the model keeps its reference-point refinement and heads in float32); outputs are
             cast back to float32 before post-processing.
     """
+
+    # The builder of `begin_prepare` resizes each camera in its decode thread; its `finish` only computes the
+    # ego->image matrices (microseconds), so the service runs it inline on the event loop.
+    inline_finish: bool = True
 
     def __init__(
         self,
@@ -273,7 +267,7 @@ __all__ = [
     "BATCH_MODES",
     "DTYPES",
     "InputBuilder",  # re-exported from scalablemap.model.preprocess
-    "as_float32",
+    "as_float32",  # re-exported from scalablemap.model.precision
     "Predictor",
     "resolve_batch_mode",
     "resolve_device",

@@ -1,7 +1,9 @@
 """The FastAPI application: `create_app(settings, predictor_factory=None)`.
 
-Routes: POST /v1/predict (service/predict.py), GET /v1/model, GET /healthz (liveness), GET /readyz
-(readiness), GET /metrics (Prometheus), GET /docs and /openapi.json.
+Routes, one router per concern: POST /v1/predict (service/predict.py), GET /healthz (liveness) and GET /readyz
+(readiness) (service/routes/health.py), GET /metrics (Prometheus, service/routes/metrics.py), GET /v1/model and GET /
+(service/routes/info.py), GET /docs and /openapi.json (FastAPI). This module builds the app, its middleware and
+lifespan; it holds no route.
 
 The model loads in a background thread started by the lifespan, so the socket is bound (and /healthz
 answers) while weights load and warm up; /readyz is 503 until then. All outputs are in the nuScenes ego
@@ -17,20 +19,19 @@ import uuid
 from contextlib import asynccontextmanager
 from typing import Callable, Optional
 
-import orjson
 from fastapi import FastAPI
-from starlette.responses import Response
 
 from scalablemap import __version__
-from scalablemap.geometry import EGO_FRAME
 
 from .config import Settings
-from .deps import PredictorDep, RuntimeDep
 from .errors import install_handlers
 from .logs import request_id_var
 from .metrics import Metrics
 from .parsing import Limits
 from .predict import router as predict_router
+from .protocol import Predictor
+from .routes import JSONResponse, health, info
+from .routes import metrics as metrics_routes
 from .runtime import Runtime
 
 log = logging.getLogger("scalablemap.service")
@@ -38,13 +39,6 @@ access_log = logging.getLogger("scalablemap.access")
 
 _ROUTES = {"/v1/predict", "/v1/model", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/"}
 _RID_OK = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
-
-
-class JSONResponse(Response):
-    media_type = "application/json"
-
-    def render(self, content) -> bytes:
-        return orjson.dumps(content)
 
 
 class RequestContextMiddleware:
@@ -99,7 +93,8 @@ class RequestContextMiddleware:
             request_id_var.reset(token)
 
 
-def create_app(settings: Optional[Settings] = None, predictor_factory: Optional[Callable] = None) -> FastAPI:
+def create_app(settings: Optional[Settings] = None,
+               predictor_factory: Optional[Callable[[Settings], Predictor]] = None) -> FastAPI:
     """Build the app. `predictor_factory(settings) -> predictor` is the test seam (default: the real model)."""
     settings = settings or Settings()
     metrics = Metrics(settings.max_batch_size)
@@ -127,69 +122,10 @@ def create_app(settings: Optional[Settings] = None, predictor_factory: Optional[
     app.state.metrics = metrics
     app.state.limits = Limits.from_settings(settings)
 
-    def model_member(predictor) -> dict:
-        """The `model` foreign member of a prediction (cached per predictor object)."""
-        cache = app.state.__dict__.setdefault("_model_member", {})
-        key = id(predictor)
-        if key not in cache:
-            info = runtime.model_info if predictor is runtime.predictor else dict(predictor.info())
-            cache[key] = {
-                "preset": info.get("preset"),
-                "checkpoint_sha256": info.get("checkpoint_sha256"),
-                "weights": info.get("weights", "checkpoint"),
-                "config_sha256": info.get("config_sha256"),
-                "version": __version__,
-            }
-        return cache[key]
-
-    app.state.model_member = model_member
     install_handlers(app)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
-    app.include_router(predict_router)
-
-    @app.get("/healthz", summary="Liveness (cheap, never blocked by the model)")
-    async def healthz(rt: RuntimeDep):
-        b = rt.batcher
-        if rt.state == "failed":
-            return JSONResponse({"status": "failed", "reason": rt.reason}, status_code=503)
-        if b is not None and not b.alive and not rt.draining:
-            return JSONResponse({"status": "dead", "reason": "inference worker stopped"}, status_code=503)
-        return JSONResponse({"status": "alive", "state": rt.state, "draining": rt.draining})
-
-    @app.get("/readyz", summary="Readiness: loaded, warm and not draining")
-    async def readyz(rt: RuntimeDep):
-        ok, reason = rt.readiness()
-        if ok:
-            return JSONResponse({"status": "ready"})
-        return JSONResponse({"status": "not_ready", "reason": reason}, status_code=503,
-                            headers={"Retry-After": "1" if reason == "draining" else "5"})
-
-    @app.get("/metrics", summary="Prometheus metrics")
-    async def metrics_route():
-        body, ctype = metrics.render()
-        return Response(body, media_type=ctype)
-
-    @app.get("/v1/model", summary="The served model: preset, classes, ranges, cameras, checkpoint, frame")
-    async def model_route(rt: RuntimeDep, predictor: PredictorDep):
-        info = dict(rt.model_info) if predictor is rt.predictor else dict(predictor.info())
-        info["frame"] = EGO_FRAME
-        s = rt.settings
-        info["service"] = {
-            "version": __version__,
-            "max_batch_size": s.max_batch_size,
-            "max_wait_ms": s.effective_max_wait_ms(info.get("batch_mode", "batched")),
-            "max_queue": s.max_queue,
-            "max_body_bytes": s.max_body_bytes,
-            "max_image_bytes": s.max_image_bytes,
-            "max_image_pixels": s.max_image_pixels,
-            "auth": bool(s.api_keys),
-        }
-        return JSONResponse(info)
-
-    @app.get("/", include_in_schema=False)
-    async def root():
-        return JSONResponse({"service": "scalablemap-serve", "version": __version__, "docs": "/docs",
-                             "frame": EGO_FRAME})
+    for router in (predict_router, health.router, metrics_routes.router, info.router):
+        app.include_router(router)
 
     return app
 

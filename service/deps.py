@@ -1,18 +1,20 @@
 """FastAPI dependency aliases (the full-stack-fastapi-template pattern).
 
 `PredictorDep` is the seam for tests: `app.dependency_overrides[get_predictor] = lambda: fake` makes the
-prediction route (and its batch) use `fake`, which needs `cfg`, `prepare`, `run` and `info`.
+prediction route (and its batch) use `fake`, a `scalablemap.service.protocol.Predictor` (as
+`scalablemap.service.testing.FakePredictor` is).
 """
 
 from __future__ import annotations
 
 import hmac
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import Depends, Request
 
 from .config import Settings
 from .errors import ProblemError, field_error
+from .protocol import Predictor
 from .runtime import Runtime
 
 
@@ -28,7 +30,7 @@ RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def get_predictor(runtime: RuntimeDep) -> Any:
+def get_predictor(runtime: RuntimeDep) -> Predictor:
     """The loaded predictor, or 503 (with Retry-After) while loading, warming, failed."""
     ok, reason = runtime.readiness()
     if runtime.predictor is None or (not ok and reason != "draining"):
@@ -39,7 +41,7 @@ def get_predictor(runtime: RuntimeDep) -> Any:
     return runtime.predictor
 
 
-PredictorDep = Annotated[Any, Depends(get_predictor)]
+PredictorDep = Annotated[Predictor, Depends(get_predictor)]
 
 
 def require_api_key(request: Request, settings: SettingsDep) -> None:

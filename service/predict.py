@@ -7,6 +7,10 @@ part has arrived: reduced-scale JPEG decode, then resize/normalise straight into
 -> preprocess (the ego->image matrices) -> queue wait -> inference (the batch) -> serialise.
 `decode_ms` counts from the end of the body to the last image done; decoding that overlaps the upload is
 hidden in `parse_ms`.
+
+The request path is three steps, each a function: `receive` (parse, decode, preprocess -> `Received`), `infer`
+(queue wait and inference on the batcher's worker -> `Inferred`, or None when the client left) and `respond`
+(serialise: JSON or PNG, the timing member and headers).
 """
 
 from __future__ import annotations
@@ -14,20 +18,24 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from typing import Optional
+from dataclasses import dataclass
+from typing import Any, Optional
 
 import orjson
 from fastapi import APIRouter, Query, Request
 from starlette.responses import Response
 
 from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.schema import Calibration
 
 from .batcher import BatcherStopped, DeadlineExceeded, QueueFull
 from .deps import AuthDep, PredictorDep, RuntimeDep
 from .errors import ProblemError, field_error
 from .geojson import dumps, feature_collection
 from .parsing import Limits, decode_into, parse_calibration, read_multipart
-from .runtime import WorkItem, input_builder
+from .protocol import InputBuilder, Predictor
+from .routes.info import model_member
+from .runtime import Runtime, WorkItem
 
 log = logging.getLogger("scalablemap.service")
 router = APIRouter()
@@ -162,68 +170,139 @@ async def predict(
         runtime.release()
 
 
-async def _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements,
+async def _predict(request: Request, runtime: Runtime, predictor: Predictor, media: str, deadline: Optional[float],
+                   score_threshold: Optional[float], max_elements: Optional[int],
                    with_timing: bool = True) -> Response:
-    settings, metrics = runtime.settings, runtime.metrics
+    """One admitted request: receive (body, images, input), infer (queue and batch), respond (encode)."""
+    received = await receive(request, runtime, predictor)
+    inferred = await infer(request, runtime, WorkItem(predictor, received.prepared, score_threshold, max_elements),
+                           deadline)
+    if inferred is None:  # the client went away
+        return Response(status_code=499)
+    return await respond(request, runtime, predictor, media, received, inferred, with_timing)
+
+
+# --- receive: the multipart body, the six decoded images, the network input ------------------------------------------
+@dataclass
+class Received:
+    """The request's network input and calibration, with the receive stages' durations (seconds)."""
+
+    prepared: Any
+    calibration: Calibration
+    parse_s: float  # streaming the body (decoding that overlaps the upload is hidden here)
+    decode_s: float  # end of the body -> last image decoded
+    preprocess_s: float  # the builder's finish (the ego->image matrices)
+
+
+async def receive(request: Request, runtime: Runtime, predictor: Predictor) -> Received:
+    """Stream the body with limits (each camera's decode starts as soon as its part is complete), wait for the
+    six images, then finish the input. Invalid input is a ProblemError (413/422), counted as a rejection."""
+    builder = predictor.begin_prepare()
+    t0 = time.perf_counter()
+    pending, calib = await _read_body(request, runtime, builder, tuple(predictor.cfg.image_size))
+    t1 = time.perf_counter()
+    await _await_decodes(runtime, pending)
+    t2 = time.perf_counter()
+    prepared = await _finish_input(runtime, predictor, builder, calib)
+    t3 = time.perf_counter()
+    return Received(prepared, calib, t1 - t0, t2 - t1, t3 - t2)
+
+
+async def _read_body(request: Request, runtime: Runtime, builder: InputBuilder,
+                     target: tuple[int, int]) -> tuple[dict[str, asyncio.Future], Calibration]:
+    """Parse the multipart body; -> (camera -> its decode task, the calibration)."""
     loop = asyncio.get_running_loop()
     limits: Limits = request.app.state.limits
-    t_start = request.state.t_start
-
-    # --- parse: stream the body with limits; each camera's decode starts as soon as its part is complete
-    target = tuple(predictor.cfg.image_size)
-    pool = runtime.decode_pool
-    builder = input_builder(predictor)
     pending: dict[str, asyncio.Future] = {}
 
     def on_image(cam: str, data: bytes) -> None:
-        pending[cam] = loop.run_in_executor(pool, decode_into, builder, cam, data, limits, target)
+        pending[cam] = loop.run_in_executor(runtime.decode_pool, decode_into, builder, cam, data, limits, target)
 
-    t0 = time.perf_counter()
     try:
         raw = await read_multipart(request.headers, request.stream(), limits, on_image=on_image)
-        calib = parse_calibration(raw.calibration)
+        return pending, parse_calibration(raw.calibration)  # the encoded bytes go with `raw`
     except ProblemError as e:
         await _discard(pending)
-        metrics.rejected.labels("too_large" if e.status == 413 else "invalid_input").inc()
+        runtime.metrics.rejected.labels("too_large" if e.status == 413 else "invalid_input").inc()
         if e.status == 413:
             e.headers.setdefault("Connection", "close")  # the rest of the body is not read
         raise
     except BaseException:
         await _discard(pending)
         raise
-    del raw  # the encoded bytes are no longer needed (the decode tasks hold their own part)
-    t1 = time.perf_counter()
 
-    # --- decode: wait for the six images (parallel threads; PIL and NumPy release the GIL)
+
+async def _await_decodes(runtime: Runtime, pending: dict[str, asyncio.Future]) -> None:
+    """Wait for the six decodes (parallel threads; PIL and NumPy release the GIL); merge their problems."""
     results = await asyncio.gather(*(pending[cam] for cam in CAMERA_ORDER), return_exceptions=True)
     problems = [r for r in results if isinstance(r, ProblemError)]
     others = [r for r in results if isinstance(r, BaseException) and not isinstance(r, ProblemError)]
     if others:
         raise others[0]
     if problems:
-        metrics.rejected.labels("too_large" if any(p.status == 413 for p in problems) else "invalid_input").inc()
+        runtime.metrics.rejected.labels(
+            "too_large" if any(p.status == 413 for p in problems) else "invalid_input").inc()
         raise _merge_problems(problems)
-    t2 = time.perf_counter()
 
-    # --- preprocess: the ego->image matrices of the resized images (the pixels are already in place)
+
+async def _finish_input(runtime: Runtime, predictor: Predictor, builder: InputBuilder, calib: Calibration) -> Any:
+    """The builder's finish: inline when the predictor says it is cheap, else in a decode thread."""
     try:
-        if getattr(builder, "inline_finish", True):
-            prepared = builder.finish(calib)
-        else:
-            prepared = await loop.run_in_executor(pool, builder.finish, calib)
+        if predictor.inline_finish:
+            return builder.finish(calib)
+        return await asyncio.get_running_loop().run_in_executor(runtime.decode_pool, builder.finish, calib)
     except ValueError as e:
-        metrics.rejected.labels("invalid_input").inc()
+        runtime.metrics.rejected.labels("invalid_input").inc()
         raise ProblemError(422, "invalid-input", f"preprocessing failed: {e}", [field_error("body", str(e))]) from None
-    del builder
-    t3 = time.perf_counter()
 
-    # --- queue + inference on the single worker thread
-    batcher = runtime.batcher
+
+# --- infer: the batcher's queue and the single inference thread ------------------------------------------------------
+@dataclass
+class Inferred:
+    """The elements of one sample and the inference stages' figures."""
+
+    elements: list[dict]
+    queue_s: float
+    inference_s: float
+    batch_size: int
+    done: float  # time.perf_counter() when the result was in
+
+
+async def infer(request: Request, runtime: Runtime, item: WorkItem, deadline: Optional[float]) -> Optional[Inferred]:
+    """Queue the sample for a batch and wait for it, or for the client to go away (-> None: the job is cancelled
+    and the worker skips it). Overload, deadlines and backend errors are ProblemErrors (503/504/500)."""
+    job = _enqueue(runtime, item, deadline)
+    watcher = asyncio.ensure_future(_wait_disconnect(request))
+    try:
+        done, _ = await asyncio.wait({job.future, watcher}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        if not watcher.done():
+            watcher.cancel()
+    if job.future not in done:
+        job.future.cancel()  # counted as "cancelled" by the batcher when it skips the job
+        runtime.metrics.rejected.labels("client_disconnected").inc()
+        log.info("client disconnected before inference finished; request dropped")
+        return None
+    try:
+        elements = job.future.result()
+    except DeadlineExceeded:
+        raise ProblemError(504, "deadline-exceeded",
+                           "X-Request-Timeout-Ms passed while queued; the request was not executed") from None
+    except Exception as e:
+        runtime.metrics.rejected.labels("backend_error").inc()
+        log.error("inference failed: %s", e)
+        raise ProblemError(500, "inference-failed", f"inference failed: {type(e).__name__}") from None
+    done_at = time.perf_counter()
+    return Inferred(elements, max(0.0, job.started - job.enqueued), job.exec_s, job.batch_size, done_at)
+
+
+def _enqueue(runtime: Runtime, item: WorkItem, deadline: Optional[float]):
+    """The batcher's job for `item`; a full queue, an unmeetable deadline or a stopping worker -> ProblemError."""
+    metrics, batcher = runtime.metrics, runtime.batcher
     if batcher is None:
         raise ProblemError(503, "not-ready", "the model is not ready", headers={"Retry-After": "5"})
-    item = WorkItem(predictor, prepared, score_threshold, max_elements)
     try:
-        job = batcher.enqueue(item, deadline=deadline)
+        return batcher.enqueue(item, deadline=deadline)
     except QueueFull as e:
         metrics.rejected.labels(e.reason).inc()
         raise ProblemError(
@@ -239,76 +318,63 @@ async def _predict(request, runtime, predictor, media, deadline, score_threshold
         metrics.rejected.labels("draining").inc()
         raise ProblemError(503, "draining", "the inference worker is stopping",
                            headers={"Retry-After": "1"}) from None
-    watcher = asyncio.ensure_future(_wait_disconnect(request))
-    try:
-        done, _ = await asyncio.wait({job.future, watcher}, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        if not watcher.done():
-            watcher.cancel()
-    if job.future not in done:  # the client went away: skip (the worker drops done futures)
-        job.future.cancel()  # counted as "cancelled" by the batcher when it skips the job
-        metrics.rejected.labels("client_disconnected").inc()
-        log.info("client disconnected before inference finished; request dropped")
-        return Response(status_code=499)
-    try:
-        elements = job.future.result()
-    except DeadlineExceeded:
-        raise ProblemError(504, "deadline-exceeded",
-                           "X-Request-Timeout-Ms passed while queued; the request was not executed") from None
-    except Exception as e:
-        metrics.rejected.labels("backend_error").inc()
-        log.error("inference failed: %s", e)
-        raise ProblemError(500, "inference-failed", f"inference failed: {type(e).__name__}") from None
-    t4 = time.perf_counter()
-    queue_s = max(0.0, job.started - job.enqueued)
 
-    # --- serialise
+
+# --- respond: the FeatureCollection (JSON or PNG), the timing member and headers ------------------------------------
+async def respond(request: Request, runtime: Runtime, predictor: Predictor, media: str, received: Received,
+                  inferred: Inferred, with_timing: bool = True) -> Response:
+    """Encode the elements as `media`; timings go into the body (last member, unless `with_timing` is False),
+    the Server-Timing and X-Timing headers and the stage histograms."""
+    t_start = request.state.t_start
     doc = feature_collection(
-        elements,
-        model_info=request.app.state.model_member(predictor),
-        sample_id=calib.sample_id,
-        ego_pose=calib.ego_pose,
+        inferred.elements,
+        model_info=model_member(runtime, predictor),
+        sample_id=received.calibration.sample_id,
+        ego_pose=received.calibration.ego_pose,
     )
     if with_timing:  # last member: the bytes before it are identical for identical requests
-        doc["timing"] = {
-            "queue_ms": round(queue_s * 1e3, 3),
-            "inference_ms": round(job.exec_s * 1e3, 3),
-            "total_ms": round((t4 - t_start) * 1e3, 3),  # request start -> inference done (serialisation excluded)
-            "parse_ms": round((t1 - t0) * 1e3, 3),
-            "decode_ms": round((t2 - t1) * 1e3, 3),
-            "preprocess_ms": round((t3 - t2) * 1e3, 3),
-            "batch_size": job.batch_size,
-        }
+        doc["timing"] = _timing_member(received, inferred, t_start)
     if media == "image/png":
-        body = await _render_png(loop, pool, doc)
-        media_type = "image/png"
+        body = await _render_png(asyncio.get_running_loop(), runtime.decode_pool, doc)
     else:
         body = dumps(doc)
-        media_type = "application/json"
-    t5 = time.perf_counter()
-
+    t_end = time.perf_counter()
+    serialise_s = t_end - inferred.done
     timing = {
-        "parse_ms": (t1 - t0) * 1e3,
-        "decode_ms": (t2 - t1) * 1e3,
-        "preprocess_ms": (t3 - t2) * 1e3,
-        "queue_ms": queue_s * 1e3,
-        "inference_ms": job.exec_s * 1e3,
-        "serialise_ms": (t5 - t4) * 1e3,
-        "total_ms": (t5 - t_start) * 1e3,
-        "batch_size": job.batch_size,
+        "parse_ms": received.parse_s * 1e3,
+        "decode_ms": received.decode_s * 1e3,
+        "preprocess_ms": received.preprocess_s * 1e3,
+        "queue_ms": inferred.queue_s * 1e3,
+        "inference_ms": inferred.inference_s * 1e3,
+        "serialise_ms": serialise_s * 1e3,
+        "total_ms": (t_end - t_start) * 1e3,
+        "batch_size": inferred.batch_size,
     }
-    metrics.observe_stages(
-        parse=t1 - t0, decode=t2 - t1, preprocess=t3 - t2, queue_wait=queue_s, inference=job.exec_s,
-        serialise=t5 - t4,
+    runtime.metrics.observe_stages(
+        parse=received.parse_s, decode=received.decode_s, preprocess=received.preprocess_s,
+        queue_wait=inferred.queue_s, inference=inferred.inference_s, serialise=serialise_s,
     )
-    headers = {
-        "Server-Timing": ", ".join(
-            f"{k[:-3]};dur={v:.2f}" for k, v in timing.items() if k.endswith("_ms")
-        ),
+    return Response(body, media_type=media, headers=_timing_headers(timing, doc))
+
+
+def _timing_member(received: Received, inferred: Inferred, t_start: float) -> dict:
+    return {
+        "queue_ms": round(inferred.queue_s * 1e3, 3),
+        "inference_ms": round(inferred.inference_s * 1e3, 3),
+        "total_ms": round((inferred.done - t_start) * 1e3, 3),  # request start -> inference done (no serialising)
+        "parse_ms": round(received.parse_s * 1e3, 3),
+        "decode_ms": round(received.decode_s * 1e3, 3),
+        "preprocess_ms": round(received.preprocess_s * 1e3, 3),
+        "batch_size": inferred.batch_size,
+    }
+
+
+def _timing_headers(timing: dict, doc: dict) -> dict[str, str]:
+    return {
+        "Server-Timing": ", ".join(f"{k[:-3]};dur={v:.2f}" for k, v in timing.items() if k.endswith("_ms")),
         "X-Timing": orjson.dumps({k: (round(v, 3) if k.endswith("_ms") else v) for k, v in timing.items()}).decode(),
         "X-Model-Sha256": str(doc["model"].get("checkpoint_sha256")),
     }
-    return Response(body, media_type=media_type, headers=headers)
 
 
 async def _discard(pending: dict) -> None:
@@ -322,12 +388,12 @@ async def _discard(pending: dict) -> None:
 
 
 async def _render_png(loop, pool, doc: dict) -> bytes:
-    try:  # the client's renderer (PIL only); imported lazily, the JSON path never needs it
-        from scalablemap.client.render import render_bev_png
+    try:  # the core's renderer (PIL only); imported lazily, the JSON path never needs it
+        from scalablemap.render import render_bev_png
     except ImportError as e:
         raise ProblemError(406, "not-acceptable", f"PNG rendering is unavailable ({e}); ask for application/json",
                            [field_error("header.Accept", "image/png unavailable")]) from None
     return await loop.run_in_executor(pool, render_bev_png, doc)
 
 
-__all__ = ["negotiate", "router"]
+__all__ = ["Inferred", "Received", "infer", "negotiate", "receive", "respond", "router"]

@@ -4,9 +4,9 @@ States: "loading" -> "warming" -> "ready"; "failed" on a load error. `draining` 
 SIGTERM (readiness 503 at once, still admitting for `drain_delay_s`), then `stop_admitting()` (new
 predictions get 503 + Retry-After) and `wait_idle()` until every admitted request has been answered.
 
-The predictor is anything with `cfg`, `prepare(images, calibration, source_sizes)`, `run(prepared,
-score_threshold, max_elements)`, `warmup(max_batch_size)`, `batch_mode` and `info()` (the real one is
-`scalablemap.model.inference.Predictor`; tests pass a fake through `predictor_factory`).
+The predictor is a `scalablemap.service.protocol.Predictor` (the real one is
+`scalablemap.model.inference.Predictor`; tests pass a fake through `predictor_factory`); a factory that returns
+anything else fails the load with the missing members named.
 """
 
 from __future__ import annotations
@@ -18,11 +18,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
-from scalablemap.geometry import CAMERA_ORDER
-
 from .batcher import Batcher, BatchStats
 from .config import Settings
 from .metrics import Metrics
+from .protocol import Predictor, missing_members
 
 log = logging.getLogger("scalablemap.service")
 
@@ -31,47 +30,20 @@ log = logging.getLogger("scalablemap.service")
 class WorkItem:
     """One request's input to the batch callback."""
 
-    predictor: Any
+    predictor: Predictor
     prepared: Any
     score_threshold: Optional[float]
     max_elements: Optional[int]
 
 
-class CollectingBuilder:
-    """Input builder for predictors without `begin_prepare`: keeps the decoded images and calls
-    `predictor.prepare` once all six are in (in a decode thread)."""
-
-    inline_finish = False
-
-    def __init__(self, predictor):
-        self.predictor = predictor
-        self.images: list = [None] * len(CAMERA_ORDER)
-        self.sizes: list = [None] * len(CAMERA_ORDER)
-
-    def add(self, i: int, image, source_size=None) -> None:
-        self.images[i] = image
-        self.sizes[i] = source_size
-
-    def finish(self, calibration):
-        return self.predictor.prepare(self.images, calibration, self.sizes)
-
-
-def input_builder(predictor):
-    """The predictor's per-camera input builder (`Predictor.begin_prepare`), else one that collects the images
-    for `predictor.prepare`. Either has `add(i, image, source_size)` and `finish(calibration)`."""
-    if hasattr(predictor, "begin_prepare"):
-        return predictor.begin_prepare()
-    return CollectingBuilder(predictor)
-
-
-def default_predictor_factory(settings: Settings):
-    from scalablemap.model.inference import Predictor
+def default_predictor_factory(settings: Settings) -> Predictor:
+    from scalablemap.model.inference import Predictor as ModelPredictor
 
     if settings.torch_threads:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    return Predictor.load(
+    return ModelPredictor.load(
         preset=settings.preset,
         checkpoint=settings.checkpoint,
         device=settings.device,
@@ -102,14 +74,16 @@ def run_batch(items: list[WorkItem]) -> list:
 
 
 class Runtime:
-    def __init__(self, settings: Settings, metrics: Metrics, predictor_factory: Optional[Callable] = None):
+    def __init__(self, settings: Settings, metrics: Metrics,
+                 predictor_factory: Optional[Callable[[Settings], Predictor]] = None):
         self.settings = settings
         self.metrics = metrics
         self.factory = predictor_factory or default_predictor_factory
         self.state = "loading"
         self.reason = "model loading"
-        self.predictor = None
+        self.predictor: Optional[Predictor] = None
         self.model_info: dict = {}
+        self.model_members: dict[int, dict] = {}  # a prediction's `model` member, per predictor (routes/info.py)
         self.batcher: Optional[Batcher] = None
         self.draining = False
         self.admitting = True
@@ -138,9 +112,12 @@ class Runtime:
         t0 = time.monotonic()
         try:
             predictor = self.factory(s)
+            if not isinstance(predictor, Predictor):
+                raise TypeError(f"{type(predictor).__name__} is not a predictor: it lacks "
+                                f"{', '.join(missing_members(predictor))} (scalablemap.service.protocol)")
             self.state, self.reason = "warming", "warming up"
             sizes = predictor.warmup(s.max_batch_size)
-            mode = getattr(predictor, "batch_mode", "batched")
+            mode = predictor.batch_mode
             info = dict(predictor.info())
             cfg = predictor.cfg
             import hashlib
@@ -174,10 +151,10 @@ class Runtime:
             if self.fatal_callback is not None:
                 self.fatal_callback()
 
-    def _warm_decode_threads(self, predictor) -> None:
+    def _warm_decode_threads(self, predictor: Predictor) -> None:
         """Run the per-camera preprocessing once on every decode thread: a thread's first use pays for its
         set-up (for torch ops: its thread pool, hundreds of ms), which must not land on the first request."""
-        images = predictor.warmup_images() if hasattr(predictor, "warmup_images") else None
+        images = predictor.warmup_images()
         if images is None:
             return
         from scalablemap.geometry import nuscenes_rig
@@ -192,7 +169,7 @@ class Runtime:
                 barrier.wait(timeout=10)  # one task per thread: the pool grows to n threads
             except threading.BrokenBarrierError:
                 pass
-            builder = input_builder(predictor)
+            builder = predictor.begin_prepare()
             for i, im in enumerate(images):
                 builder.add(i, im, None)
             builder.finish(calib)

@@ -18,6 +18,7 @@ import uvicorn
 
 from .app import create_app
 from .config import Settings
+from .protocol import Predictor
 
 log = logging.getLogger("scalablemap.service")
 
@@ -59,7 +60,8 @@ class DrainingServer(uvicorn.Server):
         self.should_exit = True
 
 
-def build_server(settings: Settings, predictor_factory: Optional[Callable] = None) -> DrainingServer:
+def build_server(settings: Settings,
+                 predictor_factory: Optional[Callable[[Settings], Predictor]] = None) -> DrainingServer:
     app = create_app(settings, predictor_factory)
     config = uvicorn.Config(
         app,
@@ -81,7 +83,7 @@ def build_server(settings: Settings, predictor_factory: Optional[Callable] = Non
     return server
 
 
-def serve(settings: Settings, predictor_factory: Optional[Callable] = None) -> int:
+def serve(settings: Settings, predictor_factory: Optional[Callable[[Settings], Predictor]] = None) -> int:
     server = build_server(settings, predictor_factory)
     server.run()
     return server.exit_code

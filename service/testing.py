@@ -20,9 +20,15 @@ from PIL import Image
 
 from scalablemap.geometry import CAMERA_ORDER, CLASSES, nuscenes_rig
 
+from .protocol import CollectingBuilder
+
 
 class FakePredictor:
-    """Mimics scalablemap.model.inference.Predictor (cfg, prepare, run, warmup, info, batch_mode)."""
+    """The predictor protocol (`scalablemap.service.protocol.Predictor`) without torch, like
+    scalablemap.model.inference.Predictor: no per-camera fast path (`begin_prepare` collects the images for
+    `prepare`, which then runs in a decode thread) and nothing to warm the decode threads with."""
+
+    inline_finish = False
 
     def __init__(self, cfg=None, delay_s: float = 0.0, batch_mode: str = "batched", warmup_s: float = 0.0):
         if cfg is None:
@@ -42,6 +48,9 @@ class FakePredictor:
         checksum = int(sum(int(np.asarray(im)[::17, ::17].sum()) for im in images))
         return {"shapes": shapes, "source_sizes": tuple(source_sizes or ()), "checksum": checksum,
                 "sample_id": calibration.sample_id}
+
+    def begin_prepare(self) -> CollectingBuilder:
+        return CollectingBuilder(self)
 
     def run(self, prepared, score_threshold=None, max_elements=None):
         n = len(prepared)
@@ -80,6 +89,9 @@ class FakePredictor:
         if self.warmup_s:
             time.sleep(self.warmup_s)
         return (1,) if self.batch_mode == "sequential" else tuple(range(1, max_batch_size + 1))
+
+    def warmup_images(self) -> None:
+        return None
 
     def info(self):
         cfg = self.cfg
