@@ -75,14 +75,14 @@ class ModelConfig:
     # --- decoder ---
     num_instances: int = 50
     points_schedule: tuple[int, ...] = (3, 5, 9, 17, 17, 17)
-    head_offset: str = "double"  # "double" = official (quirk Q2), "single" = MapTR style
+    head_offset: str = "double"  # "double" = official (OD-13), "single" = MapTR style
     # --- ablation switches (paper Table 3) ---
     use_hsmr: bool = True  # hierarchical sparse map representation GT (else uniform sampling)
     use_sqg: bool = True  # structural query generation + dynamic query insertion (else fixed density)
     use_sgff: bool = True  # structure-guided feature fusion (else position-aware BEV only)
     # --- targets / loss ---
     rdp_eps: float = 0.05
-    legacy_inside_test: bool = False  # quirk Q1, ablation only
+    legacy_inside_test: bool = False  # official inside test (OD-23), ablation only
     loss_weights: LossWeights = field(default_factory=LossWeights)
     cost_weights: CostWeights = field(default_factory=CostWeights)
     focal_alpha: float = 0.25

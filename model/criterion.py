@@ -1,4 +1,4 @@
-"""Set criterion: per-layer Hungarian matching and the ScalableMap losses (official-scalablemap.md §11).
+"""Set criterion: per-layer Hungarian matching and the ScalableMap losses (OD-22 to OD-25).
 
 Per decoder layer l (auxiliary layers first, the final layer last), with K matched pairs and
 num_pos = max(K, 1) (all samples together):
@@ -39,13 +39,13 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
 
 def dynamic_targets(target: torch.Tensor, flags: torch.Tensor, pred: torch.Tensor, apply: torch.Tensor,
                     legacy_inside_test: bool = False) -> torch.Tensor:
-    """The "slide along the edge" target of added vertices (§11.1), vectorised over K matched pairs.
+    """The "slide along the edge" target of added vertices (OD-23), vectorised over K matched pairs.
 
     Flagged (original) vertices are pinned. The added vertices between two consecutive flagged vertices C_j, C_j+1
     form segment j; each is projected onto e_j = C_j+1 - C_j, t = ((p - C_j).e_j)/(|e_j|^2 + 1e-5). If every point of
     the segment is inside, the targets are C_j + sort(t) e_j (the loss measures the distance to the edge), otherwise
     the uniform C_j + (1..a)/(a+1) e_j.
-    Fixes quirk Q1: "inside" is 0 < t < 1. `legacy_inside_test=True` reproduces the official test in lidar-equivalent
+    Fixes OD-23: "inside" is 0 < t < 1. `legacy_inside_test=True` reproduces the official test in lidar-equivalent
     ego axes (C_j.x < p.x < C_j+1.x and C_j.y > p.y > C_j+1.y), for ablation only.
     Segment membership is read off the flags (the official recomputes it with `allocate`; both agree whenever the
     allocation matches the GT's own, and reading the flags keeps the pinned vertices consistent).
@@ -149,7 +149,7 @@ class SetCriterion(nn.Module):
         valid_e = e_gt.norm(dim=-1) > _MIN_EDGE  # (K, P-1)
         loss_dir = ((1 - _cos(e_hat, e_gt)) * valid_e).sum() / num_pos
 
-        # edge-angle consistency (normalised coordinates, quirk Q7 kept)
+        # edge-angle consistency (normalised coordinates, kept: OD-24)
         if P >= 3:
             en_hat = pred[:, 1:] - pred[:, :-1]
             tgt_n = normalize(tgt, self.x_range, self.y_range)

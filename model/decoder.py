@@ -97,7 +97,7 @@ class MapDecoder(nn.Module):
         points_schedule: P_l per layer (each step P or 2P - 1).
         num_classes: classification outputs.
         bev_size: (H, W) of the memory.
-        head_offset: "double" (official quirk Q2: points = sigmoid(logit(ref_{l+1}) + delta_l)) or "single"
+        head_offset: "double" (official, OD-13: points = sigmoid(logit(ref_{l+1}) + delta_l)) or "single"
             (MapTR: points = sigmoid(logit(ref_l) + delta_l)).
     """
 

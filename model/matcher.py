@@ -1,4 +1,4 @@
-"""Hungarian matching of predicted instances to GT, per decoder layer (official-scalablemap.md §10).
+"""Hungarian matching of predicted instances to GT, per decoder layer (OD-22 in docs/official-differences.md).
 
 Cost C[k, g] = w_cls * focal_cost[k, label_g] + w_pts * min_o sum_{p, xy} |pred_k - order_o(g)| in normalised
 coordinates, the GT sub-indexed to the layer's density. The argmin order is returned with the assignment.

@@ -1,6 +1,6 @@
-"""Post-processing: final-layer logits and points -> scored map elements in ego metres (§12).
+"""Post-processing: final-layer logits and points -> scored map elements in ego metres (OD-26, OD-27).
 
-Top-k over the N x C flattened sigmoid scores (one query may appear with two labels, quirk Q10, kept; the
+Top-k over the N x C flattened sigmoid scores (one query may appear with two labels, OD-26, kept; the
 `query_id` lets a caller de-duplicate), a score threshold, de-normalisation to metres. Closed elements get an
 explicitly closed ring (last point == first point).
 """
@@ -15,7 +15,7 @@ from scalablemap.model.coords import denormalize
 
 
 def decayed_threshold(scores: torch.Tensor, threshold: float) -> float:
-    """Official threshold decay (quirk Q11, parity evaluation only): multiply by 0.9 until some score passes;
+    """Official threshold decay (OD-27, parity evaluation only): multiply by 0.9 until some score passes;
     below 0.01 keep everything (returns -inf)."""
     thr = threshold
     while thr >= 0.01:

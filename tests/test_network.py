@@ -176,7 +176,7 @@ def test_sca_dense_matches_naive_per_camera():
 
 
 def test_sca_per_sample_calibration():
-    """Two samples with different ego2img in one batch give what each gives alone (fixes quirk Q6)."""
+    """Two samples with different ego2img in one batch give what each gives alone (fixes OD-08)."""
     torch.manual_seed(0)
     cfg = small_cfg()
     model = ScalableMap(cfg).eval()

@@ -22,7 +22,7 @@ def _outputs():
     logits[0, 0, 0] = _logit(0.9)  # divider
     logits[0, 1, 1] = _logit(0.6)  # ped crossing
     logits[0, 2, 2] = _logit(0.3)  # boundary, closed by geometry
-    logits[0, 2, 0] = _logit(0.2)  # the same query again with another label (quirk Q10)
+    logits[0, 2, 0] = _logit(0.2)  # the same query again with another label (OD-26)
     logits[0, 3, 2] = _logit(0.05)  # below the default threshold
     points = torch.zeros(B, N, P, 2)
     points[..., 0] = torch.linspace(0, 1, P)  # u: x from -60 to 60

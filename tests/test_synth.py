@@ -20,7 +20,8 @@ def _ego2img(cam, s=1.0):
     return ego_to_image(c["intrinsics"], c["sensor2ego"]["translation"], c["sensor2ego"]["rotation"], (s, s))
 
 
-# nuscenes-rig.md section 5.1: a ground point 10 m along each optical axis, half-resolution pixel
+# reference values for the shipped n015 rig (scalablemap/assets/nuscenes_rig.json): a ground point 10 m along
+# each optical axis, half-resolution pixel
 TEST_VECTORS = [
     ("CAM_FRONT", (11.70, 0.07), (408.1, 337.8)),
     ("CAM_FRONT_RIGHT", (7.09, -8.82), (404.8, 333.2)),

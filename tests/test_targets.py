@@ -94,7 +94,7 @@ def test_hsmr_noisy_curve_flags_near_rdp_vertices():
     kept = hsmr.rdp(line, 0.05)
     assert 3 <= len(kept) <= 17
     assert flags.sum() == len(kept)
-    # quirk Q8 (default): flagged points drift a little along the curve, within a few cm
+    # OD-17 (default): flagged points drift a little along the curve, within a few cm
     assert np.abs(pts[flags] - kept).max() < 0.1
     # the "simplified" variant puts them exactly on the RDP vertices
     pts2, flags2, _ = hsmr.hsmr_points(line, 17, 0.05, interpolate_on="simplified")
@@ -153,7 +153,7 @@ def test_closed_orders_all_starts_both_orientations():
         np.testing.assert_allclose(orders[s, :-1], np.roll(U, -s, axis=0))
         np.testing.assert_allclose(orders[8 + s, :-1], np.roll(pts[::-1][:-1], -s, axis=0))
     np.testing.assert_allclose(orders[:, 0], orders[:, -1])  # every order is a closed ring
-    assert oflags[:, 0].all() and oflags[:, -1].all()  # start and closing flags forced (Q9)
+    assert oflags[:, 0].all() and oflags[:, -1].all()  # start and closing flags forced (OD-20)
     assert len({tuple(map(tuple, o.round(6))) for o in orders}) == 16
 
 

@@ -1,12 +1,13 @@
 """`scalablemap convert-nuscenes`: nuScenes tables + map expansion -> a manifest dataset (ego-frame GT).
 
 The devkit is not needed: the JSON tables (`sample`, `sample_data`, `calibrated_sensor`, `sensor`, `ego_pose`,
-`scene`, `log`) and the map-expansion files (`maps/expansion/<location>.json`, nuscenes-rig.md section 7) are
-read directly. Ground truth follows the MapTR rules (nuscenes-rig.md section 8) in OUR frame: the patch is
+`scene`, `log`) and the map-expansion files (`maps/expansion/<location>.json`) are
+read directly. Ground truth follows the MapTR rules (OD-15) in OUR frame (OD-01): the patch is
 centred on the ego, rotated by the ego yaw, x_range x y_range of the nuScenes ego frame (x forward, y left,
 z up, metres, origin at the rear axle on the ground). The reference ego pose of a sample is that of its
 LIDAR_TOP key frame (CAM_FRONT when there is no lidar); each camera's sensor2ego is expressed relative to that
-pose through the global frame (camera -> ego(t_cam) -> global -> ego(t_ref)), as the official pipeline does.
+pose through the global frame (camera -> ego(t_cam) -> global -> ego(t_ref)), as the official pipeline does
+(OD-04).
 Images are referenced in place (paths relative to the output folder).
 """
 

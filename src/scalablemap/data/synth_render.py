@@ -1,4 +1,4 @@
-"""Rendering of a synthetic scene into the six cameras by inverse warping (nuscenes-rig.md section 6).
+"""Rendering of a synthetic scene into the six cameras by inverse warping of the ground plane.
 
 1. The scene's ground (grass / sidewalk / curb / asphalt / paint / shadows) is drawn with PIL into two label
    rasters in the ego frame: fine (0.05 m over x in [-64, 64], y in [-36, 36]) and coarse (0.25 m out to 200 m).
