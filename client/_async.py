@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Any, Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import httpx
 
@@ -34,29 +35,37 @@ class AsyncMapClient(BaseMapClient):
 
     def __init__(
         self,
-        base_url: Union[str, Sequence[str]],
+        base_url: str | Sequence[str],
         *,
-        api_key: Optional[str] = None,
-        timeout: Union[float, httpx.Timeout, None] = C.DEFAULT_TIMEOUT,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout | None = C.DEFAULT_TIMEOUT,
         max_retries: int = C.DEFAULT_MAX_RETRIES,
         image_format: str = C.DEFAULT_IMAGE_FORMAT,
         jpeg_quality: int = C.JPEG_QUALITY,
-        headers: Optional[Mapping[str, str]] = None,
-        transport: Optional[httpx.AsyncBaseTransport] = None,
-        http_client: Optional[httpx.AsyncClient] = None,
+        headers: Mapping[str, str] | None = None,
+        transport: httpx.AsyncBaseTransport | None = None,
+        http_client: httpx.AsyncClient | None = None,
     ):
-        super().__init__(base_url, api_key=api_key, timeout=timeout, max_retries=max_retries,
-                         image_format=image_format, jpeg_quality=jpeg_quality, headers=headers)
+        super().__init__(
+            base_url,
+            api_key=api_key,
+            timeout=timeout,
+            max_retries=max_retries,
+            image_format=image_format,
+            jpeg_quality=jpeg_quality,
+            headers=headers,
+        )
         self._owns_http = http_client is None
-        self._http = http_client or httpx.AsyncClient(transport=transport, limits=self._limits(),
-                                                 timeout=self._httpx_timeout(NOT_GIVEN))
+        self._http = http_client or httpx.AsyncClient(
+            transport=transport, limits=self._limits(), timeout=self._httpx_timeout(NOT_GIVEN)
+        )
 
     # --- lifecycle ---------------------------------------------------------------------------------------------
     async def aclose(self) -> None:
         if self._owns_http:
             await self._http.aclose()
 
-    async def __aenter__(self) -> "AsyncMapClient":
+    async def __aenter__(self) -> AsyncMapClient:
         return self
 
     async def __aexit__(self, *exc) -> None:
@@ -67,8 +76,14 @@ class AsyncMapClient(BaseMapClient):
         if seconds > 0:
             await asyncio.sleep(seconds)
 
-    async def _send(self, prepared: PreparedRequest, *, max_retries: Any = NOT_GIVEN,
-                    server: Optional[_Server] = None, raise_for_status: bool = True):
+    async def _send(
+        self,
+        prepared: PreparedRequest,
+        *,
+        max_retries: Any = NOT_GIVEN,
+        server: _Server | None = None,
+        raise_for_status: bool = True,
+    ):
         """Send with retries and failover. Returns (response, server, request_id, elapsed_ms of the last try).
         What to do after each try is `_retry.Attempts`'s decision; this loop only sends and sleeps."""
         call = self._attempts(max_retries=max_retries, server=server, raise_for_status=raise_for_status)
@@ -97,10 +112,10 @@ class AsyncMapClient(BaseMapClient):
         images: Mapping[str, Any],
         calibration: Any,
         *,
-        score_threshold: Optional[float] = None,
-        max_elements: Optional[int] = None,
+        score_threshold: float | None = None,
+        max_elements: int | None = None,
         timeout: TimeoutTypes = NOT_GIVEN,
-        sample_id: Optional[str] = None,
+        sample_id: str | None = None,
         max_retries: Any = NOT_GIVEN,
     ) -> MapPrediction:
         """The vectorized map (ego frame) of one sample.
@@ -114,8 +129,14 @@ class AsyncMapClient(BaseMapClient):
         """
         # Reading and encoding images is CPU/disk work: keep it off the event loop.
         prepared = await asyncio.to_thread(
-            self._prepare_predict, images, calibration, score_threshold=score_threshold,
-            max_elements=max_elements, timeout=timeout, sample_id=sample_id)
+            self._prepare_predict,
+            images,
+            calibration,
+            score_threshold=score_threshold,
+            max_elements=max_elements,
+            timeout=timeout,
+            sample_id=sample_id,
+        )
         resp, srv, rid, ms = await self._send(prepared, max_retries=max_retries)
         return self._parse_prediction(resp, prepared, srv, rid, ms)
 

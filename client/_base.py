@@ -14,9 +14,10 @@ import os
 import threading
 import time
 import uuid
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence, Union
+from typing import Any, Union
 
 import httpx
 import numpy as np
@@ -34,7 +35,7 @@ from scalablemap.schema import Calibration, ManifestSample
 class NotGiven:
     """Sentinel for 'use the client default' (distinct from None, which means 'no timeout')."""
 
-    _instance: Optional["NotGiven"] = None
+    _instance: NotGiven | None = None
 
     def __new__(cls):
         if cls._instance is None:
@@ -51,11 +52,11 @@ class NotGiven:
 NOT_GIVEN = NotGiven()
 
 ImageInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray, "PIL.Image.Image"]  # noqa: F821
-TimeoutTypes = Union[float, httpx.Timeout, None, NotGiven]
+TimeoutTypes = float | httpx.Timeout | None | NotGiven
 
 
 # --- images ------------------------------------------------------------------------------------------------------
-def sniff_image_type(data: bytes) -> Optional[str]:
+def sniff_image_type(data: bytes) -> str | None:
     """'image/jpeg', 'image/png' or None, from the magic bytes."""
     if data[:3] == b"\xff\xd8\xff":
         return "image/jpeg"
@@ -73,8 +74,9 @@ def _encode_pil(img, fmt: str, quality: int) -> tuple[bytes, str]:
     return buf.getvalue(), "image/jpeg"
 
 
-def encode_image(image: Any, *, image_format: str = C.DEFAULT_IMAGE_FORMAT, quality: int = C.JPEG_QUALITY,
-                 name: str = "image") -> tuple[bytes, str]:
+def encode_image(
+    image: Any, *, image_format: str = C.DEFAULT_IMAGE_FORMAT, quality: int = C.JPEG_QUALITY, name: str = "image"
+) -> tuple[bytes, str]:
     """One camera image -> (bytes, content type). Files and bytes in JPEG/PNG are sent as they are; other encoded
     formats, PIL images and uint8 arrays (H, W, 3) RGB, (H, W) grey or (H, W, 4) RGBA are encoded as JPEG
     (quality `quality`) or PNG (`image_format`)."""
@@ -120,7 +122,7 @@ def encode_image(image: Any, *, image_format: str = C.DEFAULT_IMAGE_FORMAT, qual
         raise InvalidInputError(f"{what}: not a decodable image") from e
 
 
-def coerce_calibration(calibration: Any, sample_id: Optional[str]) -> Calibration:
+def coerce_calibration(calibration: Any, sample_id: str | None) -> Calibration:
     if isinstance(calibration, ManifestSample):
         calibration = calibration.calibration()
     elif isinstance(calibration, Mapping):
@@ -161,11 +163,11 @@ class PreparedRequest:
     method: str
     path: str
     params: dict = field(default_factory=dict)
-    data: Optional[dict] = None
-    files: Optional[list] = None
+    data: dict | None = None
+    files: list | None = None
     headers: dict = field(default_factory=dict)
     timeout: Any = None
-    sample_id: Optional[str] = None
+    sample_id: str | None = None
 
 
 class BaseMapClient:
@@ -173,14 +175,14 @@ class BaseMapClient:
 
     def __init__(
         self,
-        base_url: Union[str, Sequence[str]],
+        base_url: str | Sequence[str],
         *,
-        api_key: Optional[str] = None,
-        timeout: Union[float, httpx.Timeout, None] = C.DEFAULT_TIMEOUT,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout | None = C.DEFAULT_TIMEOUT,
         max_retries: int = C.DEFAULT_MAX_RETRIES,
         image_format: str = C.DEFAULT_IMAGE_FORMAT,
         jpeg_quality: int = C.JPEG_QUALITY,
-        headers: Optional[Mapping[str, str]] = None,
+        headers: Mapping[str, str] | None = None,
     ):
         urls = [base_url] if isinstance(base_url, str) else list(base_url)
         if not urls:
@@ -239,8 +241,9 @@ class BaseMapClient:
             h[C.RETRY_COUNT_HEADER] = str(retries)
         return h
 
-    def _build_httpx_request(self, http, prepared: PreparedRequest, server: _Server, request_id: str,
-                             retries: int) -> httpx.Request:
+    def _build_httpx_request(
+        self, http, prepared: PreparedRequest, server: _Server, request_id: str, retries: int
+    ) -> httpx.Request:
         return http.build_request(
             prepared.method,
             server.url + prepared.path,
@@ -252,7 +255,7 @@ class BaseMapClient:
         )
 
     # --- servers and failover ----------------------------------------------------------------------------------
-    def _pick_server(self, now: Optional[float] = None) -> _Server:
+    def _pick_server(self, now: float | None = None) -> _Server:
         """Round robin over the servers that are not cooling down after a connection failure; when all are, the
         one that recovers first."""
         now = time.monotonic() if now is None else now
@@ -267,7 +270,7 @@ class BaseMapClient:
             self._rr = (self._servers.index(s) + 1) % n
             return s
 
-    def _server_failed(self, server: _Server, now: Optional[float] = None) -> None:
+    def _server_failed(self, server: _Server, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         with self._lock:
             server.failures += 1
@@ -279,7 +282,7 @@ class BaseMapClient:
             server.failures = 0
             server.down_until = 0.0
 
-    def _other_server_available(self, server: _Server, now: Optional[float] = None) -> bool:
+    def _other_server_available(self, server: _Server, now: float | None = None) -> bool:
         now = time.monotonic() if now is None else now
         with self._lock:
             return any(s is not server and s.down_until <= now for s in self._servers)
@@ -291,32 +294,52 @@ class BaseMapClient:
         return _retry.should_retry_status(response.status_code)
 
     @staticmethod
-    def _parse_retry_after(headers: Optional[Mapping[str, str]], now: Optional[float] = None) -> Optional[float]:
+    def _parse_retry_after(headers: Mapping[str, str] | None, now: float | None = None) -> float | None:
         """Seconds to wait from `retry-after-ms`, or `Retry-After` as delta-seconds or an HTTP-date; None if absent
         or unparseable."""
         return _retry.parse_retry_after(headers, now=now)
 
-    def _calculate_retry_timeout(self, retries_done: int, headers: Optional[Mapping[str, str]] = None,
-                                 *, rand: Optional[float] = None, now: Optional[float] = None) -> float:
+    def _calculate_retry_timeout(
+        self,
+        retries_done: int,
+        headers: Mapping[str, str] | None = None,
+        *,
+        rand: float | None = None,
+        now: float | None = None,
+    ) -> float:
         """Seconds to sleep before retry number `retries_done + 1`."""
         return _retry.retry_delay(retries_done, headers, rand=rand, now=now)
 
-    def _attempts(self, *, max_retries: Any = NOT_GIVEN, server: Optional[_Server] = None,
-                  raise_for_status: bool = True) -> _retry.Attempts:
+    def _attempts(
+        self, *, max_retries: Any = NOT_GIVEN, server: _Server | None = None, raise_for_status: bool = True
+    ) -> _retry.Attempts:
         """The retry/failover state of one call, which the send loop consults after every try."""
-        return _retry.Attempts(self, max_retries=None if isinstance(max_retries, NotGiven) else int(max_retries),
-                               server=server, raise_for_status=raise_for_status)
+        return _retry.Attempts(
+            self,
+            max_retries=None if isinstance(max_retries, NotGiven) else int(max_retries),
+            server=server,
+            raise_for_status=raise_for_status,
+        )
 
     # --- request building ---------------------------------------------------------------------------------------
-    def _prepare_predict(self, images: Mapping[str, Any], calibration: Any, *, score_threshold, max_elements,
-                         timeout: TimeoutTypes, sample_id: Optional[str]) -> PreparedRequest:
+    def _prepare_predict(
+        self,
+        images: Mapping[str, Any],
+        calibration: Any,
+        *,
+        score_threshold,
+        max_elements,
+        timeout: TimeoutTypes,
+        sample_id: str | None,
+    ) -> PreparedRequest:
         if not isinstance(images, Mapping):
             raise InvalidInputError("images must map camera names to images")
         unknown = sorted(set(images) - set(CAMERA_ORDER))
         missing = [c for c in CAMERA_ORDER if c not in images]
         if unknown or missing:
-            raise InvalidInputError(f"images: missing cameras {missing}, unknown cameras {unknown}; "
-                                    f"expected {list(CAMERA_ORDER)}")
+            raise InvalidInputError(
+                f"images: missing cameras {missing}, unknown cameras {unknown}; expected {list(CAMERA_ORDER)}"
+            )
         calib = coerce_calibration(calibration, sample_id)
         params: dict[str, Any] = {}
         if score_threshold is not None:
@@ -329,8 +352,7 @@ class BaseMapClient:
             params["max_elements"] = str(max_elements)
         files = []
         for cam in CAMERA_ORDER:
-            data, ctype = encode_image(images[cam], image_format=self.image_format, quality=self.jpeg_quality,
-                                       name=cam)
+            data, ctype = encode_image(images[cam], image_format=self.image_format, quality=self.jpeg_quality, name=cam)
             ext = "png" if ctype == "image/png" else "jpg"
             files.append((cam, (f"{cam}.{ext}", data, ctype)))
         httpx_timeout = self._httpx_timeout(timeout)
@@ -362,11 +384,13 @@ class BaseMapClient:
             return json.loads(response.content)
         except (ValueError, UnicodeDecodeError) as e:
             ctype = response.headers.get("content-type", "?")
-            raise APIResponseValidationError(f"{what}: response is not JSON (content-type {ctype})",
-                                             response=response) from e
+            raise APIResponseValidationError(
+                f"{what}: response is not JSON (content-type {ctype})", response=response
+            ) from e
 
-    def _parse_prediction(self, response: httpx.Response, prepared: PreparedRequest, server: _Server,
-                          request_id: str, elapsed_ms: float) -> MapPrediction:
+    def _parse_prediction(
+        self, response: httpx.Response, prepared: PreparedRequest, server: _Server, request_id: str, elapsed_ms: float
+    ) -> MapPrediction:
         doc = self._json_body(response, "predict")
         try:
             pred = MapPrediction.from_geojson(
@@ -377,15 +401,17 @@ class BaseMapClient:
                 elapsed_ms=round(elapsed_ms, 3),
             )
         except (ValueError, ValidationError) as e:
-            raise APIResponseValidationError(f"predict: invalid prediction from {server.url}: {e}",
-                                             response=response) from e
+            raise APIResponseValidationError(
+                f"predict: invalid prediction from {server.url}: {e}", response=response
+            ) from e
         if prepared.sample_id is not None:
             if pred.sample_id is None:
                 pred = pred.model_copy(update={"sample_id": prepared.sample_id})
             elif pred.sample_id != prepared.sample_id:
                 raise APIResponseValidationError(
-                    f"predict: server {server.url} answered for sample {pred.sample_id!r}, "
-                    f"not {prepared.sample_id!r}", response=response)
+                    f"predict: server {server.url} answered for sample {pred.sample_id!r}, not {prepared.sample_id!r}",
+                    response=response,
+                )
         return pred
 
     def _parse_model_info(self, response: httpx.Response) -> ModelInfo:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import httpx
 
@@ -33,29 +34,37 @@ class MapClient(BaseMapClient):
 
     def __init__(
         self,
-        base_url: Union[str, Sequence[str]],
+        base_url: str | Sequence[str],
         *,
-        api_key: Optional[str] = None,
-        timeout: Union[float, httpx.Timeout, None] = C.DEFAULT_TIMEOUT,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout | None = C.DEFAULT_TIMEOUT,
         max_retries: int = C.DEFAULT_MAX_RETRIES,
         image_format: str = C.DEFAULT_IMAGE_FORMAT,
         jpeg_quality: int = C.JPEG_QUALITY,
-        headers: Optional[Mapping[str, str]] = None,
-        transport: Optional[httpx.BaseTransport] = None,
-        http_client: Optional[httpx.Client] = None,
+        headers: Mapping[str, str] | None = None,
+        transport: httpx.BaseTransport | None = None,
+        http_client: httpx.Client | None = None,
     ):
-        super().__init__(base_url, api_key=api_key, timeout=timeout, max_retries=max_retries,
-                         image_format=image_format, jpeg_quality=jpeg_quality, headers=headers)
+        super().__init__(
+            base_url,
+            api_key=api_key,
+            timeout=timeout,
+            max_retries=max_retries,
+            image_format=image_format,
+            jpeg_quality=jpeg_quality,
+            headers=headers,
+        )
         self._owns_http = http_client is None
-        self._http = http_client or httpx.Client(transport=transport, limits=self._limits(),
-                                                 timeout=self._httpx_timeout(NOT_GIVEN))
+        self._http = http_client or httpx.Client(
+            transport=transport, limits=self._limits(), timeout=self._httpx_timeout(NOT_GIVEN)
+        )
 
     # --- lifecycle ---------------------------------------------------------------------------------------------
     def close(self) -> None:
         if self._owns_http:
             self._http.close()
 
-    def __enter__(self) -> "MapClient":
+    def __enter__(self) -> MapClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -66,8 +75,14 @@ class MapClient(BaseMapClient):
         if seconds > 0:
             time.sleep(seconds)
 
-    def _send(self, prepared: PreparedRequest, *, max_retries: Any = NOT_GIVEN, server: Optional[_Server] = None,
-              raise_for_status: bool = True):
+    def _send(
+        self,
+        prepared: PreparedRequest,
+        *,
+        max_retries: Any = NOT_GIVEN,
+        server: _Server | None = None,
+        raise_for_status: bool = True,
+    ):
         """Send with retries and failover. Returns (response, server, request_id, elapsed_ms of the last try).
         What to do after each try is `_retry.Attempts`'s decision; this loop only sends and sleeps."""
         call = self._attempts(max_retries=max_retries, server=server, raise_for_status=raise_for_status)
@@ -96,10 +111,10 @@ class MapClient(BaseMapClient):
         images: Mapping[str, Any],
         calibration: Any,
         *,
-        score_threshold: Optional[float] = None,
-        max_elements: Optional[int] = None,
+        score_threshold: float | None = None,
+        max_elements: int | None = None,
         timeout: TimeoutTypes = NOT_GIVEN,
-        sample_id: Optional[str] = None,
+        sample_id: str | None = None,
         max_retries: Any = NOT_GIVEN,
     ) -> MapPrediction:
         """The vectorized map (ego frame) of one sample.
@@ -111,8 +126,14 @@ class MapClient(BaseMapClient):
             timeout: per-try timeout in seconds (default: the client's).
             sample_id: echoed back in the prediction (overrides calibration.sample_id).
         """
-        prepared = self._prepare_predict(images, calibration, score_threshold=score_threshold,
-                                         max_elements=max_elements, timeout=timeout, sample_id=sample_id)
+        prepared = self._prepare_predict(
+            images,
+            calibration,
+            score_threshold=score_threshold,
+            max_elements=max_elements,
+            timeout=timeout,
+            sample_id=sample_id,
+        )
         resp, srv, rid, ms = self._send(prepared, max_retries=max_retries)
         return self._parse_prediction(resp, prepared, srv, rid, ms)
 

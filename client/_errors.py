@@ -25,9 +25,6 @@ own class: `except InternalServerError` keeps catching it. Which statuses are re
 
 from __future__ import annotations
 
-import json
-from typing import Any, Optional
-
 import httpx
 
 from scalablemap.formats.problem import parse_problem, problem_errors
@@ -42,18 +39,18 @@ class InvalidInputError(MapClientError, ValueError):
 
 
 class APIConnectionError(MapClientError):
-    def __init__(self, message: str = "connection error", *, request: Optional[httpx.Request] = None):
+    def __init__(self, message: str = "connection error", *, request: httpx.Request | None = None):
         super().__init__(message)
         self.request = request
 
 
 class APITimeoutError(APIConnectionError):
-    def __init__(self, message: str = "request timed out", *, request: Optional[httpx.Request] = None):
+    def __init__(self, message: str = "request timed out", *, request: httpx.Request | None = None):
         super().__init__(message, request=request)
 
 
 class APIResponseValidationError(MapClientError):
-    def __init__(self, message: str, *, response: Optional[httpx.Response] = None):
+    def __init__(self, message: str, *, response: httpx.Response | None = None):
         super().__init__(message)
         self.response = response
 
@@ -63,13 +60,13 @@ class APIStatusError(MapClientError):
 
     status_code: int
 
-    def __init__(self, message: str, *, response: httpx.Response, problem: Optional[dict] = None):
+    def __init__(self, message: str, *, response: httpx.Response, problem: dict | None = None):
         super().__init__(message)
         self.response = response
         self.status_code = response.status_code
         self.problem: dict = dict(problem or {})
         self.errors: list = problem_errors(self.problem)
-        self.request_id: Optional[str] = response.headers.get("x-request-id") or self.problem.get("request_id")
+        self.request_id: str | None = response.headers.get("x-request-id") or self.problem.get("request_id")
 
 
 class BadRequestError(APIStatusError):

@@ -7,7 +7,8 @@ Intrinsics are those of the image as sent: rescale them with `resize_calibration
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional, Union
+from collections.abc import Mapping
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -26,7 +27,7 @@ def _pose(rec: Any, what: str) -> Pose:
         raise ValueError(f"{what}: {e}") from e
 
 
-def calibration_from_manifest(sample: Union[ManifestSample, Mapping]) -> Calibration:
+def calibration_from_manifest(sample: ManifestSample | Mapping) -> Calibration:
     """The calibration of one manifest line (a `ManifestSample` or its dict); carries its sample_id and ego pose."""
     if not isinstance(sample, ManifestSample):
         try:
@@ -38,9 +39,9 @@ def calibration_from_manifest(sample: Union[ManifestSample, Mapping]) -> Calibra
 
 def calibration_from_nuscenes(
     records: Mapping[str, Mapping],
-    ego_pose: Optional[Union[Mapping, Pose]] = None,
+    ego_pose: Mapping | Pose | None = None,
     *,
-    sample_id: Optional[str] = None,
+    sample_id: str | None = None,
 ) -> Calibration:
     """From nuScenes `calibrated_sensor` records: {camera: {translation, rotation (w, x, y, z), camera_intrinsic}}.
 

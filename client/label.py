@@ -345,11 +345,11 @@ async def label_manifest(
         summary.total = await asyncio.to_thread(count_manifest_lines, manifest)
         if progress is not None:
             progress.total = summary.total
+        own_client = client is None
+        if client is None:  # before the output files: a bad --server raises here and leaves nothing open
+            client = AsyncMapClient(list(servers), api_key=api_key, timeout=timeout, max_retries=retries)
         index = _JsonlAppender(out_dir / INDEX_NAME, "a")
         failures = _JsonlAppender(out_dir / FAILURES_NAME, "w")
-        own_client = client is None
-        if client is None:
-            client = AsyncMapClient(list(servers), api_key=api_key, timeout=timeout, max_retries=retries)
         queue: asyncio.Queue = asyncio.Queue(maxsize=2 * concurrency)
         in_flight: set[str] = set()
 

@@ -25,5 +25,14 @@ from scalablemap.render import (
     to_png,
 )
 
-__all__ = ["COLOURS", "DISPLAY_GRID", "auto_ranges", "project_polyline", "render_bev",
-           "render_bev_png", "render_cameras", "render_figure", "to_png"]
+__all__ = [
+    "COLOURS",
+    "DISPLAY_GRID",
+    "auto_ranges",
+    "project_polyline",
+    "render_bev",
+    "render_bev_png",
+    "render_cameras",
+    "render_figure",
+    "to_png",
+]

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Optional
 
 from scalablemap.client._manifest import ManifestError, find_sample, resolve_image_paths
 from scalablemap.client._types import MapPrediction
@@ -25,10 +24,10 @@ class RenderUsageError(Exception):
     pass
 
 
-def resolve_sample(spec: str, sample_id: Optional[str]) -> tuple[ManifestSample, Path]:
+def resolve_sample(spec: str, sample_id: str | None) -> tuple[ManifestSample, Path]:
     """(sample, manifest path) for a `--sample` spec (see the module docstring)."""
     p = Path(spec)
-    key: Optional[str] = None
+    key: str | None = None
     if not p.exists() and ":" in spec:
         head, _, key = spec.rpartition(":")
         p = Path(head)
@@ -43,8 +42,10 @@ def resolve_sample(spec: str, sample_id: Optional[str]) -> tuple[ManifestSample,
             return find_sample(p, line_no=int(key)), p
         sid = key if key is not None else sample_id
         if sid is None:
-            raise RenderUsageError("--sample needs a line (FILE:LINE), a sample id (FILE:ID or --sample-id), "
-                                   "or a prediction with a sample_id")
+            raise RenderUsageError(
+                "--sample needs a line (FILE:LINE), a sample id (FILE:ID or --sample-id), "
+                "or a prediction with a sample_id"
+            )
         return find_sample(p, sample_id=sid), p
     except KeyError as e:
         raise RenderUsageError(str(e.args[0])) from None
@@ -53,11 +54,17 @@ def resolve_sample(spec: str, sample_id: Optional[str]) -> tuple[ManifestSample,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.description = ("Draw a prediction (GeoJSON, ego frame: x forward, y left, metres) to PNG: BEV, and with "
-                          "--sample the six camera images; --ground-truth adds the manifest's vectors.")
+    parser.description = (
+        "Draw a prediction (GeoJSON, ego frame: x forward, y left, metres) to PNG: BEV, and with "
+        "--sample the six camera images; --ground-truth adds the manifest's vectors."
+    )
     parser.add_argument("--prediction", required=True, type=Path, metavar="FILE.geojson")
-    parser.add_argument("--sample", default=None, metavar="MANIFEST[:LINE|:ID] | DIR",
-                        help="the sample's manifest line, for camera images and ground truth")
+    parser.add_argument(
+        "--sample",
+        default=None,
+        metavar="MANIFEST[:LINE|:ID] | DIR",
+        help="the sample's manifest line, for camera images and ground truth",
+    )
     parser.add_argument("--sample-id", default=None, help="sample id in --sample (default: the prediction's)")
     parser.add_argument("--ground-truth", action="store_true", help="draw the manifest's vectors side by side")
     parser.add_argument("--no-cameras", action="store_true", help="with --sample: BEV only")
@@ -81,8 +88,11 @@ def main(args: argparse.Namespace) -> int:
                 sid = pred.sample_id
             sample, manifest = resolve_sample(args.sample, sid)
             if pred.sample_id is not None and pred.sample_id != sample.sample_id:
-                print(f"scalablemap render: warning: prediction is for {pred.sample_id!r}, "
-                      f"the sample is {sample.sample_id!r}", file=sys.stderr)
+                print(
+                    f"scalablemap render: warning: prediction is for {pred.sample_id!r}, "
+                    f"the sample is {sample.sample_id!r}",
+                    file=sys.stderr,
+                )
             if not args.no_cameras:
                 images = resolve_image_paths(sample, manifest)
                 missing = [str(p) for p in images.values() if not p.is_file()]
@@ -95,8 +105,14 @@ def main(args: argparse.Namespace) -> int:
             if not sample.vectors:
                 raise RenderUsageError(f"sample {sample.sample_id!r} has no ground-truth vectors")
             gt = sample
-        img = render_figure(pred, images=images, calibration=calibration, ground_truth=gt, size=args.size,
-                            score_threshold=args.score_threshold)
+        img = render_figure(
+            pred,
+            images=images,
+            calibration=calibration,
+            ground_truth=gt,
+            size=args.size,
+            score_threshold=args.score_threshold,
+        )
     except (RenderUsageError, ValueError, OSError) as e:
         print(f"scalablemap render: {e}", file=sys.stderr)
         return 2

@@ -56,16 +56,18 @@ def multipart(parts: list[tuple[str, str | None, str, bytes]]) -> tuple[bytes, s
     return b"".join(chunks), f"multipart/form-data; boundary={boundary}"
 
 
-def request(url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None,
-            timeout: float = 120.0) -> tuple[int, dict, bytes]:
+def request(
+    url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None, timeout: float = 120.0
+) -> tuple[int, dict, bytes]:
     """One request on a fresh connection -> (status, lower-cased headers, body). Raises OSError (refused,
     reset, timeout) and http.client.HTTPException."""
     u = urllib.parse.urlsplit(url)
     check(u.hostname == "127.0.0.1", f"smoke traffic goes to 127.0.0.1 only, not {u.hostname}")
     conn = http.client.HTTPConnection(u.hostname, u.port or 80, timeout=timeout)
     try:
-        conn.request(method, (u.path or "/") + (f"?{u.query}" if u.query else ""), body=body,
-                     headers=dict(headers or {}))
+        conn.request(
+            method, (u.path or "/") + (f"?{u.query}" if u.query else ""), body=body, headers=dict(headers or {})
+        )
         resp = conn.getresponse()
         return resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read()
     finally:
@@ -110,11 +112,17 @@ def load_sample(sample_dir: Path) -> tuple[list[tuple[str, str | None, str, byte
     return parts, doc["sample_id"]
 
 
-def predict(url: str, parts, request_id: str, accept: str = "application/json",
-            timeout: float = 120.0) -> tuple[int, dict, bytes]:
+def predict(
+    url: str, parts, request_id: str, accept: str = "application/json", timeout: float = 120.0
+) -> tuple[int, dict, bytes]:
     body, ctype = multipart(parts)
-    return request(url + "/v1/predict", "POST", body,
-                   {"Content-Type": ctype, "X-Request-Id": request_id, "Accept": accept}, timeout=timeout)
+    return request(
+        url + "/v1/predict",
+        "POST",
+        body,
+        {"Content-Type": ctype, "X-Request-Id": request_id, "Accept": accept},
+        timeout=timeout,
+    )
 
 
 def check_collection(status: int, headers: dict, body: bytes, sample_id: str | None, request_id: str) -> dict:
@@ -140,12 +148,20 @@ def cmd_predict(a) -> dict:
     t0 = time.monotonic()
     doc = check_collection(*predict(a.url, parts, rid), sid, rid)
     ms = (time.monotonic() - t0) * 1000
-    check(len(doc["features"]) >= a.min_features,
-          f"{len(doc['features'])} features, expected at least {a.min_features}")
+    check(
+        len(doc["features"]) >= a.min_features, f"{len(doc['features'])} features, expected at least {a.min_features}"
+    )
     check(doc["model"]["weights"] == "checkpoint", f"the image serves {doc['model']['weights']} weights")
     cats = sorted({f["properties"]["category"] for f in doc["features"]})
-    return {"check": "predict", "ok": True, "ready_wait_s": round(waited, 1), "features": len(doc["features"]),
-            "categories": cats, "latency_ms": round(ms, 1), "model": doc["model"]}
+    return {
+        "check": "predict",
+        "ok": True,
+        "ready_wait_s": round(waited, 1),
+        "features": len(doc["features"]),
+        "categories": cats,
+        "latency_ms": round(ms, 1),
+        "model": doc["model"],
+    }
 
 
 def _metric(url: str, name: str) -> float | None:
@@ -154,7 +170,7 @@ def _metric(url: str, name: str) -> float | None:
     except (OSError, http.client.HTTPException):
         return None
     for line in body.decode().splitlines():
-        if line.startswith(name + " ") or line.startswith(name + "{"):
+        if line.startswith((name + " ", name + "{")):
             return float(line.rsplit(" ", 1)[1])
     return None
 
@@ -207,15 +223,23 @@ def cmd_drain(a) -> dict:
         time.sleep(0.05)
     check(inflight >= 1, "no request in flight before SIGTERM: the load did not start")
     t_term[0] = time.monotonic()
-    stop_res = subprocess.run(["docker", "stop", "-t", str(int(a.grace)), a.container],
-                              capture_output=True, text=True, timeout=a.grace + 60)
+    stop_res = subprocess.run(
+        ["docker", "stop", "-t", str(int(a.grace)), a.container], capture_output=True, text=True, timeout=a.grace + 60
+    )
     stop_s = time.monotonic() - t_term[0]
     check(stop_res.returncode == 0, f"docker stop failed: {stop_res.stderr.strip()}")
     stop.set()
     for t in threads:
         t.join(timeout=a.grace + 60)
-    state = json.loads(subprocess.run(["docker", "inspect", "-f", "{{json .State}}", a.container],
-                                      capture_output=True, text=True, timeout=60, check=True).stdout)
+    state = json.loads(
+        subprocess.run(
+            ["docker", "inspect", "-f", "{{json .State}}", a.container],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=True,
+        ).stdout
+    )
     logs = subprocess.run(["docker", "logs", a.container], capture_output=True, text=True, timeout=60)
     log_text = logs.stdout + logs.stderr
     before = [r for r in results if r[0] < t_term[0]]
@@ -224,18 +248,33 @@ def cmd_drain(a) -> dict:
     bad_before = [r[2] for r in before if r[2] != "200"]
     # after the admission window: 503 draining (with Connection: close; a client still sending its body then
     # sees the socket closed: BrokenPipe / reset), or the listener is gone (refused)
-    clean_refusals = {"503", "ConnectionRefusedError", "ConnectionResetError", "BrokenPipeError",
-                      "ConnectionAbortedError", "RemoteDisconnected", "BadStatusLine", "IncompleteRead"}
+    clean_refusals = {
+        "503",
+        "ConnectionRefusedError",
+        "ConnectionResetError",
+        "BrokenPipeError",
+        "ConnectionAbortedError",
+        "RemoteDisconnected",
+        "BadStatusLine",
+        "IncompleteRead",
+    }
     bad_after = [r[2] for r in after if r[2] != "200" and r[2] not in clean_refusals]
     report = {
-        "check": "drain", "concurrency": a.concurrency, "inflight_metric_at_sigterm": inflight,
-        "sent_before_sigterm": len(before), "answered_200_before": sum(r[2] == "200" for r in before),
+        "check": "drain",
+        "concurrency": a.concurrency,
+        "inflight_metric_at_sigterm": inflight,
+        "sent_before_sigterm": len(before),
+        "answered_200_before": sum(r[2] == "200" for r in before),
         "unfinished_at_sigterm": len(in_flight_at_term),
         "unfinished_at_sigterm_answered_200": sum(r[2] == "200" for r in in_flight_at_term),
-        "sent_after_sigterm": len(after), "answered_200_after": sum(r[2] == "200" for r in after),
+        "sent_after_sigterm": len(after),
+        "answered_200_after": sum(r[2] == "200" for r in after),
         "refused_after": sorted({r[2] for r in after if r[2] != "200"}),
-        "stop_s": round(stop_s, 2), "grace_s": a.grace, "exit_code": state.get("ExitCode"),
-        "oom_killed": state.get("OOMKilled"), "drain_logged": "drain finished" in log_text,
+        "stop_s": round(stop_s, 2),
+        "grace_s": a.grace,
+        "exit_code": state.get("ExitCode"),
+        "oom_killed": state.get("OOMKilled"),
+        "drain_logged": "drain finished" in log_text,
     }
     check(not bad_before, f"requests sent before SIGTERM failed: {sorted(set(bad_before))} ({report})")
     check(in_flight_at_term, f"no request was unfinished at SIGTERM, the drain was not under load ({report})")
@@ -292,11 +331,17 @@ def cmd_spread(a) -> dict:
                 answered[rec["request_id"]] = answered.get(rec["request_id"], 0) + 1
                 n += 1
         per_replica[cid[:12]] = n
-    report = {"check": "spread", "requests": a.requests, "replicas": len(per_replica),
-              "answered_per_replica": per_replica,
-              "replicas_that_answered": sum(1 for n in per_replica.values() if n)}
-    check(sorted(answered) == sorted(ids) and set(answered.values()) == {1},
-          f"not every request was answered exactly once in the replicas' logs ({report})")
+    report = {
+        "check": "spread",
+        "requests": a.requests,
+        "replicas": len(per_replica),
+        "answered_per_replica": per_replica,
+        "replicas_that_answered": sum(1 for n in per_replica.values() if n),
+    }
+    check(
+        sorted(answered) == sorted(ids) and set(answered.values()) == {1},
+        f"not every request was answered exactly once in the replicas' logs ({report})",
+    )
     check(report["replicas_that_answered"] >= 2, f"only one replica answered ({report})")
     report["ok"] = True
     return report
@@ -321,8 +366,15 @@ def cmd_selfcheck(a) -> dict:
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    env = dict(os.environ, SCALABLEMAP_DEVICE="cpu", SCALABLEMAP_HOST="127.0.0.1", SCALABLEMAP_PORT=str(port),
-               SCALABLEMAP_DRAIN_DELAY_S="0", SCALABLEMAP_DRAIN_TIMEOUT_S="30", SCALABLEMAP_LOG_LEVEL="WARNING")
+    env = dict(
+        os.environ,
+        SCALABLEMAP_DEVICE="cpu",
+        SCALABLEMAP_HOST="127.0.0.1",
+        SCALABLEMAP_PORT=str(port),
+        SCALABLEMAP_DRAIN_DELAY_S="0",
+        SCALABLEMAP_DRAIN_TIMEOUT_S="30",
+        SCALABLEMAP_LOG_LEVEL="WARNING",
+    )
     proc = subprocess.Popen(["scalablemap", "serve", "--http", "httptools"], env=env)
     try:
         wait_ready(url, a.ready_timeout, proc)
@@ -347,8 +399,14 @@ def cmd_selfcheck(a) -> dict:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=30)
-    return {"check": "selfcheck", "ok": True, "preset": info["preset"], "weights": info["weights"],
-            "features": len(doc["features"]), "png_bytes": len(png)}
+    return {
+        "check": "selfcheck",
+        "ok": True,
+        "preset": info["preset"],
+        "weights": info["weights"],
+        "features": len(doc["features"]),
+        "png_bytes": len(png),
+    }
 
 
 def main(argv=None) -> int:

@@ -1,9 +1,12 @@
 """scalablemap.model: the ScalableMap network in plain PyTorch (see model/README in docs)."""
 
-from scalablemap._extras import require
+from scalablemap._extras import MissingDependency
 
-require("torch", extra="model", what="scalablemap.model (the network)")
+try:
+    import torch  # noqa: F401  (checked here so the error names the extra)
+except ModuleNotFoundError as e:
+    raise MissingDependency("torch", "scalablemap.model (the network)", "model") from e
 
-from scalablemap.model.config import ModelConfig, PRESETS, get_preset
+from scalablemap.model.config import PRESETS, ModelConfig, get_preset
 
 __all__ = ["ModelConfig", "PRESETS", "get_preset"]

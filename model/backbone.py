@@ -78,8 +78,14 @@ class ResNet(nn.Module):
         freeze_bn: every BatchNorm frozen (eval mode, requires_grad False), also after `.train()`.
     """
 
-    def __init__(self, arch: str = "resnet50", width: int = 64, out_stage: int = 4, frozen_stages: int = 1,
-                 freeze_bn: bool = True):
+    def __init__(
+        self,
+        arch: str = "resnet50",
+        width: int = 64,
+        out_stage: int = 4,
+        frozen_stages: int = 1,
+        freeze_bn: bool = True,
+    ):
         super().__init__()
         if arch not in ARCHS:
             raise ValueError(f"unknown backbone {arch!r}; choose from {sorted(ARCHS)}")
@@ -138,7 +144,7 @@ class ResNet(nn.Module):
                     for p in m.parameters():
                         p.requires_grad_(False)
 
-    def train(self, mode: bool = True) -> "ResNet":
+    def train(self, mode: bool = True) -> ResNet:
         super().train(mode)
         if mode:
             for m in self._frozen_modules():

@@ -46,8 +46,13 @@ def default_checkpoint_path() -> Path | None:
     return Path(str(res))
 
 
-def save_checkpoint(path: str | Path, model: torch.nn.Module, cfg: ModelConfig, meta: dict | None = None,
-                    dtype: torch.dtype = torch.float32) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    model: torch.nn.Module,
+    cfg: ModelConfig,
+    meta: dict | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Path:
     """Write `model`'s state dict (parameters + persistent buffers) and `cfg` to a safetensors file.
 
     Args:
@@ -68,8 +73,12 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, cfg: ModelConfig, 
         if v.is_floating_point():
             v = v.to(dtype)
         tensors[k] = v.contiguous().clone()
-    metadata = {"format": FORMAT, "config": cfg.to_json(), "meta": json.dumps(meta or {}, sort_keys=True),
-                "dtype": name}
+    metadata = {
+        "format": FORMAT,
+        "config": cfg.to_json(),
+        "meta": json.dumps(meta or {}, sort_keys=True),
+        "dtype": name,
+    }
     save_file(tensors, str(path), metadata=metadata)
     path.with_suffix(".json").write_text(cfg.to_json() + "\n")
     return path

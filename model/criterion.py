@@ -20,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from scalablemap.model.matcher import HungarianMatcher
 from scalablemap.model.coords import denormalize, normalize
+from scalablemap.model.matcher import HungarianMatcher
 from scalablemap.model.targets import layer_targets
 
 _COS_EPS = 1e-6
@@ -37,8 +37,9 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
     return a_t * ce * (1 - p_t).pow(gamma)
 
 
-def dynamic_targets(target: torch.Tensor, flags: torch.Tensor, pred: torch.Tensor, apply: torch.Tensor,
-                    legacy_inside_test: bool = False) -> torch.Tensor:
+def dynamic_targets(
+    target: torch.Tensor, flags: torch.Tensor, pred: torch.Tensor, apply: torch.Tensor, legacy_inside_test: bool = False
+) -> torch.Tensor:
     """The "slide along the edge" target of added vertices (OD-23), vectorised over K matched pairs.
 
     Flagged (original) vertices are pinned. The added vertices between two consecutive flagged vertices C_j, C_j+1

@@ -49,8 +49,9 @@ def insertion_steps(schedule: tuple[int, ...]) -> tuple[bool, ...]:
 class DecoderLayer(nn.Module):
     """self_attn -> norm -> deformable cross_attn -> norm -> ffn -> norm (post-norm, batch first)."""
 
-    def __init__(self, embed_dims: int, num_heads: int, ffn_dims: int, num_points: int, dropout: float,
-                 bev_size: tuple[int, int]):
+    def __init__(
+        self, embed_dims: int, num_heads: int, ffn_dims: int, num_points: int, dropout: float, bev_size: tuple[int, int]
+    ):
         super().__init__()
         self.self_attn = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
         self.drop = nn.Dropout(dropout)
@@ -75,8 +76,12 @@ class DecoderLayer(nn.Module):
 
 def _cls_branch(C: int, num_classes: int) -> nn.Sequential:
     head = nn.Sequential(
-        nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True),
-        nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True),
+        nn.Linear(C, C),
+        nn.LayerNorm(C),
+        nn.ReLU(inplace=True),
+        nn.Linear(C, C),
+        nn.LayerNorm(C),
+        nn.ReLU(inplace=True),
         nn.Linear(C, num_classes),
     )
     nn.init.constant_(head[-1].bias, CLS_PRIOR_BIAS)
@@ -84,8 +89,9 @@ def _cls_branch(C: int, num_classes: int) -> nn.Sequential:
 
 
 def _reg_branch(C: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(C, C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.ReLU(inplace=True),
-                         nn.Linear(C, 2))
+    return nn.Sequential(
+        nn.Linear(C, C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.ReLU(inplace=True), nn.Linear(C, 2)
+    )
 
 
 class MapDecoder(nn.Module):
@@ -101,9 +107,19 @@ class MapDecoder(nn.Module):
             (MapTR: points = sigmoid(logit(ref_l) + delta_l)).
     """
 
-    def __init__(self, embed_dims: int, num_heads: int, ffn_dims: int, num_points: int, dropout: float,
-                 num_instances: int, points_schedule: tuple[int, ...], num_classes: int, bev_size: tuple[int, int],
-                 head_offset: str = "double"):
+    def __init__(
+        self,
+        embed_dims: int,
+        num_heads: int,
+        ffn_dims: int,
+        num_points: int,
+        dropout: float,
+        num_instances: int,
+        points_schedule: tuple[int, ...],
+        num_classes: int,
+        bev_size: tuple[int, int],
+        head_offset: str = "double",
+    ):
         super().__init__()
         if head_offset not in ("double", "single"):
             raise ValueError(f"head_offset must be 'double' or 'single', got {head_offset!r}")
@@ -178,5 +194,15 @@ class MapDecoder(nn.Module):
 def build_decoder(cfg: ModelConfig) -> MapDecoder:
     schedule = tuple(cfg.effective_schedule)
     assert len(schedule) == cfg.num_decoder_layers and schedule[-1] == cfg.num_points, (schedule, cfg.num_points)
-    return MapDecoder(cfg.embed_dims, cfg.num_heads, cfg.ffn_dims, cfg.dec_points, cfg.dropout, cfg.num_instances,
-                      schedule, cfg.num_classes, cfg.bev_size, cfg.head_offset)
+    return MapDecoder(
+        cfg.embed_dims,
+        cfg.num_heads,
+        cfg.ffn_dims,
+        cfg.dec_points,
+        cfg.dropout,
+        cfg.num_instances,
+        schedule,
+        cfg.num_classes,
+        cfg.bev_size,
+        cfg.head_offset,
+    )

@@ -52,8 +52,9 @@ def image_scale(padded_size: tuple[int, int]) -> torch.Tensor:
     return torch.diag(torch.tensor([1.0 / wp, 1.0 / hp, 1.0, 1.0]))
 
 
-def project_anchors(anchors: torch.Tensor, ego2img: torch.Tensor, padded_size: tuple[int, int],
-                    img_scale: torch.Tensor | None = None):
+def project_anchors(
+    anchors: torch.Tensor, ego2img: torch.Tensor, padded_size: tuple[int, int], img_scale: torch.Tensor | None = None
+):
     """Project the BEV anchors into every camera of every sample (fp32, outside autocast).
 
     Args:
@@ -89,8 +90,15 @@ class SpatialCrossAttention(nn.Module):
     (point p belongs to anchor p % Z) and divided by the feature map's (W_f, H_f).
     """
 
-    def __init__(self, embed_dims: int, num_heads: int, num_points: int, num_anchors: int, dropout: float,
-                 feat_shape: tuple[int, int]):
+    def __init__(
+        self,
+        embed_dims: int,
+        num_heads: int,
+        num_points: int,
+        num_anchors: int,
+        dropout: float,
+        feat_shape: tuple[int, int],
+    ):
         super().__init__()
         if num_points % num_anchors:
             raise ValueError(f"num_points {num_points} must be a multiple of num_anchors {num_anchors}")
@@ -102,8 +110,9 @@ class SpatialCrossAttention(nn.Module):
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
         self.feat_shape = (int(feat_shape[0]), int(feat_shape[1]))
-        self.register_buffer("offset_normalizer", torch.tensor([feat_shape[1], feat_shape[0]], dtype=torch.float32),
-                             persistent=False)  # (W_f, H_f)
+        self.register_buffer(
+            "offset_normalizer", torch.tensor([feat_shape[1], feat_shape[0]], dtype=torch.float32), persistent=False
+        )  # (W_f, H_f)
         deformable_init(self.sampling_offsets, self.attention_weights, num_heads, 1, num_points)
         xavier_linear_(self.value_proj)
         xavier_linear_(self.output_proj)
@@ -144,8 +153,11 @@ class FFN(nn.Module):
     def __init__(self, embed_dims: int, ffn_dims: int, dropout: float):
         super().__init__()
         self.layers = nn.Sequential(
-            nn.Linear(embed_dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
-            nn.Linear(ffn_dims, embed_dims), nn.Dropout(dropout),
+            nn.Linear(embed_dims, ffn_dims),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(ffn_dims, embed_dims),
+            nn.Dropout(dropout),
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -158,8 +170,9 @@ class EncoderLayer(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         C = cfg.embed_dims
-        self.cross_attn = SpatialCrossAttention(C, cfg.num_heads, cfg.sca_points, cfg.num_z_anchors, cfg.dropout,
-                                                cfg.feat_size)
+        self.cross_attn = SpatialCrossAttention(
+            C, cfg.num_heads, cfg.sca_points, cfg.num_z_anchors, cfg.dropout, cfg.feat_size
+        )
         self.norm1 = nn.LayerNorm(C)
         self.self_attn = MSDeformableAttention(C, cfg.num_heads, [tuple(cfg.bev_size)], cfg.bev_sa_points, cfg.dropout)
         self.norm2 = nn.LayerNorm(C)

@@ -30,7 +30,9 @@ class SGFF(nn.Module):
         if use_sgff:
             self.seg_head = nn.Conv2d(C, 2, 3, padding=1)
             self.merge = nn.Sequential(
-                nn.Conv2d(2 * C, C, 1), nn.BatchNorm2d(C, eps=1e-3, momentum=0.01), nn.LeakyReLU(0.01),
+                nn.Conv2d(2 * C, C, 1),
+                nn.BatchNorm2d(C, eps=1e-3, momentum=0.01),
+                nn.LeakyReLU(0.01),
                 nn.Conv2d(C, C, 1),
             )
         self.pos_embedding = nn.Linear(2, C)

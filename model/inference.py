@@ -20,8 +20,8 @@ from __future__ import annotations
 import logging
 import threading
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -88,7 +88,7 @@ class Predictor:
         cfg: ModelConfig,
         model: torch.nn.Module,
         device="cpu",
-        checkpoint_sha256: Optional[str] = None,
+        checkpoint_sha256: str | None = None,
         postprocess=None,
         batch_mode: str = "auto",
         weights: str = "checkpoint",
@@ -114,13 +114,13 @@ class Predictor:
     def load(
         cls,
         preset: str = "nano",
-        checkpoint: Optional[str | Path] = None,
+        checkpoint: str | Path | None = None,
         device: str = "auto",
         batch_mode: str = "auto",
         seed: int = 0,
         use_default_checkpoint: bool = True,
         dtype: str = "float32",
-    ) -> "Predictor":
+    ) -> Predictor:
         """A checkpoint (its own config wins), else the embedded default for `nano`, else an untrained model
         (random init with `seed`, logged as a WARNING)."""
         from scalablemap.model import checkpoint as ckpt

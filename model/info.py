@@ -72,8 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _table(info: dict) -> str:
     rows = [
         ("preset", info["preset"]),
-        ("parameters", f"{info['parameters']:,} ({info['parameters'] / 1e6:.2f} M, "
-                       f"{info['trainable_parameters']:,} trainable)"),
+        (
+            "parameters",
+            f"{info['parameters']:,} ({info['parameters'] / 1e6:.2f} M, {info['trainable_parameters']:,} trainable)",
+        ),
     ]
     rows += [(f"  {k}", f"{v:,}") for k, v in info["components"].items()]
     rows += [

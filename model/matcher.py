@@ -9,15 +9,16 @@ Hungarian step runs on the small (N, G) matrix with scipy.
 from __future__ import annotations
 
 import torch
-
-from scalablemap._extras import require
-
-require("scipy", extra="model", what="Hungarian matching (training)")
-from scipy.optimize import linear_sum_assignment  # noqa: E402
 from torch import nn
 
+from scalablemap._extras import MissingDependency
 from scalablemap.model.coords import normalize
 from scalablemap.model.targets import layer_targets
+
+try:
+    from scipy.optimize import linear_sum_assignment
+except ModuleNotFoundError as e:
+    raise MissingDependency("scipy", "Hungarian matching (training)", "model") from e
 
 _BIG = 1e8  # cost of an invalid (padded) order; finite so scipy never sees inf
 

@@ -141,8 +141,9 @@ class MSDeformableAttention(nn.Module):
     decoder's cross-attention).
     """
 
-    def __init__(self, embed_dims: int, num_heads: int, spatial_shapes: SpatialShapes, num_points: int = 4,
-                 dropout: float = 0.1):
+    def __init__(
+        self, embed_dims: int, num_heads: int, spatial_shapes: SpatialShapes, num_points: int = 4, dropout: float = 0.1
+    ):
         super().__init__()
         if embed_dims % num_heads:
             raise ValueError(f"embed_dims {embed_dims} not divisible by num_heads {num_heads}")

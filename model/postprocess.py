@@ -43,8 +43,14 @@ class PostProcess(nn.Module):
         self.closed_classes = set(closed_classes)
 
     @torch.no_grad()
-    def forward(self, outputs: dict, score_threshold: float | None = None, max_elements: int | None = None,
-                decay: bool = False, dedupe: bool = False) -> list[list[dict]]:
+    def forward(
+        self,
+        outputs: dict,
+        score_threshold: float | None = None,
+        max_elements: int | None = None,
+        decay: bool = False,
+        dedupe: bool = False,
+    ) -> list[list[dict]]:
         """dedupe=True keeps only the best label of each query (the top-k still runs over N x C first)."""
         logits, points = outputs["pred_logits"], outputs["pred_points"]  # (B, N, C), (B, N, P, 2)
         B, N, C = logits.shape
@@ -71,8 +77,9 @@ class PostProcess(nn.Module):
                 closed = category in self.closed_classes or float(np.linalg.norm(p[0] - p[-1])) <= self.close_tol
                 if closed:
                     p[-1] = p[0]
-                elems.append({"category": category, "score": float(s), "points": p, "closed": bool(closed),
-                              "query_id": int(q)})
+                elems.append(
+                    {"category": category, "score": float(s), "points": p, "closed": bool(closed), "query_id": int(q)}
+                )
             results.append(elems)
         return results
 

@@ -19,7 +19,7 @@ Two implementations of the same function:
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -98,8 +98,12 @@ def preprocess_sample(
     return out, ego2img_matrices(calibration, cfg, sizes, source_sizes)
 
 
-def ego2img_matrices(calibration: Calibration, cfg, image_sizes: Sequence[tuple[int, int]],
-                     source_sizes: Sequence[tuple[int, int]] | None = None) -> torch.Tensor:
+def ego2img_matrices(
+    calibration: Calibration,
+    cfg,
+    image_sizes: Sequence[tuple[int, int]],
+    source_sizes: Sequence[tuple[int, int]] | None = None,
+) -> torch.Tensor:
     """(6, 4, 4) ego->image matrices of the resized, top-cropped images, as `preprocess_sample` returns them.
 
     Args:
@@ -171,7 +175,7 @@ def prepare_image_into(image: np.ndarray, cfg, out: np.ndarray) -> None:
     plan = image_plan(a.shape[:2], cfg)
     hc, wt = plan.out_hw
     if plan.identity:
-        res = a[plan.crop:].astype(np.float32)
+        res = a[plan.crop :].astype(np.float32)
     else:
         top = a[plan.y0].astype(np.float32)  # (hc, W, 3)
         bot = a[plan.y1].astype(np.float32)
@@ -215,8 +219,9 @@ class InputBuilder:
         missing = [CAMERA_ORDER[i] for i, s in enumerate(self.image_sizes) if s is None]
         if missing:
             raise ValueError(f"images missing for {', '.join(missing)}")
-        return torch.from_numpy(self.buffer), ego2img_matrices(calibration, self.cfg, self.image_sizes,
-                                                               self.source_sizes)
+        return torch.from_numpy(self.buffer), ego2img_matrices(
+            calibration, self.cfg, self.image_sizes, self.source_sizes
+        )
 
 
 def preprocess_sample_fast(

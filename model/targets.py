@@ -18,7 +18,7 @@ import torch
 
 from scalablemap import shapes
 from scalablemap.model import hsmr
-from scalablemap.model.coords import denormalize, normalize  # noqa: F401  (re-exported for training code)
+from scalablemap.model.coords import denormalize, normalize
 
 _MIN_LENGTH = 1e-3  # metres; shorter clipped parts are dropped
 

@@ -16,8 +16,8 @@ import logging
 import re
 import time
 import uuid
+from collections.abc import Callable
 from contextlib import asynccontextmanager
-from typing import Callable, Optional
 
 from fastapi import FastAPI
 
@@ -86,15 +86,24 @@ class RequestContextMiddleware:
             self.metrics.request_latency.labels(route).observe(dt)
             if route not in ("/healthz", "/readyz", "/metrics"):
                 access_log.info(
-                    "%s %s %d", scope.get("method"), path, status,
-                    extra={"method": scope.get("method"), "path": path, "status": status,
-                           "duration_ms": round(dt * 1e3, 3), "request_id": rid},
+                    "%s %s %d",
+                    scope.get("method"),
+                    path,
+                    status,
+                    extra={
+                        "method": scope.get("method"),
+                        "path": path,
+                        "status": status,
+                        "duration_ms": round(dt * 1e3, 3),
+                        "request_id": rid,
+                    },
                 )
             request_id_var.reset(token)
 
 
-def create_app(settings: Optional[Settings] = None,
-               predictor_factory: Optional[Callable[[Settings], Predictor]] = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, predictor_factory: Callable[[Settings], Predictor] | None = None
+) -> FastAPI:
     """Build the app. `predictor_factory(settings) -> predictor` is the test seam (default: the real model)."""
     settings = settings or Settings()
     metrics = Metrics(settings.max_batch_size)

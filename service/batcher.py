@@ -23,8 +23,9 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Generic, Optional, Sequence, TypeVar
+from typing import Generic, TypeVar
 
 log = logging.getLogger("scalablemap.service.batcher")
 
@@ -60,7 +61,7 @@ class Job(Generic[In]):
     future: asyncio.Future
     loop: asyncio.AbstractEventLoop
     enqueued: float  # time.monotonic()
-    deadline: Optional[float] = None  # time.monotonic() seconds
+    deadline: float | None = None  # time.monotonic() seconds
     started: float = 0.0  # set by the worker when the batch starts
     batch_size: int = 0
     exec_s: float = 0.0
@@ -85,7 +86,7 @@ def _fail(fut: asyncio.Future, exc: BaseException) -> None:
         fut.set_exception(exc)
 
 
-def _post(job: "Job", fn, arg) -> None:
+def _post(job: Job, fn, arg) -> None:
     """Hand a result or an exception to the job's event loop; a loop that has closed (its caller is gone) is
     skipped rather than killing the worker."""
     try:
@@ -113,8 +114,8 @@ class Batcher(Generic[In, Out]):
         max_batch_size: int = 1,
         max_wait_ms: float = 0.0,
         max_queue: int = 64,
-        on_batch: Optional[Callable[[BatchStats], None]] = None,
-        on_drop: Optional[Callable[[str], None]] = None,
+        on_batch: Callable[[BatchStats], None] | None = None,
+        on_drop: Callable[[str], None] | None = None,
         name: str = "batcher",
     ):
         if max_batch_size < 1:
@@ -132,12 +133,12 @@ class Batcher(Generic[In, Out]):
         self.name = name
         self._queue: deque[Job[In]] = deque()
         self._cond = threading.Condition()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self._stopping = False
         self._executing = 0  # jobs in the batch being executed
         # Drain-rate estimate (jobs per second of execution), exponential moving average.
-        self._rate: Optional[float] = None
-        self._exec_per_batch: Optional[float] = None
+        self._rate: float | None = None
+        self._exec_per_batch: float | None = None
         self.heartbeat = time.monotonic()  # last time the worker woke up or finished a batch
 
     # ------------------------------------------------------------------ lifecycle
@@ -148,7 +149,7 @@ class Batcher(Generic[In, Out]):
         self._thread = threading.Thread(target=self._run, name=f"{self.name}-worker", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout: Optional[float] = None, drain: bool = True) -> None:
+    def stop(self, timeout: float | None = None, drain: bool = True) -> None:
         """Stop admitting; with `drain`, execute what is queued first; join the worker."""
         with self._cond:
             self._stopping = True
@@ -176,7 +177,7 @@ class Batcher(Generic[In, Out]):
         return self._executing
 
     # ------------------------------------------------------------------ admission
-    def retry_after_s(self, depth: Optional[int] = None) -> float:
+    def retry_after_s(self, depth: int | None = None) -> float:
         """Seconds until the current backlog is expected to drain (at least 1 s, at most 60 s)."""
         depth = self.depth + self._executing if depth is None else depth
         rate = self._rate
@@ -184,17 +185,17 @@ class Batcher(Generic[In, Out]):
             return 1.0
         return float(min(60.0, max(1.0, math.ceil(depth / rate))))
 
-    def expected_wait_s(self) -> Optional[float]:
+    def expected_wait_s(self) -> float | None:
         """Predicted queue wait + execution for a job admitted now (None before any batch ran)."""
         if not self._rate or self._exec_per_batch is None:
             return None
         return (self.depth + self._executing) / self._rate + self._exec_per_batch
 
-    def submit_nowait(self, item: In, *, deadline: Optional[float] = None) -> asyncio.Future:
+    def submit_nowait(self, item: In, *, deadline: float | None = None) -> asyncio.Future:
         """Enqueue `item` from the event loop; returns the future that the worker resolves."""
         return self.enqueue(item, deadline=deadline).future
 
-    def enqueue(self, item: In, *, deadline: Optional[float] = None) -> Job[In]:
+    def enqueue(self, item: In, *, deadline: float | None = None) -> Job[In]:
         """Enqueue `item` from the event loop; returns the Job (its `future`, and timings once executed).
 
         Raises QueueFull when the queue is full or when `deadline` (time.monotonic() seconds) cannot be met
@@ -219,12 +220,12 @@ class Batcher(Generic[In, Out]):
             self._cond.notify()
         return job
 
-    async def submit(self, item: In, *, deadline: Optional[float] = None) -> Out:
+    async def submit(self, item: In, *, deadline: float | None = None) -> Out:
         fut = self.submit_nowait(item, deadline=deadline)
         return await fut
 
     # ------------------------------------------------------------------ worker
-    def _collect(self) -> Optional[list[Job[In]]]:
+    def _collect(self) -> list[Job[In]] | None:
         """Block until a batch is formed; None when stopping with an empty queue."""
         with self._cond:
             while not self._queue:
@@ -275,13 +276,11 @@ class Batcher(Generic[In, Out]):
         for job in live:
             job.started = t0
             job.batch_size = len(live)
-        failure: Optional[Exception] = None
+        failure: Exception | None = None
         try:
             outputs = self.fn([job.item for job in live])
             if len(outputs) != len(live):
-                raise AssertionError(
-                    f"batch callback returned {len(outputs)} outputs for {len(live)} inputs"
-                )
+                raise AssertionError(f"batch callback returned {len(outputs)} outputs for {len(live)} inputs")
         except Exception as exc:  # fail only this batch's requests
             failure = exc
         exec_s = time.monotonic() - t0
@@ -302,9 +301,7 @@ class Batcher(Generic[In, Out]):
         rate = n / max(exec_s, 1e-6)
         a = 0.3
         self._rate = rate if self._rate is None else (1 - a) * self._rate + a * rate
-        self._exec_per_batch = exec_s if self._exec_per_batch is None else (
-            (1 - a) * self._exec_per_batch + a * exec_s
-        )
+        self._exec_per_batch = exec_s if self._exec_per_batch is None else ((1 - a) * self._exec_per_batch + a * exec_s)
         if self.on_batch is not None:
             try:
                 self.on_batch(BatchStats(n, exec_s, [j.started - j.enqueued for j in jobs]))

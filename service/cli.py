@@ -37,7 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             kw = {"choices": ["float32", "bfloat16", "float16"]}
         if field == "http":
             kw = {"choices": ["auto", "httptools", "h11"]}
-        parser.add_argument(flag, dest=field, type=typ, default=None, help=help_text + f" [env SCALABLEMAP_{field.upper()}]", **kw)
+        parser.add_argument(
+            flag, dest=field, type=typ, default=None, help=help_text + f" [env SCALABLEMAP_{field.upper()}]", **kw
+        )
 
 
 def settings_from_args(args: argparse.Namespace):

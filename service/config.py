@@ -6,7 +6,7 @@ List values (api_keys) take JSON (`["k1","k2"]`) or a comma-separated string.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -17,12 +17,12 @@ class Settings(BaseSettings):
 
     # --- model ---
     preset: str = "nano"  # used when no checkpoint is given (a checkpoint carries its own config)
-    checkpoint: Optional[Path] = None  # None = the embedded default (nano) when it exists
+    checkpoint: Path | None = None  # None = the embedded default (nano) when it exists
     device: Literal["auto", "cpu", "cuda"] = "auto"
     batch_mode: Literal["auto", "batched", "sequential"] = "auto"  # auto: CUDA batched, CPU sequential
     dtype: Literal["float32", "bfloat16", "float16"] = "float32"  # autocast compute dtype (heads stay fp32)
     seed: int = 0  # random-init seed when no weights exist (untrained model, WARNING logged)
-    torch_threads: Optional[int] = Field(default=None, ge=1)  # torch.set_num_threads; None = torch default
+    torch_threads: int | None = Field(default=None, ge=1)  # torch.set_num_threads; None = torch default
 
     # --- HTTP ---
     host: str = "127.0.0.1"
@@ -34,11 +34,11 @@ class Settings(BaseSettings):
 
     # --- batching ---
     max_batch_size: int = Field(default=4, ge=1, le=256)
-    max_wait_ms: Optional[float] = Field(default=None, ge=0)  # None = auto: 0 when sequential, 5 batched
+    max_wait_ms: float | None = Field(default=None, ge=0)  # None = auto: 0 when sequential, 5 batched
     max_queue: int = Field(default=32, ge=1)
     # None = auto: one per usable CPU core, at most one per camera (more threads than cores only add GIL and
     # cache contention to the resize step: measured 20 ms vs 16.5 ms for six images on 2 cores)
-    decode_threads: Optional[int] = Field(default=None, ge=1, le=64)
+    decode_threads: int | None = Field(default=None, ge=1, le=64)
 
     # --- request limits ---
     max_body_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)  # Triton's default, 64 MiB

@@ -35,9 +35,7 @@ def get_predictor(runtime: RuntimeDep) -> Predictor:
     ok, reason = runtime.readiness()
     if runtime.predictor is None or (not ok and reason != "draining"):
         runtime.metrics.rejected.labels("not_ready").inc()
-        raise ProblemError(
-            503, "not-ready", f"the model is not ready: {reason}", headers={"Retry-After": "5"}
-        )
+        raise ProblemError(503, "not-ready", f"the model is not ready: {reason}", headers={"Retry-After": "5"})
     return runtime.predictor
 
 
@@ -69,5 +67,13 @@ def require_api_key(request: Request, settings: SettingsDep) -> None:
 
 AuthDep = Annotated[None, Depends(require_api_key)]
 
-__all__ = ["AuthDep", "PredictorDep", "RuntimeDep", "SettingsDep", "get_predictor", "get_runtime",
-           "get_settings", "require_api_key"]
+__all__ = [
+    "AuthDep",
+    "PredictorDep",
+    "RuntimeDep",
+    "SettingsDep",
+    "get_predictor",
+    "get_runtime",
+    "get_settings",
+    "require_api_key",
+]

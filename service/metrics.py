@@ -19,9 +19,19 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disa
 from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
 
 STAGES = ("parse", "decode", "preprocess", "queue_wait", "inference", "serialise")
-REJECT_REASONS = ("queue_full", "deadline_unmeetable", "deadline", "cancelled", "client_disconnected", "not_ready",
-                  "draining",
-                  "unauthorized", "invalid_input", "too_large", "backend_error")
+REJECT_REASONS = (
+    "queue_full",
+    "deadline_unmeetable",
+    "deadline",
+    "cancelled",
+    "client_disconnected",
+    "not_ready",
+    "draining",
+    "unauthorized",
+    "invalid_input",
+    "too_large",
+    "backend_error",
+)
 _LAT_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
 
@@ -31,35 +41,50 @@ class Metrics:
         self.registry = CollectorRegistry(auto_describe=True)
         r = self.registry
         self.requests = Counter(
-            "scalablemap_http_requests", "HTTP requests by route, method and status", ["route", "method", "status"],
+            "scalablemap_http_requests",
+            "HTTP requests by route, method and status",
+            ["route", "method", "status"],
             registry=r,
         )
         self.request_latency = Histogram(
-            "scalablemap_http_request_duration_seconds", "End-to-end HTTP request latency", ["route"],
-            buckets=_LAT_BUCKETS, registry=r,
+            "scalablemap_http_request_duration_seconds",
+            "End-to-end HTTP request latency",
+            ["route"],
+            buckets=_LAT_BUCKETS,
+            registry=r,
         )
         self.stage = Histogram(
-            "scalablemap_stage_duration_seconds", "Per-stage latency of prediction requests", ["stage"],
-            buckets=_LAT_BUCKETS, registry=r,
+            "scalablemap_stage_duration_seconds",
+            "Per-stage latency of prediction requests",
+            ["stage"],
+            buckets=_LAT_BUCKETS,
+            registry=r,
         )
         bs = sorted({1, 2, 4, 8, 16, 32, 64, 128, 256, max_batch_size})
         self.batch_size = Histogram(
-            "scalablemap_batch_size", "Requests per executed batch", buckets=[b for b in bs if b <= max_batch_size],
+            "scalablemap_batch_size",
+            "Requests per executed batch",
+            buckets=[b for b in bs if b <= max_batch_size],
             registry=r,
         )
         self.batch_exec = Histogram(
             "scalablemap_batch_exec_seconds", "Execution time of one batch", buckets=_LAT_BUCKETS, registry=r
         )
-        self.queue_depth = Gauge("scalablemap_queue_depth", "Prediction requests waiting in the batcher queue",
-                                 registry=r)
-        self.inflight = Gauge("scalablemap_inflight_requests", "Admitted prediction requests not yet answered",
-                              registry=r)
+        self.queue_depth = Gauge(
+            "scalablemap_queue_depth", "Prediction requests waiting in the batcher queue", registry=r
+        )
+        self.inflight = Gauge(
+            "scalablemap_inflight_requests", "Admitted prediction requests not yet answered", registry=r
+        )
         self.ready = Gauge("scalablemap_ready", "1 when loaded, warm and not draining", registry=r)
-        self.rejected = Counter("scalablemap_rejected", "Prediction requests not served, by reason", ["reason"],
-                                registry=r)
+        self.rejected = Counter(
+            "scalablemap_rejected", "Prediction requests not served, by reason", ["reason"], registry=r
+        )
         self.model_info = Gauge(
-            "scalablemap_model_info", "Loaded model (value 1)",
-            ["preset", "checkpoint_sha256", "device", "batch_mode"], registry=r,
+            "scalablemap_model_info",
+            "Loaded model (value 1)",
+            ["preset", "checkpoint_sha256", "device", "batch_mode"],
+            registry=r,
         )
 
         # Create every label set up front: series exist (at 0) before the first request.

@@ -14,8 +14,8 @@
 from __future__ import annotations
 
 import io
+from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Callable, Mapping, Optional
 
 import numpy as np
 import orjson
@@ -42,15 +42,13 @@ class Limits:
     max_image_side: int = 8192
 
     @classmethod
-    def from_settings(cls, s) -> "Limits":
-        return cls(
-            s.max_body_bytes, s.max_image_bytes, s.max_calibration_bytes, s.max_image_pixels, s.max_image_side
-        )
+    def from_settings(cls, s) -> Limits:
+        return cls(s.max_body_bytes, s.max_image_bytes, s.max_calibration_bytes, s.max_image_pixels, s.max_image_side)
 
 
 @dataclass
 class _Part:
-    name: Optional[str] = None
+    name: str | None = None
     chunks: list = field(default_factory=list)
     size: int = 0
     keep: bool = False
@@ -103,7 +101,7 @@ def check_content_type(headers: Mapping[str, str]) -> bytes:
     return boundary
 
 
-def check_content_length(headers: Mapping[str, str], limits: Limits) -> Optional[int]:
+def check_content_length(headers: Mapping[str, str], limits: Limits) -> int | None:
     cl = headers.get("content-length")
     if cl is None:
         return None
@@ -124,7 +122,7 @@ async def read_multipart(
     headers: Mapping[str, str],
     stream: AsyncIterator[bytes],
     limits: Limits,
-    on_image: Optional[Callable[[str, bytes], None]] = None,
+    on_image: Callable[[str, bytes], None] | None = None,
 ) -> RawRequest:
     """Stream-parse the prediction request. Raises ProblemError (400/413/415/422) naming the field.
 
@@ -178,9 +176,7 @@ async def read_multipart(
             cur.keep = True
         else:
             seen.add(name)
-            errors.append(
-                field_error(name, f"unknown part; expected {', '.join(CAMERA_ORDER)} and {CALIBRATION_PART}")
-            )
+            errors.append(field_error(name, f"unknown part; expected {', '.join(CAMERA_ORDER)} and {CALIBRATION_PART}"))
 
     def on_part_data(data, start, end):
         if not cur.keep or size_error:
@@ -212,8 +208,12 @@ async def read_multipart(
     try:
         parser = MultipartParser(boundary, callbacks)
     except Exception as e:  # e.g. a boundary over 256 bytes
-        raise ProblemError(400, "malformed-multipart", f"bad multipart boundary: {e}",
-                           [field_error("header.Content-Type", "bad boundary")]) from None
+        raise ProblemError(
+            400,
+            "malformed-multipart",
+            f"bad multipart boundary: {e}",
+            [field_error("header.Content-Type", "bad boundary")],
+        ) from None
     total = 0
     try:
         async for chunk in stream:
@@ -229,11 +229,19 @@ async def read_multipart(
                 raise size_error[0]
         parser.finalize()
     except MultipartParseError as e:
-        raise ProblemError(400, "malformed-multipart", f"malformed multipart body: {e}",
-                           [field_error("body", "malformed multipart/form-data")]) from None
+        raise ProblemError(
+            400,
+            "malformed-multipart",
+            f"malformed multipart body: {e}",
+            [field_error("body", "malformed multipart/form-data")],
+        ) from None
     if parser.state != _END_STATE:
-        raise ProblemError(400, "malformed-multipart", "multipart body ended before its closing boundary",
-                           [field_error("body", "truncated multipart/form-data")])
+        raise ProblemError(
+            400,
+            "malformed-multipart",
+            "multipart body ended before its closing boundary",
+            [field_error("body", "truncated multipart/form-data")],
+        )
 
     for cam in CAMERA_ORDER:
         if cam not in parts and cam not in seen:
@@ -273,7 +281,9 @@ def parse_calibration(data: bytes) -> Calibration:
         ) from None
     if not isinstance(obj, dict):
         raise ProblemError(
-            422, "invalid-calibration", "calibration must be a JSON object",
+            422,
+            "invalid-calibration",
+            "calibration must be a JSON object",
             [field_error(CALIBRATION_PART, "expected a JSON object with 'cameras'")],
         )
     try:
@@ -281,8 +291,10 @@ def parse_calibration(data: bytes) -> Calibration:
     except ValidationError as e:
         errs = pydantic_errors(e.errors(include_url=False, include_input=False), prefix=CALIBRATION_PART)
         raise ProblemError(
-            422, "invalid-calibration", "calibration failed validation: " + "; ".join(
-                f"{x['field']}: {x['message']}" for x in errs[:5]), errs,
+            422,
+            "invalid-calibration",
+            "calibration failed validation: " + "; ".join(f"{x['field']}: {x['message']}" for x in errs[:5]),
+            errs,
         ) from None
 
 
@@ -292,9 +304,7 @@ class DecodedImage:
     source_size: tuple[int, int]  # (W, H) in the pixel grid the intrinsics refer to
 
 
-def decode_image(
-    name: str, data: bytes, limits: Limits, target_size: Optional[tuple[int, int]] = None
-) -> DecodedImage:
+def decode_image(name: str, data: bytes, limits: Limits, target_size: tuple[int, int] | None = None) -> DecodedImage:
     """Decode one camera image (JPEG/PNG) into RGB uint8. Raises ProblemError naming `name`.
 
     Args:
@@ -305,26 +315,34 @@ def decode_image(
     try:
         im = Image.open(bio, formats=("JPEG", "PNG"))
     except UnidentifiedImageError:
-        raise ProblemError(422, "invalid-image", f"{name} is not a JPEG or PNG image",
-                           [field_error(name, "not a JPEG or PNG image")]) from None
+        raise ProblemError(
+            422, "invalid-image", f"{name} is not a JPEG or PNG image", [field_error(name, "not a JPEG or PNG image")]
+        ) from None
     except Image.DecompressionBombError:
-        raise ProblemError(413, "image-too-large", f"{name} has too many pixels",
-                           [field_error(name, f"more than {limits.max_image_pixels} pixels")]) from None
+        raise ProblemError(
+            413,
+            "image-too-large",
+            f"{name} has too many pixels",
+            [field_error(name, f"more than {limits.max_image_pixels} pixels")],
+        ) from None
     except Exception as e:  # truncated headers etc.
-        raise ProblemError(422, "invalid-image", f"{name} could not be read: {e}",
-                           [field_error(name, "corrupt image header")]) from None
+        raise ProblemError(
+            422, "invalid-image", f"{name} could not be read: {e}", [field_error(name, "corrupt image header")]
+        ) from None
     with im:
         w, h = im.size
         if w * h > limits.max_image_pixels or max(w, h) > limits.max_image_side:
             raise ProblemError(
-                413, "image-too-large",
+                413,
+                "image-too-large",
                 f"{name} is {w}x{h}; the limits are {limits.max_image_pixels} pixels and "
                 f"{limits.max_image_side} per side",
                 [field_error(name, f"{w}x{h} exceeds the pixel limit")],
             )
         if w < 2 or h < 2:
-            raise ProblemError(422, "invalid-image", f"{name} is {w}x{h}; too small",
-                               [field_error(name, "image smaller than 2x2")])
+            raise ProblemError(
+                422, "invalid-image", f"{name} is {w}x{h}; too small", [field_error(name, "image smaller than 2x2")]
+            )
         try:
             # JPEGs at reduced scale; the size the intrinsics refer to is the reduced grid scaled by exactly s
             # (ceil(W/s) * s), the rule of scalablemap.imaging, shared with the dataset
@@ -336,8 +354,12 @@ def decode_image(
         except ProblemError:
             raise
         except Exception as e:  # truncated / corrupt data, unsupported modes
-            raise ProblemError(422, "invalid-image", f"{name} could not be decoded: {e}",
-                               [field_error(name, f"corrupt or unsupported image data: {e}")]) from None
+            raise ProblemError(
+                422,
+                "invalid-image",
+                f"{name} could not be decoded: {e}",
+                [field_error(name, f"corrupt or unsupported image data: {e}")],
+            ) from None
     return DecodedImage(arr, src)
 
 
@@ -351,8 +373,9 @@ def decode_into(builder, name: str, data: bytes, limits: Limits, target_size=Non
     try:
         builder.add(_CAMERA_INDEX[name], img.array, img.source_size)
     except ValueError as e:
-        raise ProblemError(422, "invalid-image", f"{name} could not be preprocessed: {e}",
-                           [field_error(name, str(e))]) from None
+        raise ProblemError(
+            422, "invalid-image", f"{name} could not be preprocessed: {e}", [field_error(name, str(e))]
+        ) from None
     return img
 
 

@@ -19,7 +19,7 @@ import asyncio
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import orjson
 from fastapi import APIRouter, Query, Request
@@ -49,8 +49,10 @@ _OPENAPI_BODY = {
                     "type": "object",
                     "required": list(CAMERA_ORDER) + ["calibration"],
                     "properties": {
-                        **{c: {"type": "string", "format": "binary", "description": f"{c} image, JPEG or PNG"}
-                           for c in CAMERA_ORDER},
+                        **{
+                            c: {"type": "string", "format": "binary", "description": f"{c} image, JPEG or PNG"}
+                            for c in CAMERA_ORDER
+                        },
                         "calibration": {
                             "type": "string",
                             "format": "binary",
@@ -74,15 +76,19 @@ _OPENAPI_BODY = {
         "413": {"description": "body, part or image too large", "content": {"application/problem+json": {}}},
         "415": {"description": "not multipart/form-data", "content": {"application/problem+json": {}}},
         "422": {"description": "invalid parts, images or calibration", "content": {"application/problem+json": {}}},
-        "503": {"description": "queue full, not ready or draining (Retry-After)",
-                "content": {"application/problem+json": {}}},
-        "504": {"description": "X-Request-Timeout-Ms passed before execution",
-                "content": {"application/problem+json": {}}},
+        "503": {
+            "description": "queue full, not ready or draining (Retry-After)",
+            "content": {"application/problem+json": {}},
+        },
+        "504": {
+            "description": "X-Request-Timeout-Ms passed before execution",
+            "content": {"application/problem+json": {}},
+        },
     },
 }
 
 
-def negotiate(accept: Optional[str]) -> Optional[str]:
+def negotiate(accept: str | None) -> str | None:
     """'application/json' | 'image/png' | None (nothing acceptable). JSON wins ties and wildcards."""
     if not accept:
         return "application/json"
@@ -108,7 +114,7 @@ def negotiate(accept: Optional[str]) -> Optional[str]:
     return best
 
 
-def _deadline(request: Request, max_ms: int) -> Optional[float]:
+def _deadline(request: Request, max_ms: int) -> float | None:
     raw = request.headers.get("x-request-timeout-ms")
     if raw is None:
         return None
@@ -118,7 +124,9 @@ def _deadline(request: Request, max_ms: int) -> Optional[float]:
             raise ValueError
     except ValueError:
         raise ProblemError(
-            400, "bad-request", "X-Request-Timeout-Ms must be a number of milliseconds in (0, %d]" % max_ms,
+            400,
+            "bad-request",
+            f"X-Request-Timeout-Ms must be a number of milliseconds in (0, {max_ms}]",
             [field_error("header.X-Request-Timeout-Ms", f"expected 0 < ms <= {max_ms}")],
         ) from None
     return request.state.t_mono + ms / 1000.0  # time.monotonic() base, as the batcher
@@ -137,8 +145,9 @@ def _merge_problems(problems: list[ProblemError]) -> ProblemError:
         return problems[0]
     status = 413 if any(p.status == 413 for p in problems) else 422
     errors = [e for p in problems for e in p.errors]
-    return ProblemError(status, problems[0].slug if status != 413 else "image-too-large",
-                        "; ".join(p.detail for p in problems), errors)
+    return ProblemError(
+        status, problems[0].slug if status != 413 else "image-too-large", "; ".join(p.detail for p in problems), errors
+    )
 
 
 @router.post("/v1/predict", openapi_extra=_OPENAPI_BODY, summary="Predict the vectorized map of one sample")
@@ -147,22 +156,31 @@ async def predict(
     runtime: RuntimeDep,
     _auth: AuthDep,
     predictor: PredictorDep,
-    score_threshold: Optional[float] = Query(None, ge=0.0, le=1.0, description="default: the model's"),
-    max_elements: Optional[int] = Query(None, ge=0, le=1000, description="default: the model's max_dets"),
-    timing: bool = Query(True, description="include the `timing` member; false gives byte-identical bodies "
-                         "for identical requests"),
+    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="default: the model's"),
+    max_elements: int | None = Query(None, ge=0, le=1000, description="default: the model's max_dets"),
+    timing: bool = Query(
+        True, description="include the `timing` member; false gives byte-identical bodies for identical requests"
+    ),
 ) -> Response:
     settings = runtime.settings
     metrics = runtime.metrics
     media = negotiate(request.headers.get("accept"))
     if media is None:
-        raise ProblemError(406, "not-acceptable", "acceptable responses: application/json, image/png",
-                           [field_error("header.Accept", "expected application/json or image/png")])
+        raise ProblemError(
+            406,
+            "not-acceptable",
+            "acceptable responses: application/json, image/png",
+            [field_error("header.Accept", "expected application/json or image/png")],
+        )
     deadline = _deadline(request, settings.max_request_timeout_ms)
     if not runtime.admitting:
         metrics.rejected.labels("draining").inc()
-        raise ProblemError(503, "draining", "the server is shutting down; retry on another replica",
-                           headers={"Retry-After": "1", "Connection": "close"})
+        raise ProblemError(
+            503,
+            "draining",
+            "the server is shutting down; retry on another replica",
+            headers={"Retry-After": "1", "Connection": "close"},
+        )
     runtime.admit()
     try:
         return await _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements, timing)
@@ -170,13 +188,21 @@ async def predict(
         runtime.release()
 
 
-async def _predict(request: Request, runtime: Runtime, predictor: Predictor, media: str, deadline: Optional[float],
-                   score_threshold: Optional[float], max_elements: Optional[int],
-                   with_timing: bool = True) -> Response:
+async def _predict(
+    request: Request,
+    runtime: Runtime,
+    predictor: Predictor,
+    media: str,
+    deadline: float | None,
+    score_threshold: float | None,
+    max_elements: int | None,
+    with_timing: bool = True,
+) -> Response:
     """One admitted request: receive (body, images, input), infer (queue and batch), respond (encode)."""
     received = await receive(request, runtime, predictor)
-    inferred = await infer(request, runtime, WorkItem(predictor, received.prepared, score_threshold, max_elements),
-                           deadline)
+    inferred = await infer(
+        request, runtime, WorkItem(predictor, received.prepared, score_threshold, max_elements), deadline
+    )
     if inferred is None:  # the client went away
         return Response(status_code=499)
     return await respond(request, runtime, predictor, media, received, inferred, with_timing)
@@ -208,8 +234,9 @@ async def receive(request: Request, runtime: Runtime, predictor: Predictor) -> R
     return Received(prepared, calib, t1 - t0, t2 - t1, t3 - t2)
 
 
-async def _read_body(request: Request, runtime: Runtime, builder: InputBuilder,
-                     target: tuple[int, int]) -> tuple[dict[str, asyncio.Future], Calibration]:
+async def _read_body(
+    request: Request, runtime: Runtime, builder: InputBuilder, target: tuple[int, int]
+) -> tuple[dict[str, asyncio.Future], Calibration]:
     """Parse the multipart body; -> (camera -> its decode task, the calibration)."""
     loop = asyncio.get_running_loop()
     limits: Limits = request.app.state.limits
@@ -241,7 +268,8 @@ async def _await_decodes(runtime: Runtime, pending: dict[str, asyncio.Future]) -
         raise others[0]
     if problems:
         runtime.metrics.rejected.labels(
-            "too_large" if any(p.status == 413 for p in problems) else "invalid_input").inc()
+            "too_large" if any(p.status == 413 for p in problems) else "invalid_input"
+        ).inc()
         raise _merge_problems(problems)
 
 
@@ -268,7 +296,7 @@ class Inferred:
     done: float  # time.perf_counter() when the result was in
 
 
-async def infer(request: Request, runtime: Runtime, item: WorkItem, deadline: Optional[float]) -> Optional[Inferred]:
+async def infer(request: Request, runtime: Runtime, item: WorkItem, deadline: float | None) -> Inferred | None:
     """Queue the sample for a batch and wait for it, or for the client to go away (-> None: the job is cancelled
     and the worker skips it). Overload, deadlines and backend errors are ProblemErrors (503/504/500)."""
     job = _enqueue(runtime, item, deadline)
@@ -286,8 +314,9 @@ async def infer(request: Request, runtime: Runtime, item: WorkItem, deadline: Op
     try:
         elements = job.future.result()
     except DeadlineExceeded:
-        raise ProblemError(504, "deadline-exceeded",
-                           "X-Request-Timeout-Ms passed while queued; the request was not executed") from None
+        raise ProblemError(
+            504, "deadline-exceeded", "X-Request-Timeout-Ms passed while queued; the request was not executed"
+        ) from None
     except Exception as e:
         runtime.metrics.rejected.labels("backend_error").inc()
         log.error("inference failed: %s", e)
@@ -296,7 +325,7 @@ async def infer(request: Request, runtime: Runtime, item: WorkItem, deadline: Op
     return Inferred(elements, max(0.0, job.started - job.enqueued), job.exec_s, job.batch_size, done_at)
 
 
-def _enqueue(runtime: Runtime, item: WorkItem, deadline: Optional[float]):
+def _enqueue(runtime: Runtime, item: WorkItem, deadline: float | None):
     """The batcher's job for `item`; a full queue, an unmeetable deadline or a stopping worker -> ProblemError."""
     metrics, batcher = runtime.metrics, runtime.batcher
     if batcher is None:
@@ -306,7 +335,8 @@ def _enqueue(runtime: Runtime, item: WorkItem, deadline: Optional[float]):
     except QueueFull as e:
         metrics.rejected.labels(e.reason).inc()
         raise ProblemError(
-            503, "overloaded",
+            503,
+            "overloaded",
             f"{'the queue is full' if e.reason == 'queue_full' else 'the deadline cannot be met'} "
             f"({e.depth} queued); retry after {int(e.retry_after_s)} s",
             headers={"Retry-After": str(int(e.retry_after_s))},
@@ -316,13 +346,19 @@ def _enqueue(runtime: Runtime, item: WorkItem, deadline: Optional[float]):
         raise ProblemError(504, "deadline-exceeded", "X-Request-Timeout-Ms passed before execution") from None
     except BatcherStopped:
         metrics.rejected.labels("draining").inc()
-        raise ProblemError(503, "draining", "the inference worker is stopping",
-                           headers={"Retry-After": "1"}) from None
+        raise ProblemError(503, "draining", "the inference worker is stopping", headers={"Retry-After": "1"}) from None
 
 
 # --- respond: the FeatureCollection (JSON or PNG), the timing member and headers ------------------------------------
-async def respond(request: Request, runtime: Runtime, predictor: Predictor, media: str, received: Received,
-                  inferred: Inferred, with_timing: bool = True) -> Response:
+async def respond(
+    request: Request,
+    runtime: Runtime,
+    predictor: Predictor,
+    media: str,
+    received: Received,
+    inferred: Inferred,
+    with_timing: bool = True,
+) -> Response:
     """Encode the elements as `media`; timings go into the body (last member, unless `with_timing` is False),
     the Server-Timing and X-Timing headers and the stage histograms."""
     t_start = request.state.t_start
@@ -351,8 +387,12 @@ async def respond(request: Request, runtime: Runtime, predictor: Predictor, medi
         "batch_size": inferred.batch_size,
     }
     runtime.metrics.observe_stages(
-        parse=received.parse_s, decode=received.decode_s, preprocess=received.preprocess_s,
-        queue_wait=inferred.queue_s, inference=inferred.inference_s, serialise=serialise_s,
+        parse=received.parse_s,
+        decode=received.decode_s,
+        preprocess=received.preprocess_s,
+        queue_wait=inferred.queue_s,
+        inference=inferred.inference_s,
+        serialise=serialise_s,
     )
     return Response(body, media_type=media, headers=_timing_headers(timing, doc))
 
@@ -391,8 +431,12 @@ async def _render_png(loop, pool, doc: dict) -> bytes:
     try:  # the core's renderer (PIL only); imported lazily, the JSON path never needs it
         from scalablemap.render import render_bev_png
     except ImportError as e:
-        raise ProblemError(406, "not-acceptable", f"PNG rendering is unavailable ({e}); ask for application/json",
-                           [field_error("header.Accept", "image/png unavailable")]) from None
+        raise ProblemError(
+            406,
+            "not-acceptable",
+            f"PNG rendering is unavailable ({e}); ask for application/json",
+            [field_error("header.Accept", "image/png unavailable")],
+        ) from None
     return await loop.run_in_executor(pool, render_bev_png, doc)
 
 

@@ -14,9 +14,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Any
 
 from .batcher import Batcher, BatchStats
 from .config import Settings
@@ -32,8 +33,8 @@ class WorkItem:
 
     predictor: Predictor
     prepared: Any
-    score_threshold: Optional[float]
-    max_elements: Optional[int]
+    score_threshold: float | None
+    max_elements: int | None
 
 
 def default_predictor_factory(settings: Settings) -> Predictor:
@@ -74,26 +75,27 @@ def run_batch(items: list[WorkItem]) -> list:
 
 
 class Runtime:
-    def __init__(self, settings: Settings, metrics: Metrics,
-                 predictor_factory: Optional[Callable[[Settings], Predictor]] = None):
+    def __init__(
+        self, settings: Settings, metrics: Metrics, predictor_factory: Callable[[Settings], Predictor] | None = None
+    ):
         self.settings = settings
         self.metrics = metrics
         self.factory = predictor_factory or default_predictor_factory
         self.state = "loading"
         self.reason = "model loading"
-        self.predictor: Optional[Predictor] = None
+        self.predictor: Predictor | None = None
         self.model_info: dict = {}
         self.model_members: dict[int, dict] = {}  # a prediction's `model` member, per predictor (routes/info.py)
-        self.batcher: Optional[Batcher] = None
+        self.batcher: Batcher | None = None
         self.draining = False
         self.admitting = True
         self.inflight = 0
         self._idle = threading.Event()
         self._idle.set()
         self.decode_pool = ThreadPoolExecutor(settings.effective_decode_threads(), thread_name_prefix="decode")
-        self.fatal_callback: Optional[Callable[[], None]] = None
+        self.fatal_callback: Callable[[], None] | None = None
         self.started = time.monotonic()
-        self._loader: Optional[threading.Thread] = None
+        self._loader: threading.Thread | None = None
         metrics.queue_depth.set_function(lambda: self.batcher.depth if self.batcher is not None else 0)
         metrics.ready.set_function(lambda: 1.0 if self.ready else 0.0)
 
@@ -102,7 +104,7 @@ class Runtime:
         self._loader = threading.Thread(target=self._load, name="model-loader", daemon=True)
         self._loader.start()
 
-    def wait_loaded(self, timeout: Optional[float] = None) -> bool:
+    def wait_loaded(self, timeout: float | None = None) -> bool:
         if self._loader is not None:
             self._loader.join(timeout)
         return self.state == "ready"
@@ -113,8 +115,10 @@ class Runtime:
         try:
             predictor = self.factory(s)
             if not isinstance(predictor, Predictor):
-                raise TypeError(f"{type(predictor).__name__} is not a predictor: it lacks "
-                                f"{', '.join(missing_members(predictor))} (scalablemap.service.protocol)")
+                raise TypeError(
+                    f"{type(predictor).__name__} is not a predictor: it lacks "
+                    f"{', '.join(missing_members(predictor))} (scalablemap.service.protocol)"
+                )
             self.state, self.reason = "warming", "warming up"
             sizes = predictor.warmup(s.max_batch_size)
             mode = predictor.batch_mode
@@ -142,8 +146,13 @@ class Runtime:
             self.state, self.reason = "ready", ""
             log.info(
                 "model ready",
-                extra={"preset": info.get("preset"), "device": info.get("device"), "batch_mode": mode,
-                       "warm_batch_sizes": list(sizes or ()), "load_s": round(time.monotonic() - t0, 3)},
+                extra={
+                    "preset": info.get("preset"),
+                    "device": info.get("device"),
+                    "batch_mode": mode,
+                    "warm_batch_sizes": list(sizes or ()),
+                    "load_s": round(time.monotonic() - t0, 3),
+                },
             )
         except Exception as e:  # the process keeps answering probes; the runner exits
             self.state, self.reason = "failed", f"model load failed: {e}"

@@ -12,7 +12,7 @@ import logging
 import signal
 import threading
 import time
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import uvicorn
 
@@ -60,8 +60,9 @@ class DrainingServer(uvicorn.Server):
         self.should_exit = True
 
 
-def build_server(settings: Settings,
-                 predictor_factory: Optional[Callable[[Settings], Predictor]] = None) -> DrainingServer:
+def build_server(
+    settings: Settings, predictor_factory: Callable[[Settings], Predictor] | None = None
+) -> DrainingServer:
     app = create_app(settings, predictor_factory)
     config = uvicorn.Config(
         app,
@@ -83,7 +84,7 @@ def build_server(settings: Settings,
     return server
 
 
-def serve(settings: Settings, predictor_factory: Optional[Callable[[Settings], Predictor]] = None) -> int:
+def serve(settings: Settings, predictor_factory: Callable[[Settings], Predictor] | None = None) -> int:
     server = build_server(settings, predictor_factory)
     server.run()
     return server.exit_code

@@ -12,7 +12,7 @@ import io
 import socket
 import threading
 import time
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 import orjson
@@ -46,8 +46,12 @@ class FakePredictor:
     def prepare(self, images, calibration, source_sizes=None):
         shapes = tuple(np.asarray(im).shape for im in images)
         checksum = int(sum(int(np.asarray(im)[::17, ::17].sum()) for im in images))
-        return {"shapes": shapes, "source_sizes": tuple(source_sizes or ()), "checksum": checksum,
-                "sample_id": calibration.sample_id}
+        return {
+            "shapes": shapes,
+            "source_sizes": tuple(source_sizes or ()),
+            "checksum": checksum,
+            "sample_id": calibration.sample_id,
+        }
 
     def begin_prepare(self) -> CollectingBuilder:
         return CollectingBuilder(self)
@@ -74,7 +78,9 @@ class FakePredictor:
             score = float(np.round(0.95 - 0.1 * q, 6))
             if cat == "ped_crossing":
                 cx, cy = rng.uniform(x0 + 5, x1 - 5), rng.uniform(y0 + 3, y1 - 3)
-                pts = np.array([[cx - 2, cy - 2], [cx + 2, cy - 2], [cx + 2, cy + 2], [cx - 2, cy + 2], [cx - 2, cy - 2]])
+                pts = np.array(
+                    [[cx - 2, cy - 2], [cx + 2, cy - 2], [cx + 2, cy + 2], [cx - 2, cy + 2], [cx - 2, cy - 2]]
+                )
                 closed = True
             else:
                 xs = np.linspace(x0 + 1, x1 - 1, 17)
@@ -95,17 +101,26 @@ class FakePredictor:
 
     def info(self):
         cfg = self.cfg
-        return {"preset": cfg.name, "checkpoint_sha256": "fake" * 16, "weights": "fake", "device": "cpu",
-                "batch_mode": self.batch_mode, "classes": list(cfg.classes), "camera_order": list(cfg.cameras),
-                "x_range": list(cfg.x_range), "y_range": list(cfg.y_range),
-                "input_size": {"height": cfg.image_size[0], "width": cfg.image_size[1]},
-                "vertex_schedule": list(cfg.effective_schedule)}
+        return {
+            "preset": cfg.name,
+            "checkpoint_sha256": "fake" * 16,
+            "weights": "fake",
+            "device": "cpu",
+            "batch_mode": self.batch_mode,
+            "classes": list(cfg.classes),
+            "camera_order": list(cfg.cameras),
+            "x_range": list(cfg.x_range),
+            "y_range": list(cfg.y_range),
+            "input_size": {"height": cfg.image_size[0], "width": cfg.image_size[1]},
+            "vertex_schedule": list(cfg.effective_schedule),
+        }
 
 
 def encode_image(arr: np.ndarray, fmt: str = "JPEG", quality: int = 90) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(arr).save(buf, format=fmt, quality=quality) if fmt == "JPEG" else Image.fromarray(arr).save(
-        buf, format=fmt)
+        buf, format=fmt
+    )
     return buf.getvalue()
 
 
@@ -126,8 +141,13 @@ def synthetic_images(size=(1600, 900), seed: int = 0) -> dict[str, np.ndarray]:
     return out
 
 
-def synthetic_request(size=(1600, 900), fmt: str = "JPEG", sample_id: Optional[str] = "synthetic-0",
-                      ego_pose: Optional[dict] = None, seed: int = 0) -> tuple[dict[str, bytes], bytes]:
+def synthetic_request(
+    size=(1600, 900),
+    fmt: str = "JPEG",
+    sample_id: str | None = "synthetic-0",
+    ego_pose: dict | None = None,
+    seed: int = 0,
+) -> tuple[dict[str, bytes], bytes]:
     """-> ({camera: encoded image}, calibration JSON bytes) using the n015 rig scaled to `size`."""
     rig = nuscenes_rig()
     rw, rh = rig["image_size"]
@@ -163,7 +183,7 @@ def free_port() -> int:
 class ServerThread:
     """Run `build_server(settings, factory)` in a thread (no signal handling there); `url`, `stop()`."""
 
-    def __init__(self, settings=None, predictor_factory: Optional[Callable] = None, **overrides):
+    def __init__(self, settings=None, predictor_factory: Callable | None = None, **overrides):
         from .config import Settings
         from .server import build_server
 
@@ -179,7 +199,7 @@ class ServerThread:
         self.url = f"http://{settings.host}:{settings.port}"
         self._thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
 
-    def start(self, wait_ready: bool = True, timeout: float = 60.0) -> "ServerThread":
+    def start(self, wait_ready: bool = True, timeout: float = 60.0) -> ServerThread:
         self._thread.start()
         t0 = time.monotonic()
         while not self.server.started:
@@ -202,5 +222,12 @@ class ServerThread:
         self.stop()
 
 
-__all__ = ["FakePredictor", "ServerThread", "encode_image", "free_port", "multipart_files", "synthetic_images",
-           "synthetic_request"]
+__all__ = [
+    "FakePredictor",
+    "ServerThread",
+    "encode_image",
+    "free_port",
+    "multipart_files",
+    "synthetic_images",
+    "synthetic_request",
+]

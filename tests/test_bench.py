@@ -23,14 +23,24 @@ def test_bench_model_reports_every_stage():
 
 def _fake_serve(path, scale):
     def run(c, sps, p50):
-        return {"ok": 10, "errors": 0, "status": {"200": 10}, "samples_per_s": sps,
-                "latency_ms": {"p50": p50, "p95": p50 * 1.2, "p99": p50 * 1.5}}
+        return {
+            "ok": 10,
+            "errors": 0,
+            "status": {"200": 10},
+            "samples_per_s": sps,
+            "latency_ms": {"p50": p50, "p95": p50 * 1.2, "p99": p50 * 1.5},
+        }
 
-    doc = {"preset": "nano", "machine": {"cpu": "test cpu", "device": "cpu"},
-           "results": {"max_batch_size_1": {"1": run(1, 5 * scale, 200), "8": run(8, 6 * scale, 1300)},
-                       "batched": {"1": run(1, 5 * scale, 205), "8": run(8, 6.5 * scale, 1200),
-                                   "open@3.0": run(0, 3.0, 260)}},
-           "overhead_ratio": 1.05, "batching_gain": 1.08}
+    doc = {
+        "preset": "nano",
+        "machine": {"cpu": "test cpu", "device": "cpu"},
+        "results": {
+            "max_batch_size_1": {"1": run(1, 5 * scale, 200), "8": run(8, 6 * scale, 1300)},
+            "batched": {"1": run(1, 5 * scale, 205), "8": run(8, 6.5 * scale, 1200), "open@3.0": run(0, 3.0, 260)},
+        },
+        "overhead_ratio": 1.05,
+        "batching_gain": 1.08,
+    }
     path.write_text(json.dumps(doc))
     return path
 
@@ -95,9 +105,17 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
         calls.append(("http", url, concurrency, requests))
         lat = 0.110 * speed["factor"]
         sps = {("1", 8): 7.0, ("8", 8): 7.7}.get((url.rsplit("/", 1)[1], concurrency), 1 / lat)
-        return {"mode": mode, "concurrency": concurrency, "ok": requests, "errors": 0, "status": {"200": requests},
-                "samples_per_s": sps, "latency_ms": {"p50": lat * 1e3}, "latencies_s": [lat] * requests,
-                "server_stages_ms": {"decode_ms": 10.0 * speed["factor"], "inference_ms": 95.0}}
+        return {
+            "mode": mode,
+            "concurrency": concurrency,
+            "ok": requests,
+            "errors": 0,
+            "status": {"200": requests},
+            "samples_per_s": sps,
+            "latency_ms": {"p50": lat * 1e3},
+            "latencies_s": [lat] * requests,
+            "server_stages_ms": {"decode_ms": 10.0 * speed["factor"], "inference_ms": 95.0},
+        }
 
     class FakeDecoder:
         threads = 2
@@ -114,8 +132,15 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
     monkeypatch.setattr(serve_bench, "Server", FakeServer)
     monkeypatch.setattr(serve_bench, "drive", fake_drive)
     monkeypatch.setattr(serve_bench, "make_sample", lambda d: d)
-    out = serve_bench.bench_serve("nano", checkpoint="x.safetensors", concurrency=(1, 8), model_repeats=4,
-                                  rounds=3, workdir=str(tmp_path), log=lambda *a: None)
+    out = serve_bench.bench_serve(
+        "nano",
+        checkpoint="x.safetensors",
+        concurrency=(1, 8),
+        model_repeats=4,
+        rounds=3,
+        workdir=str(tmp_path),
+        log=lambda *a: None,
+    )
     kinds = [c[0] for c in calls]
     assert kinds[:9] == ["forward", "decode", "http"] * 3
     assert all(c[2] == 1 and c[1].endswith("/1") for c in calls[:9] if c[0] == "http")
@@ -127,7 +152,8 @@ def test_bench_serve_interleaves_forward_and_http_rounds(monkeypatch, tmp_path):
     assert out["batching_gain"] == pytest.approx(7.7 / 7.0)
     assert "latencies_s" not in out["results"]["batched"]["8"]
     assert out["results"]["max_batch_size_1"]["1"]["server_stages_ms"] == pytest.approx(
-        {"decode_ms": 22.5, "inference_ms": 95.0})  # median of 15, 22.5, 33.75
+        {"decode_ms": 22.5, "inference_ms": 95.0}
+    )  # median of 15, 22.5, 33.75
 
 
 def test_loadgen_reads_the_server_stage_timings():

@@ -22,8 +22,18 @@ from scalablemap.model.network import ScalableMap
 
 
 def small_cfg(**kw):
-    base = dict(name="small", image_size=(96, 160), crop_top=0, bev_size=(16, 8), embed_dims=32, ffn_dims=64,
-                num_heads=4, mlp_topview=24, num_instances=5, backbone_width=8)
+    base = dict(
+        name="small",
+        image_size=(96, 160),
+        crop_top=0,
+        bev_size=(16, 8),
+        embed_dims=32,
+        ffn_dims=64,
+        num_heads=4,
+        mlp_topview=24,
+        num_instances=5,
+        backbone_width=8,
+    )
     base.update(kw)
     return get_preset("nano").replace(**base)
 

@@ -17,7 +17,6 @@ import pytest
 from PIL import Image
 
 import scalablemap.client as smc
-from scalablemap.client import _constants as C
 from scalablemap.client import (
     APIConnectionError,
     APIResponseValidationError,
@@ -40,6 +39,7 @@ from scalablemap.client import (
     calibration_from_nuscenes,
     resize_calibration,
 )
+from scalablemap.client import _constants as C
 from scalablemap.client._base import BaseMapClient, encode_image
 from scalablemap.client._types import parse_timing_headers
 from scalablemap.client.testing import fake_prediction
@@ -49,8 +49,15 @@ from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
 # --- fixtures ------------------------------------------------------------------------------------------------------
 def _records():
     rig = nuscenes_rig()
-    return {c: {"translation": v["sensor2ego"]["translation"], "rotation": v["sensor2ego"]["rotation"],
-                "camera_intrinsic": v["intrinsics"], "token": "x"} for c, v in rig["cameras"].items()}
+    return {
+        c: {
+            "translation": v["sensor2ego"]["translation"],
+            "rotation": v["sensor2ego"]["rotation"],
+            "camera_intrinsic": v["intrinsics"],
+            "token": "x",
+        }
+        for c, v in rig["cameras"].items()
+    }
 
 
 @pytest.fixture
@@ -66,10 +73,16 @@ def images():
 def _parts(request: httpx.Request) -> dict:
     body = request.read()
     msg = email.parser.BytesParser(policy=email.policy.HTTP).parsebytes(
-        b"Content-Type: " + request.headers["content-type"].encode() + b"\r\n\r\n" + body)
-    return {p.get_param("name", header="content-disposition"): (p.get_filename(), p.get_content_type(),
-                                                                  p.get_payload(decode=True))
-            for p in msg.iter_parts()}
+        b"Content-Type: " + request.headers["content-type"].encode() + b"\r\n\r\n" + body
+    )
+    return {
+        p.get_param("name", header="content-disposition"): (
+            p.get_filename(),
+            p.get_content_type(),
+            p.get_payload(decode=True),
+        )
+        for p in msg.iter_parts()
+    }
 
 
 def _ok(request: httpx.Request, **headers) -> httpx.Response:
@@ -95,8 +108,13 @@ class Recorder:
         if callable(step):
             return step(request)
         status, headers = step if isinstance(step, tuple) else (step, {})
-        body = {"type": "about:blank", "title": "t", "status": status, "detail": f"d{status}",
-                "errors": [{"loc": ["body", "CAM_FRONT"], "msg": "bad"}]}
+        body = {
+            "type": "about:blank",
+            "title": "t",
+            "status": status,
+            "detail": f"d{status}",
+            "errors": [{"loc": ["body", "CAM_FRONT"], "msg": "bad"}],
+        }
         return httpx.Response(status, json=body, headers={"content-type": "application/problem+json", **headers})
 
 
@@ -118,18 +136,34 @@ def test_all_is_complete_and_importable():
 
 
 def test_import_does_not_pull_torch_or_fastapi():
-    code = ("import sys, scalablemap.client, scalablemap.client.label, scalablemap.client.render, "
-            "scalablemap.client.render_cli; "
-            "bad = [m for m in ('torch', 'fastapi', 'scalablemap.model', 'scalablemap.service', 'matplotlib') "
-            "if m in sys.modules]; assert not bad, bad")
+    code = (
+        "import sys, scalablemap.client, scalablemap.client.label, scalablemap.client.render, "
+        "scalablemap.client.render_cli; "
+        "bad = [m for m in ('torch', 'fastapi', 'scalablemap.model', 'scalablemap.service', 'matplotlib') "
+        "if m in sys.modules]; assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 # --- retry policy tables -------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("status, retry", [
-    (400, False), (401, False), (403, False), (404, False), (409, False), (413, False), (415, False),
-    (422, False), (429, True), (500, False), (502, False), (503, True), (504, False),
-])
+@pytest.mark.parametrize(
+    "status, retry",
+    [
+        (400, False),
+        (401, False),
+        (403, False),
+        (404, False),
+        (409, False),
+        (413, False),
+        (415, False),
+        (422, False),
+        (429, True),
+        (500, False),
+        (502, False),
+        (503, True),
+        (504, False),
+    ],
+)
 def test_should_retry_table(status, retry):
     assert BaseMapClient._should_retry(httpx.Response(status)) is retry
 
@@ -137,18 +171,21 @@ def test_should_retry_table(status, retry):
 NOW = 1_700_000_000.0
 
 
-@pytest.mark.parametrize("headers, expected", [
-    ({}, None),
-    ({"retry-after": "3"}, 3.0),
-    ({"retry-after": "0.25"}, 0.25),
-    ({"retry-after": " 7 "}, 7.0),
-    ({"retry-after-ms": "1500"}, 1.5),
-    ({"retry-after-ms": "250", "retry-after": "9"}, 0.25),
-    ({"retry-after": email.utils.formatdate(NOW + 12, usegmt=True)}, 12.0),
-    ({"retry-after": email.utils.formatdate(NOW - 5, usegmt=True)}, -5.0),
-    ({"retry-after": "soon"}, None),
-    ({"retry-after": ""}, None),
-])
+@pytest.mark.parametrize(
+    "headers, expected",
+    [
+        ({}, None),
+        ({"retry-after": "3"}, 3.0),
+        ({"retry-after": "0.25"}, 0.25),
+        ({"retry-after": " 7 "}, 7.0),
+        ({"retry-after-ms": "1500"}, 1.5),
+        ({"retry-after-ms": "250", "retry-after": "9"}, 0.25),
+        ({"retry-after": email.utils.formatdate(NOW + 12, usegmt=True)}, 12.0),
+        ({"retry-after": email.utils.formatdate(NOW - 5, usegmt=True)}, -5.0),
+        ({"retry-after": "soon"}, None),
+        ({"retry-after": ""}, None),
+    ],
+)
 def test_parse_retry_after_table(headers, expected):
     got = BaseMapClient._parse_retry_after(httpx.Headers(headers), now=NOW)
     assert got == (None if expected is None else pytest.approx(expected, abs=1e-6))
@@ -159,32 +196,46 @@ def test_parse_retry_after_table(headers, expected):
 def test_backoff_bounds(retries_done, rand):
     c = MapClient("http://a", transport=httpx.MockTransport(lambda r: httpx.Response(200)))
     d = c._calculate_retry_timeout(retries_done, rand=rand)
-    nominal = min(C.INITIAL_RETRY_DELAY * 2 ** retries_done, C.MAX_RETRY_DELAY)
+    nominal = min(C.INITIAL_RETRY_DELAY * 2**retries_done, C.MAX_RETRY_DELAY)
     assert nominal * (1 - C.RETRY_JITTER) - 1e-9 <= d <= nominal + 1e-9
     assert d == pytest.approx(nominal * (1 - C.RETRY_JITTER * rand))
     assert d <= C.MAX_RETRY_DELAY
 
 
-@pytest.mark.parametrize("headers, expected", [
-    ({"retry-after": "2"}, 2.0),                              # honoured
-    ({"retry-after": str(C.MAX_RETRY_AFTER)}, C.MAX_RETRY_AFTER),
-    ({"retry-after": str(C.MAX_RETRY_AFTER + 1)}, "backoff"),  # too long: backoff instead
-    ({"retry-after": "0"}, "backoff"),
-    ({"retry-after": "-3"}, "backoff"),
-    ({"retry-after": email.utils.formatdate(NOW + 4, usegmt=True)}, 4.0),
-    ({"retry-after": "garbage"}, "backoff"),
-])
+@pytest.mark.parametrize(
+    "headers, expected",
+    [
+        ({"retry-after": "2"}, 2.0),  # honoured
+        ({"retry-after": str(C.MAX_RETRY_AFTER)}, C.MAX_RETRY_AFTER),
+        ({"retry-after": str(C.MAX_RETRY_AFTER + 1)}, "backoff"),  # too long: backoff instead
+        ({"retry-after": "0"}, "backoff"),
+        ({"retry-after": "-3"}, "backoff"),
+        ({"retry-after": email.utils.formatdate(NOW + 4, usegmt=True)}, 4.0),
+        ({"retry-after": "garbage"}, "backoff"),
+    ],
+)
 def test_calculate_retry_timeout_honours_retry_after(headers, expected):
     c = MapClient("http://a", transport=httpx.MockTransport(lambda r: httpx.Response(200)))
     got = c._calculate_retry_timeout(1, httpx.Headers(headers), rand=0.0, now=NOW)
     assert got == pytest.approx(C.INITIAL_RETRY_DELAY * 2 if expected == "backoff" else expected, abs=1e-6)
 
 
-@pytest.mark.parametrize("status, cls", [
-    (400, BadRequestError), (401, AuthenticationError), (403, AuthenticationError), (404, APIStatusError),
-    (413, PayloadTooLargeError), (415, UnsupportedMediaTypeError), (422, UnprocessableEntityError),
-    (429, RateLimitError), (500, InternalServerError), (502, InternalServerError), (503, ServiceUnavailableError),
-])
+@pytest.mark.parametrize(
+    "status, cls",
+    [
+        (400, BadRequestError),
+        (401, AuthenticationError),
+        (403, AuthenticationError),
+        (404, APIStatusError),
+        (413, PayloadTooLargeError),
+        (415, UnsupportedMediaTypeError),
+        (422, UnprocessableEntityError),
+        (429, RateLimitError),
+        (500, InternalServerError),
+        (502, InternalServerError),
+        (503, ServiceUnavailableError),
+    ],
+)
 def test_status_errors_are_typed_and_carry_problem(status, cls, calib, images):
     rec = Recorder([(status, {"x-request-id": "srv-id"})] * 10)
     with _client(rec, max_retries=2) as c:
@@ -203,17 +254,30 @@ def test_exception_tree():
     for cls in (APIConnectionError, APIStatusError, APIResponseValidationError, InvalidInputError):
         assert issubclass(cls, MapClientError)
     assert issubclass(InvalidInputError, ValueError)
-    for cls in (BadRequestError, AuthenticationError, PayloadTooLargeError, UnsupportedMediaTypeError,
-                UnprocessableEntityError, RateLimitError, ServiceUnavailableError, InternalServerError):
+    for cls in (
+        BadRequestError,
+        AuthenticationError,
+        PayloadTooLargeError,
+        UnsupportedMediaTypeError,
+        UnprocessableEntityError,
+        RateLimitError,
+        ServiceUnavailableError,
+        InternalServerError,
+    ):
         assert issubclass(cls, APIStatusError)
 
 
 # --- the request -------------------------------------------------------------------------------------------------
 def test_predict_wire_format(calib, images):
-    rec = Recorder(default=lambda r: _ok(r, **{
-        "server-timing": "parse;dur=1.5, inference;dur=20.25",
-        "x-timing": '{"parse_ms": 1.5, "queue_ms": 3.0, "batch_size": 2}',
-    }))
+    rec = Recorder(
+        default=lambda r: _ok(
+            r,
+            **{
+                "server-timing": "parse;dur=1.5, inference;dur=20.25",
+                "x-timing": '{"parse_ms": 1.5, "queue_ms": 3.0, "batch_size": 2}',
+            },
+        )
+    )
     with _client(rec, ["http://a:8000/prefix/"], api_key="sekret") as c:
         pred = c.predict(images, calib, score_threshold=0.4, max_elements=7, sample_id="s/1", timeout=12.5)
     (req,) = rec.requests
@@ -261,8 +325,14 @@ def test_images_of_every_kind(tmp_path, calib):
     assert encode_image(np.zeros((9, 16, 4), np.uint8))[1] == "image/jpeg"
     data, _ = encode_image(np.zeros((9, 16), np.uint8), image_format="png")
     assert Image.open(io.BytesIO(data)).size == (16, 9)
-    for bad in (np.zeros((9, 16, 3), np.float32), np.zeros((9, 16, 2), np.uint8), b"not an image", b"", 3.0,
-                tmp_path / "missing.jpg"):
+    for bad in (
+        np.zeros((9, 16, 3), np.float32),
+        np.zeros((9, 16, 2), np.uint8),
+        b"not an image",
+        b"",
+        3.0,
+        tmp_path / "missing.jpg",
+    ):
         with pytest.raises(InvalidInputError):
             encode_image(bad)
 
@@ -274,12 +344,15 @@ def test_png_option_and_quality(calib, images):
     assert all(_parts(rec.requests[0])[cam][1] == "image/png" for cam in CAMERA_ORDER)
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda im, cal: ({k: v for k, v in im.items() if k != "CAM_BACK"}, cal), "missing cameras"),
-    (lambda im, cal: ({**im, "CAM_TOP": im["CAM_BACK"]}, cal), "unknown cameras"),
-    (lambda im, cal: (im, {"cameras": {}}), "invalid calibration"),
-    (lambda im, cal: (im, "calib.json"), "calibration must be"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda im, cal: ({k: v for k, v in im.items() if k != "CAM_BACK"}, cal), "missing cameras"),
+        (lambda im, cal: ({**im, "CAM_TOP": im["CAM_BACK"]}, cal), "unknown cameras"),
+        (lambda im, cal: (im, {"cameras": {}}), "invalid calibration"),
+        (lambda im, cal: (im, "calib.json"), "calibration must be"),
+    ],
+)
 def test_invalid_inputs_fail_before_sending(mutate, match, calib, images):
     rec = Recorder()
     im, cal = mutate(images, calib)
@@ -288,8 +361,17 @@ def test_invalid_inputs_fail_before_sending(mutate, match, calib, images):
     assert rec.requests == []
 
 
-@pytest.mark.parametrize("kw", [{"score_threshold": 1.5}, {"score_threshold": -0.1}, {"max_elements": -1},
-                                {"max_elements": True}, {"timeout": 0}, {"sample_id": ""}])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"score_threshold": 1.5},
+        {"score_threshold": -0.1},
+        {"max_elements": -1},
+        {"max_elements": True},
+        {"timeout": 0},
+        {"sample_id": ""},
+    ],
+)
 def test_invalid_options(kw, calib, images):
     with _client(Recorder()) as c, pytest.raises(InvalidInputError):
         c.predict(images, calib, **kw)
@@ -401,15 +483,34 @@ def test_server_recovers_after_cooldown(calib, images, monkeypatch):
 
 
 # --- response validation -------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("response", [
-    httpx.Response(200, content=b"<html>"),
-    httpx.Response(200, json={"type": "Feature"}),
-    httpx.Response(200, json={"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {},
-                                                                        "geometry": {"type": "Point"}}]}),
-    httpx.Response(200, json={"type": "FeatureCollection", "features": [{"type": "Feature", "geometry": {
-        "type": "LineString", "coordinates": [[0, 0], [1, 1]]}, "properties": {"category": "tree", "score": 1}}]}),
-    httpx.Response(200, json={**fake_prediction("other-sample")}),
-])
+@pytest.mark.parametrize(
+    "response",
+    [
+        httpx.Response(200, content=b"<html>"),
+        httpx.Response(200, json={"type": "Feature"}),
+        httpx.Response(
+            200,
+            json={
+                "type": "FeatureCollection",
+                "features": [{"type": "Feature", "properties": {}, "geometry": {"type": "Point"}}],
+            },
+        ),
+        httpx.Response(
+            200,
+            json={
+                "type": "FeatureCollection",
+                "features": [
+                    {
+                        "type": "Feature",
+                        "geometry": {"type": "LineString", "coordinates": [[0, 0], [1, 1]]},
+                        "properties": {"category": "tree", "score": 1},
+                    }
+                ],
+            },
+        ),
+        httpx.Response(200, json={**fake_prediction("other-sample")}),
+    ],
+)
 def test_invalid_responses_raise_validation_error(response, calib, images):
     with _client(Recorder(default=lambda r: response)) as c, pytest.raises(APIResponseValidationError):
         c.predict(images, calib, sample_id="mine")
@@ -421,8 +522,16 @@ def test_health_ready_model_info():
             return httpx.Response(200, json={"status": "alive"})
         if request.url.path == "/readyz":
             return httpx.Response(503, json={"status": "not_ready"}, headers={"retry-after": "5"})
-        return httpx.Response(200, json={"preset": "nano", "checkpoint_sha256": "ab", "x_range": [-60, 60],
-                                         "y_range": [-15, 15], "service": {"max_batch_size": 8}})
+        return httpx.Response(
+            200,
+            json={
+                "preset": "nano",
+                "checkpoint_sha256": "ab",
+                "x_range": [-60, 60],
+                "y_range": [-15, 15],
+                "service": {"max_batch_size": 8},
+            },
+        )
 
     rec = Recorder(default=handler)
     with _client(rec) as c:
@@ -467,16 +576,24 @@ async def test_async_status_error(calib, images):
 
 # --- typed results -------------------------------------------------------------------------------------------------
 SERVICE_DOC = {
-    "type": "FeatureCollection", "profile": "scalablemap-ego/1",
+    "type": "FeatureCollection",
+    "profile": "scalablemap-ego/1",
     "frame": {"name": "ego", "axes": {"x": "forward", "y": "left", "z": "up"}, "units": "metres"},
     "model": {"preset": "nano", "checkpoint_sha256": "ab" * 32, "version": "0.1.0"},
     "sample_id": "s1",
     "features": [
-        {"type": "Feature", "id": 0, "geometry": {"type": "Polygon", "coordinates": [
-            [[10, -2], [14, -2], [14, 2], [10, 2], [10, -2]]]},
-         "properties": {"category": "ped_crossing", "score": 0.9, "query_id": 12}},
-        {"type": "Feature", "id": 1, "geometry": {"type": "LineString", "coordinates": [[-30, 1.5, 0], [30, 1.5, 0]]},
-         "properties": {"class": 0, "score": 0.5, "query_id": 3, "direction": "forward"}},
+        {
+            "type": "Feature",
+            "id": 0,
+            "geometry": {"type": "Polygon", "coordinates": [[[10, -2], [14, -2], [14, 2], [10, 2], [10, -2]]]},
+            "properties": {"category": "ped_crossing", "score": 0.9, "query_id": 12},
+        },
+        {
+            "type": "Feature",
+            "id": 1,
+            "geometry": {"type": "LineString", "coordinates": [[-30, 1.5, 0], [30, 1.5, 0]]},
+            "properties": {"class": 0, "score": 0.5, "query_id": 3, "direction": "forward"},
+        },
     ],
 }
 
@@ -497,14 +614,17 @@ def test_prediction_geojson_round_trip():
     assert [e.category for e in pred.filter(0.6).elements] == ["ped_crossing"]
 
 
-@pytest.mark.parametrize("headers, expected", [
-    ({}, {}),
-    ({"server-timing": "parse;dur=1.25, inference;dur=10;desc=\"gpu\", cache"}, {"parse": 1.25, "inference": 10.0}),
-    ({"x-timing": '{"parse_ms": 1, "note": "x"}'}, {"parse_ms": 1.0}),
-    ({"x-timing": "decode=2.5ms, infer=7"}, {"decode": 2.5, "infer": 7.0}),
-    ({"x-timing": "{broken"}, {}),
-    ({"server-timing": "a;dur=1", "x-timing": '{"a": 2}'}, {"a": 2.0}),
-])
+@pytest.mark.parametrize(
+    "headers, expected",
+    [
+        ({}, {}),
+        ({"server-timing": 'parse;dur=1.25, inference;dur=10;desc="gpu", cache'}, {"parse": 1.25, "inference": 10.0}),
+        ({"x-timing": '{"parse_ms": 1, "note": "x"}'}, {"parse_ms": 1.0}),
+        ({"x-timing": "decode=2.5ms, infer=7"}, {"decode": 2.5, "infer": 7.0}),
+        ({"x-timing": "{broken"}, {}),
+        ({"server-timing": "a;dur=1", "x-timing": '{"a": 2}'}, {"a": 2.0}),
+    ],
+)
 def test_parse_timing_headers(headers, expected):
     assert parse_timing_headers(httpx.Headers(headers)) == expected
 
@@ -518,8 +638,12 @@ def test_calibration_from_nuscenes_and_manifest():
     # ego (10, 0, 0) -> the documented CAM_FRONT pixel of the n015 rig
     uvd = cal.ego2img_array()[0] @ np.array([10.0, 0.0, 0.0, 1.0])
     assert uvd[0] / uvd[2] == pytest.approx(825.70, abs=0.05) and uvd[1] / uvd[2] == pytest.approx(714.71, abs=0.05)
-    line = {"sample_id": "m1", "images": {c: f"{c}.jpg" for c in CAMERA_ORDER},
-            "cameras": {c: cal.cameras[c].model_dump() for c in CAMERA_ORDER}, "ego_pose": pose | {}}
+    line = {
+        "sample_id": "m1",
+        "images": {c: f"{c}.jpg" for c in CAMERA_ORDER},
+        "cameras": {c: cal.cameras[c].model_dump() for c in CAMERA_ORDER},
+        "ego_pose": pose | {},
+    }
     line["ego_pose"].pop("token")
     mc = calibration_from_manifest(line)
     assert mc.sample_id == "m1" and np.allclose(mc.ego2img_array(), cal.ego2img_array(), atol=1e-9)
@@ -527,13 +651,16 @@ def test_calibration_from_nuscenes_and_manifest():
     assert half.cameras["CAM_FRONT"].intrinsics[0][2] == pytest.approx(cal.cameras["CAM_FRONT"].intrinsics[0][2] / 2)
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda r: r.pop("CAM_BACK"), "missing camera"),
-    (lambda r: r["CAM_FRONT"].pop("camera_intrinsic"), "CAM_FRONT"),
-    (lambda r: r["CAM_FRONT"].update(rotation=[0, 0, 0, 0]), "CAM_FRONT"),
-    (lambda r: r["CAM_BACK"].update(camera_intrinsic=[[0, 0, 0], [0, 0, 0], [0, 0, 1]]), "CAM_BACK"),
-    (lambda r: r["CAM_BACK"].pop("translation"), "CAM_BACK"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda r: r.pop("CAM_BACK"), "missing camera"),
+        (lambda r: r["CAM_FRONT"].pop("camera_intrinsic"), "CAM_FRONT"),
+        (lambda r: r["CAM_FRONT"].update(rotation=[0, 0, 0, 0]), "CAM_FRONT"),
+        (lambda r: r["CAM_BACK"].update(camera_intrinsic=[[0, 0, 0], [0, 0, 0], [0, 0, 1]]), "CAM_BACK"),
+        (lambda r: r["CAM_BACK"].pop("translation"), "CAM_BACK"),
+    ],
+)
 def test_calibration_from_nuscenes_errors(mutate, match):
     recs = _records()
     mutate(recs)

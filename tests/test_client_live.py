@@ -68,8 +68,9 @@ def test_sync_predict_health_model(server, sample):
         assert c.ready() is True
         info = c.model_info()
         pred = c.predict(images, calibration_from_manifest(s), sample_id=s.sample_id)
-        pred2 = c.predict({k: Image.open(v) for k, v in images.items()}, s.calibration(), score_threshold=0.5,
-                          max_elements=2)
+        pred2 = c.predict(
+            {k: Image.open(v) for k, v in images.items()}, s.calibration(), score_threshold=0.5, max_elements=2
+        )
     assert info.x_range is not None
     assert pred.sample_id == s.sample_id and pred.frame["name"] == "ego"
     assert pred.elements and all(e.category in ("divider", "ped_crossing", "boundary") for e in pred.elements)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 import tomllib
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -19,7 +19,11 @@ ROOT = Path(__file__).resolve().parents[1]
 INDEX = "https://pypi.org/simple"
 # glibc-based Linux x86_64: manylinux_2_28 (glibc 2.28, Debian 10 / RHEL 8) and every older manylinux tag
 PLATFORMS = [f"manylinux_2_{m}_x86_64" for m in range(28, 4, -1)] + [
-    "manylinux2014_x86_64", "manylinux2010_x86_64", "manylinux1_x86_64", "linux_x86_64"]
+    "manylinux2014_x86_64",
+    "manylinux2010_x86_64",
+    "manylinux1_x86_64",
+    "linux_x86_64",
+]
 
 
 def pins() -> dict[str, str]:
@@ -41,12 +45,13 @@ def claimed_pythons() -> list[str]:
     return [f"3.{m}" for m in range(30) if spec.contains(f"3.{m}")]
 
 
-@lru_cache(maxsize=None)
+@cache
 def index_files(name: str) -> tuple[dict, ...]:
     import httpx
 
-    r = httpx.get(f"{INDEX}/{name}/", headers={"Accept": "application/vnd.pypi.simple.v1+json"}, timeout=60,
-                  follow_redirects=True)
+    r = httpx.get(
+        f"{INDEX}/{name}/", headers={"Accept": "application/vnd.pypi.simple.v1+json"}, timeout=60, follow_redirects=True
+    )
     r.raise_for_status()
     return tuple(r.json()["files"])
 
@@ -91,7 +96,7 @@ def test_requires_python_has_an_upper_bound_we_can_check():
 def test_every_pin_has_a_wheel_for_every_claimed_python():
     try:
         index_files("pip")
-    except Exception as e:  # noqa: BLE001 - no index, nothing to check against
+    except Exception as e:
         pytest.skip(f"package index unreachable: {e}")
     missing = {py: m for py, m in missing_wheels().items() if m}
     assert not missing, f"pins without a Linux x86_64 wheel, by Python version: {missing}"

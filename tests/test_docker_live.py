@@ -53,8 +53,14 @@ def test_smoke_script_builds_runs_and_load_balances_the_cpu_image():
     if reason:
         pytest.skip(reason)
     # own session: on a timeout the whole tree gets SIGTERM, and the script's exit trap removes its containers
-    proc = subprocess.Popen(["bash", str(SMOKE)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        ["bash", str(SMOKE)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired:

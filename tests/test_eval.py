@@ -20,7 +20,6 @@ from scalablemap.evaluation import (
     resample_polylines,
     voc_area_ap,
 )
-from scalablemap.evaluation import cli as eval_cli
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
 
 
@@ -204,9 +203,7 @@ def test_gt_is_clipped_to_the_range_predictions_are_not():
     # Closed ped crossings are clipped as polygons (the ring stays closed).
     ring = [[58, 0], [62, 0], [62, 2], [58, 2], [58, 0]]
     clipped = [[58, 0], [60, 0], [60, 2], [58, 2], [58, 0]]
-    r = evaluate(
-        {"s": [el("ped_crossing", ring, closed=True)]}, {"s": [el("ped_crossing", clipped, 0.9, closed=True)]}
-    )
+    r = evaluate({"s": [el("ped_crossing", ring, closed=True)]}, {"s": [el("ped_crossing", clipped, 0.9, closed=True)]})
     assert r["AP"]["ped_crossing"]["0.5"] == 1.0
 
 
@@ -308,18 +305,32 @@ def test_read_both_formats(tmp_path):
     [
         ("{not json", ":2: invalid JSON"),
         ('{"elements": []}', ":2: sample_id"),
-        ('{"sample_id": "x", "elements": [{"category": "lane", "score": 1, "points": [[0,0],[1,1]]}]}',
-         ":2: elements[0].category"),
-        ('{"sample_id": "x", "elements": [{"category": "divider", "score": 1.5, "points": [[0,0],[1,1]]}]}',
-         ":2: elements[0].score"),
-        ('{"sample_id": "x", "elements": [{"category": "divider", "score": 1, "points": [[0,0]]}]}',
-         ":2: elements[0].points"),
-        ('{"sample_id": "x", "elements": [{"category": "divider", "score": 1, "points": [[0,0],[1,"a"]]}]}',
-         ":2: elements[0].points[1]"),
-        ('{"sample_id": "x", "features": [{"geometry": {"type": "Point", "coordinates": [0,0]}, '
-         '"properties": {"category": "divider", "score": 1}}]}', ":2: features[0].geometry.type"),
-        ('{"sample_id": "x", "features": [{"geometry": {"type": "LineString", "coordinates": [[0,0],[1,1]]}, '
-         '"properties": {"score": 1}}]}', ":2: features[0].properties.category"),
+        (
+            '{"sample_id": "x", "elements": [{"category": "lane", "score": 1, "points": [[0,0],[1,1]]}]}',
+            ":2: elements[0].category",
+        ),
+        (
+            '{"sample_id": "x", "elements": [{"category": "divider", "score": 1.5, "points": [[0,0],[1,1]]}]}',
+            ":2: elements[0].score",
+        ),
+        (
+            '{"sample_id": "x", "elements": [{"category": "divider", "score": 1, "points": [[0,0]]}]}',
+            ":2: elements[0].points",
+        ),
+        (
+            '{"sample_id": "x", "elements": [{"category": "divider", "score": 1, "points": [[0,0],[1,"a"]]}]}',
+            ":2: elements[0].points[1]",
+        ),
+        (
+            '{"sample_id": "x", "features": [{"geometry": {"type": "Point", "coordinates": [0,0]}, '
+            '"properties": {"category": "divider", "score": 1}}]}',
+            ":2: features[0].geometry.type",
+        ),
+        (
+            '{"sample_id": "x", "features": [{"geometry": {"type": "LineString", "coordinates": [[0,0],[1,1]]}, '
+            '"properties": {"score": 1}}]}',
+            ":2: features[0].properties.category",
+        ),
         ('{"sample_id": "x", "frame": {"name": "global"}, "features": []}', ":2: frame.name"),
         ('{"sample_id": "a", "elements": []}', ":2: sample_id: 'a' repeats line 1"),
         ("[1, 2]", ":2: expected a JSON object"),
@@ -386,8 +397,9 @@ def test_cli_predictions_json_and_table(tmp_path, capsys):
 
 
 def test_cli_range_from_dataset_json_and_nan_as_null(tmp_path):
-    data = make_dataset(tmp_path / "ds", {"a": [el("divider", line(20, 0, 40, 0))]}, {"x_range": [-30, 30],
-                                                                                      "y_range": [-15, 15]})
+    data = make_dataset(
+        tmp_path / "ds", {"a": [el("divider", line(20, 0, 40, 0))]}, {"x_range": [-30, 30], "y_range": [-15, 15]}
+    )
     preds = tmp_path / "p.jsonl"
     preds.write_text(json.dumps({"sample_id": "a", "elements": [el("divider", line(20, 0, 30, 0), 0.9)]}) + "\n")
     out = tmp_path / "m.json"
@@ -398,8 +410,12 @@ def test_cli_range_from_dataset_json_and_nan_as_null(tmp_path):
     assert m["AP"]["boundary"]["mean"] is None and m["bands"]["30-60"] is None
     # --range overrides dataset.json: unclipped GT [20, 40] vs prediction [20, 30]: CD = 1.25 m.
     assert run_cli(["--data", str(data), "--predictions", str(preds), "--json", str(out), "--range", "long"]) == 0
-    assert json.loads(out.read_text())["AP"]["divider"] == {"0.5": 0.0, "1.0": 0.0, "1.5": 1.0,
-                                                          "mean": pytest.approx(1 / 3)}
+    assert json.loads(out.read_text())["AP"]["divider"] == {
+        "0.5": 0.0,
+        "1.0": 0.0,
+        "1.5": 1.0,
+        "mean": pytest.approx(1 / 3),
+    }
 
 
 def test_cli_errors(tmp_path, capsys):
@@ -425,22 +441,47 @@ def test_cli_checkpoint_runs_the_model(tmp_path, capsys):
     same metrics (one scoring path), and the model's own config supplies the range."""
     torch = pytest.importorskip("torch")
     from synth_util import make_synth
+
     from scalablemap.model.checkpoint import save_checkpoint
     from scalablemap.model.config import get_preset
     from scalablemap.model.network import build_model
 
     data = tmp_path / "data"
     make_synth(data, 2, 8)
-    cfg = get_preset("nano").replace(name="tiny-eval", image_size=(64, 128), crop_top=16, bev_size=(16, 8),
-                                     embed_dims=32, ffn_dims=64, mlp_topview=16, num_instances=6, backbone_width=8)
+    cfg = get_preset("nano").replace(
+        name="tiny-eval",
+        image_size=(64, 128),
+        crop_top=16,
+        bev_size=(16, 8),
+        embed_dims=32,
+        ffn_dims=64,
+        mlp_topview=16,
+        num_instances=6,
+        backbone_width=8,
+    )
     torch.manual_seed(0)
     model = build_model(cfg)[0]
     ckpt = tmp_path / "tiny.safetensors"
     save_checkpoint(ckpt, model, cfg)
     saved = tmp_path / "preds.jsonl"
     out_a = tmp_path / "a.json"
-    assert run_cli(["--data", str(data), "--checkpoint", str(ckpt), "--score-threshold", "0.0",
-                    "--save-predictions", str(saved), "--json", str(out_a)]) == 0
+    assert (
+        run_cli(
+            [
+                "--data",
+                str(data),
+                "--checkpoint",
+                str(ckpt),
+                "--score-threshold",
+                "0.0",
+                "--save-predictions",
+                str(saved),
+                "--json",
+                str(out_a),
+            ]
+        )
+        == 0
+    )
     a = json.loads(out_a.read_text())
     assert a["samples"] == 2 and 0.0 <= a["mAP"] <= 1.0
     lines = [json.loads(x) for x in saved.read_text().splitlines()]

@@ -242,8 +242,17 @@ def test_cli_predictions_matches_reference(tmp_path, fmt):
     data.mkdir()
     with (data / "manifest.jsonl").open("w") as f:
         for sid, vectors in gts.items():
-            f.write(json.dumps({"sample_id": sid, "images": {c: f"{sid}/{c}.jpg" for c in CAMERA_ORDER},
-                                "cameras": {c: rig[c] for c in CAMERA_ORDER}, "vectors": vectors}) + "\n")
+            f.write(
+                json.dumps(
+                    {
+                        "sample_id": sid,
+                        "images": {c: f"{sid}/{c}.jpg" for c in CAMERA_ORDER},
+                        "cameras": {c: rig[c] for c in CAMERA_ORDER},
+                        "vectors": vectors,
+                    }
+                )
+                + "\n"
+            )
     pf = tmp_path / "p.jsonl"
     with pf.open("w") as f:
         for sid, els in preds.items():
@@ -256,8 +265,13 @@ def test_cli_predictions_matches_reference(tmp_path, fmt):
                     geom = {"type": "Polygon", "coordinates": [e["points"] + [e["points"][0]]]}
                 else:
                     geom = {"type": "LineString", "coordinates": e["points"]}
-                feats.append({"type": "Feature", "geometry": geom,
-                              "properties": {"category": e["category"], "score": e["score"]}})
+                feats.append(
+                    {
+                        "type": "Feature",
+                        "geometry": geom,
+                        "properties": {"category": e["category"], "score": e["score"]},
+                    }
+                )
             f.write(json.dumps({"type": "FeatureCollection", "sample_id": sid, "features": feats}) + "\n")
     out = tmp_path / "m.json"
     assert main(["eval", "--data", str(data), "--predictions", str(pf), "--json", str(out)]) == 0

@@ -15,15 +15,21 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAINING_ONLY = ["scipy", "matplotlib", "tqdm"]  # the [model] extra's dependencies that serving must not need
-TRAINING_MODULES = ["scalablemap.model.targets", "scalablemap.model.criterion", "scalablemap.model.matcher",
-                    "scalablemap.training", "scalablemap.data.synth"]
+TRAINING_MODULES = [
+    "scalablemap.model.targets",
+    "scalablemap.model.criterion",
+    "scalablemap.model.matcher",
+    "scalablemap.training",
+    "scalablemap.data.synth",
+]
 
 
 def _run(code: str, hide: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
     """Run `code` in a fresh interpreter where the modules in `hide` cannot be imported."""
     prelude = f"import sys\nfor _m in {hide!r}: sys.modules[_m] = None\n"
-    return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, timeout=timeout,
-                          cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-c", prelude + code], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
 
 
 def _extra_requirements() -> dict[str, set[str]]:
@@ -39,7 +45,7 @@ def test_extras_table_matches_pyproject():
 
     reqs = _extra_requirements()
     for extra, modules in EXTRAS.items():
-        for module, dist in modules.items():
+        for _module, dist in modules.items():
             if dist == "starlette":  # comes with fastapi, pinned in constraints.txt
                 continue
             assert dist in reqs[extra], f"_extras says [{extra}] installs {dist}, pyproject.toml does not"
@@ -98,8 +104,9 @@ def _cli(args: list[str], hide: list[str]) -> subprocess.CompletedProcess:
 
 
 def test_cli_names_the_extra_when_torch_is_missing(tmp_path):
-    res = _cli(["train", "--preset", "nano", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "1"],
-               ["torch"])
+    res = _cli(
+        ["train", "--preset", "nano", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "1"], ["torch"]
+    )
     assert res.returncode == 2, res.stdout + res.stderr
     assert "'torch'" in res.stderr and "pip install 'scalablemap-serve[model]'" in res.stderr
     assert "Traceback" not in res.stderr

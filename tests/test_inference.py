@@ -14,9 +14,17 @@ def tiny_predictor(batch_mode="sequential", dtype="float32"):
     from scalablemap.model.inference import Predictor
     from scalablemap.model.network import build_model
 
-    cfg = get_preset("nano").replace(name="tiny-infer", image_size=(64, 128), crop_top=16, bev_size=(16, 8),
-                                     embed_dims=32, ffn_dims=64, mlp_topview=16, num_instances=6,
-                                     backbone_width=8)
+    cfg = get_preset("nano").replace(
+        name="tiny-infer",
+        image_size=(64, 128),
+        crop_top=16,
+        bev_size=(16, 8),
+        embed_dims=32,
+        ffn_dims=64,
+        mlp_topview=16,
+        num_instances=6,
+        backbone_width=8,
+    )
     torch.manual_seed(0)
     model, _, post = build_model(cfg)
     return Predictor(cfg, model, "cpu", None, post, batch_mode=batch_mode, dtype=dtype)
@@ -26,8 +34,14 @@ def samples(n):
     rig = nuscenes_rig()
     calib = Calibration.model_validate({"cameras": rig["cameras"]})
     rng = np.random.default_rng(0)
-    return [([rng.integers(0, 255, (90, 160, 3), dtype=np.uint8) for _ in CAMERA_ORDER], calib,
-             [tuple(rig["image_size"])] * 6) for _ in range(n)]
+    return [
+        (
+            [rng.integers(0, 255, (90, 160, 3), dtype=np.uint8) for _ in CAMERA_ORDER],
+            calib,
+            [tuple(rig["image_size"])] * 6,
+        )
+        for _ in range(n)
+    ]
 
 
 def _flat(elements):

@@ -35,8 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
 TORCH_PIN = "torch==2.13.0"
-PROBE_IMPORTS = ("import importlib.util, json, scalablemap, {mods}; "
-                 "print(json.dumps({{m: __import__(m, fromlist=['_']).__file__ for m in {names!r}}}))")
+PROBE_IMPORTS = (
+    "import importlib.util, json, scalablemap, {mods}; "
+    "print(json.dumps({{m: __import__(m, fromlist=['_']).__file__ for m in {names!r}}}))"
+)
 
 
 # ---------------------------------------------------------------- the README's commands
@@ -86,10 +88,16 @@ class Venv:
 
     def sh(self, command: str, cwd: Path = ROOT, timeout: float = 1200, check: bool = True, env=None):
         """Run a shell command as a user of this venv would (venv first on PATH)."""
-        res = subprocess.run(["bash", "-c", command], cwd=cwd, env={**self.env, **(env or {})}, capture_output=True,
-                             text=True, timeout=timeout)
+        res = subprocess.run(
+            ["bash", "-c", command],
+            cwd=cwd,
+            env={**self.env, **(env or {})},
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
         if check and res.returncode != 0:
-            tail = (res.stdout[-3000:] + "\n" + res.stderr[-4000:])
+            tail = res.stdout[-3000:] + "\n" + res.stderr[-4000:]
             if "No matching distribution" in res.stderr or "Could not find a version" in res.stderr:
                 pytest.skip(f"package index unreachable or incomplete: {tail[-500:]}")
             raise AssertionError(f"`{command}` in {cwd} failed ({res.returncode}):\n{tail}")
@@ -105,12 +113,14 @@ class Venv:
             self.sh(readme_command("torch-cpu"))
 
     def probe(self, code: str, cwd: Path) -> subprocess.CompletedProcess:
-        return subprocess.run([str(self.python), "-c", code], cwd=cwd, env=self.env, capture_output=True, text=True,
-                              timeout=600)
+        return subprocess.run(
+            [str(self.python), "-c", code], cwd=cwd, env=self.env, capture_output=True, text=True, timeout=600
+        )
 
     def has(self, module: str) -> bool:
-        res = self.probe(f"import importlib.util, sys; sys.exit(0 if importlib.util.find_spec({module!r}) else 1)",
-                         cwd=self.path)
+        res = self.probe(
+            f"import importlib.util, sys; sys.exit(0 if importlib.util.find_spec({module!r}) else 1)", cwd=self.path
+        )
         return res.returncode == 0
 
 
@@ -126,8 +136,12 @@ def local_cpu_torch_wheel() -> Path | None:
     return None
 
 
-EDITABLE_HOMES = {"scalablemap": "src/scalablemap", "scalablemap.model": "model", "scalablemap.service": "service",
-                  "scalablemap.client": "client"}
+EDITABLE_HOMES = {
+    "scalablemap": "src/scalablemap",
+    "scalablemap.model": "model",
+    "scalablemap.service": "service",
+    "scalablemap.client": "client",
+}
 
 
 def import_probe(venv: Venv, modules: list[str], cwd: Path, editable: bool = False) -> dict[str, str]:
@@ -139,8 +153,11 @@ def import_probe(venv: Venv, modules: list[str], cwd: Path, editable: bool = Fal
     files = json.loads(res.stdout.strip().splitlines()[-1])
     for mod, f in files.items():
         if editable:
-            home = next(v for k, v in sorted(EDITABLE_HOMES.items(), key=lambda kv: -len(kv[0]))
-                        if mod == k or mod.startswith(k + "."))
+            home = next(
+                v
+                for k, v in sorted(EDITABLE_HOMES.items(), key=lambda kv: -len(kv[0]))
+                if mod == k or mod.startswith(k + ".")
+            )
             assert Path(f).resolve().is_relative_to(ROOT / home), f"{mod} imported from {f}, not {home}/"
         else:
             assert str(venv.path) in f and "site-packages" in f, f"{mod} imported from {f}, not the installed package"
@@ -190,15 +207,20 @@ def server(serve_env, tmp_path_factory):
     """`scalablemap serve` exactly as the README runs it (from the repository root), on a free port."""
     port = free_port()
     log = open(tmp_path_factory.mktemp("serve-log") / "server.log", "w+")
-    proc = subprocess.Popen(["bash", "-c", f"exec {serve_env.serve_cmd}"], cwd=ROOT,
-                            env={**serve_env.env, "SCALABLEMAP_PORT": str(port)}, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        ["bash", "-c", f"exec {serve_env.serve_cmd}"],
+        cwd=ROOT,
+        env={**serve_env.env, "SCALABLEMAP_PORT": str(port)},
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         wait_ready(url, proc)
     except AssertionError:
         proc.kill()
         log.seek(0)
-        raise AssertionError(log.read()[-4000:])
+        raise AssertionError(log.read()[-4000:]) from None
     yield url
     proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=60)
@@ -211,8 +233,10 @@ def server(serve_env, tmp_path_factory):
 def _curl_predict(url: str, sample_dir: Path, tmp_path: Path) -> dict:
     """The README's curl call: six image parts and a calib.json part."""
     sample = json.loads((sample_dir / "manifest.jsonl").read_text().splitlines()[0])
-    calib = {"cameras": {c: {k: v[k] for k in ("intrinsics", "sensor2ego")} for c, v in sample["cameras"].items()},
-             "sample_id": sample.get("sample_id")}
+    calib = {
+        "cameras": {c: {k: v[k] for k in ("intrinsics", "sensor2ego")} for c, v in sample["cameras"].items()},
+        "sample_id": sample.get("sample_id"),
+    }
     (tmp_path / "calib.json").write_text(json.dumps(calib))
     args = ["curl", "-sS", "--fail-with-body", "--max-time", "120"]
     for cam, path in sample["images"].items():
@@ -239,8 +263,15 @@ def test_readme_serve_command_serves_the_default_checkpoint(server, tmp_path):
 
 
 def test_serve_env_imports_from_root_and_elsewhere(serve_env, tmp_path):
-    mods = ["scalablemap.model", "scalablemap.service", "scalablemap.client", "scalablemap.model.inference",
-            "scalablemap.service.app", "scalablemap.data", "scalablemap.evaluation"]
+    mods = [
+        "scalablemap.model",
+        "scalablemap.service",
+        "scalablemap.client",
+        "scalablemap.model.inference",
+        "scalablemap.service.app",
+        "scalablemap.data",
+        "scalablemap.evaluation",
+    ]
     for cwd in (ROOT, tmp_path):
         import_probe(serve_env, mods, cwd)
     # [serve] is inference only: the training dependencies are not pulled in
@@ -265,8 +296,7 @@ def test_client_env_imports_without_torch_or_fastapi(client_env, tmp_path):
     for dep in ("torch", "fastapi", "uvicorn", "starlette"):
         assert not client_env.has(dep), f"the base install pulled in {dep}"
     for cwd in (ROOT, tmp_path):
-        import_probe(client_env, ["scalablemap.client", "scalablemap.client.label", "scalablemap.client.render"],
-                     cwd)
+        import_probe(client_env, ["scalablemap.client", "scalablemap.client.label", "scalablemap.client.render"], cwd)
     res = client_env.sh("scalablemap serve", cwd=tmp_path, check=False)
     assert res.returncode == 2 and "scalablemap-serve[serve]" in res.stderr, res.stderr[-2000:]
 
@@ -276,8 +306,12 @@ def test_client_env_labels_against_the_real_server(client_env, server, tmp_path)
     make_synth(data, 3, 21, image_size="640x360")
     out = tmp_path / "labels"
     for cwd in (ROOT, tmp_path):
-        res = client_env.sh(f"scalablemap label --manifest {data / 'manifest.jsonl'} --server {server} --out {out} "
-                            f"--concurrency 2 --score-threshold 0.1 --quiet", cwd=cwd, timeout=600)
+        res = client_env.sh(
+            f"scalablemap label --manifest {data / 'manifest.jsonl'} --server {server} --out {out} "
+            f"--concurrency 2 --score-threshold 0.1 --quiet",
+            cwd=cwd,
+            timeout=600,
+        )
     files = sorted(out.rglob("*.geojson"))
     assert len(files) == 3, (res.stdout[-2000:], sorted(p.name for p in out.rglob("*")))
     for f in files:
@@ -288,8 +322,7 @@ def test_client_env_labels_against_the_real_server(client_env, server, tmp_path)
 def test_client_env_evaluates_and_renders(client_env, tmp_path):
     """Base-install commands that need no server: synth, eval of a prediction file (the GT itself), render."""
     data = tmp_path / "d"
-    client_env.sh(f"scalablemap synth --out {data} --samples 2 --seed 3 --image-size 320x180 --workers 1",
-                  cwd=tmp_path)
+    client_env.sh(f"scalablemap synth --out {data} --samples 2 --seed 3 --image-size 320x180 --workers 1", cwd=tmp_path)
     assert len((data / "manifest.jsonl").read_text().splitlines()) == 2
     res = client_env.sh(f"scalablemap eval --data {data} --checkpoint none.safetensors", cwd=tmp_path, check=False)
     assert res.returncode == 2 and "[model]" in res.stderr, res.stderr[-2000:]
@@ -314,8 +347,14 @@ def test_wheel_holds_the_package_data_and_no_tests(dist):
     names = zipfile.ZipFile(wheel).namelist()
     assert "scalablemap/assets/nano.safetensors" in names
     assert "scalablemap/assets/nuscenes_rig.json" in names
-    for mod in ("scalablemap/cli.py", "scalablemap/_extras.py", "scalablemap/model/inference.py",
-                "scalablemap/model/coords.py", "scalablemap/service/app.py", "scalablemap/client/label.py"):
+    for mod in (
+        "scalablemap/cli.py",
+        "scalablemap/_extras.py",
+        "scalablemap/model/inference.py",
+        "scalablemap/model/coords.py",
+        "scalablemap/service/app.py",
+        "scalablemap/client/label.py",
+    ):
         assert mod in names, mod
     tops = {n.split("/")[0] for n in names}
     assert tops == {"scalablemap", wheel.name.split("-")[0] + "-" + wheel.name.split("-")[1] + ".dist-info"}, tops
@@ -328,8 +367,15 @@ def test_sdist_builds_the_same_package(dist):
     _, sdist = dist
     with tarfile.open(sdist) as tf:
         names = {n.split("/", 1)[1] for n in tf.getnames() if "/" in n}
-    for f in ("pyproject.toml", "README.md", "src/scalablemap/assets/nano.safetensors",
-              "src/scalablemap/assets/nuscenes_rig.json", "model/inference.py", "service/app.py", "client/label.py"):
+    for f in (
+        "pyproject.toml",
+        "README.md",
+        "src/scalablemap/assets/nano.safetensors",
+        "src/scalablemap/assets/nuscenes_rig.json",
+        "model/inference.py",
+        "service/app.py",
+        "client/label.py",
+    ):
         assert f in names, f
 
 
@@ -369,8 +415,18 @@ def test_readme_dev_command_gives_a_working_test_environment(tmp_path_factory):
     venv.sh(install)
     elsewhere = tmp_path_factory.mktemp("elsewhere-dev")
     for cwd in (ROOT, elsewhere):
-        import_probe(venv, ["scalablemap.model", "scalablemap.service", "scalablemap.client", "scalablemap.data",
-                            "scalablemap.model.inference"], cwd, editable=True)
+        import_probe(
+            venv,
+            [
+                "scalablemap.model",
+                "scalablemap.service",
+                "scalablemap.client",
+                "scalablemap.data",
+                "scalablemap.model.inference",
+            ],
+            cwd,
+            editable=True,
+        )
     # every test module imports in it, and tests run (not the whole suite again: this file is part of it)
     res = venv.sh(f"{run} --collect-only -p no:cacheprovider", timeout=600)
     assert re.search(r"\d+ tests? collected", res.stdout), res.stdout[-2000:]

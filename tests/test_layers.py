@@ -10,8 +10,12 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FOLDERS = {"src/scalablemap": "scalablemap", "model": "scalablemap.model", "service": "scalablemap.service",
-           "client": "scalablemap.client"}
+FOLDERS = {
+    "src/scalablemap": "scalablemap",
+    "model": "scalablemap.model",
+    "service": "scalablemap.service",
+    "client": "scalablemap.client",
+}
 
 # layer -> the layers it may import (itself included)
 ALLOWED = {
@@ -88,7 +92,7 @@ def test_imports_follow_the_layer_rules():
 
 def test_the_checker_sees_imports():
     """The checker itself: it finds the known imports (so an empty violation list means something)."""
-    files = dict((m, p) for p, m in source_files())
+    files = {m: p for p, m in source_files()}
     assert "scalablemap.service.app" in files and "scalablemap.client.label" in files
     targets = {t for _, t in imports_of(files["scalablemap.service.predict"], "scalablemap.service.predict")}
     assert "scalablemap.service.batcher" in targets  # a relative import, resolved

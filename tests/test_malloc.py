@@ -11,6 +11,11 @@ def test_tune_malloc_applies_once_and_can_be_disabled():
     code = "from scalablemap._malloc import tune_malloc; print(tune_malloc(), tune_malloc())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() in (["True", "True"], ["False", "False"])  # False only on a non-glibc libc
-    off = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={"SCALABLEMAP_MALLOC_TUNING": "0", "PATH": "/usr/bin:/bin"})
+    off = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={"SCALABLEMAP_MALLOC_TUNING": "0", "PATH": "/usr/bin:/bin"},
+    )
     assert off.stdout.split() == ["False", "False"]

@@ -31,8 +31,9 @@ def test_core_matches_loop_reference_float64():
 
 def test_core_matches_loop_reference_float32():
     value, loc, w = _inputs(dtype=torch.float32, seed=1)
-    torch.testing.assert_close(ms_deform_attn(value, SHAPES, loc, w),
-                               ms_deform_attn_reference(value, SHAPES, loc, w), rtol=1e-2, atol=1e-3)
+    torch.testing.assert_close(
+        ms_deform_attn(value, SHAPES, loc, w), ms_deform_attn_reference(value, SHAPES, loc, w), rtol=1e-2, atol=1e-3
+    )
 
 
 def test_pixel_centres_and_outside():
@@ -50,8 +51,9 @@ def test_gradcheck_core():
     value.requires_grad_(True)
     loc.requires_grad_(True)
     w.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda v, l, a: ms_deform_attn(v, SHAPES, l, a), (value, loc, w),
-                                    eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(
+        lambda v, loc_, a: ms_deform_attn(v, SHAPES, loc_, a), (value, loc, w), eps=1e-6, atol=1e-5
+    )
 
 
 def test_gradients_match_reference():
@@ -90,8 +92,9 @@ def test_module_matches_manual_computation():
     q, v, ref = torch.randn(1, 5, C).double(), torch.randn(1, H * W, C).double(), torch.rand(1, 5, 2).double()
     off = attn.sampling_offsets(q).view(1, 5, M, 1, P, 2) / torch.tensor([W, H]).double()
     aw = attn.attention_weights(q).view(1, 5, M, P).softmax(-1).view(1, 5, M, 1, P)
-    core = ms_deform_attn_reference(attn.value_proj(v).view(1, H * W, M, C // M), [(H, W)],
-                                    ref[:, :, None, None, None, :] + off, aw)
+    core = ms_deform_attn_reference(
+        attn.value_proj(v).view(1, H * W, M, C // M), [(H, W)], ref[:, :, None, None, None, :] + off, aw
+    )
     torch.testing.assert_close(attn(q, v, ref), q + attn.output_proj(core), rtol=0, atol=1e-10)
 
 

@@ -23,8 +23,18 @@ def _two_threads():
 
 def small_cfg(**kw):
     """nano with a smaller input and BEV: the same code paths, a fraction of the time."""
-    base = dict(name="small", image_size=(96, 160), crop_top=0, bev_size=(16, 8), embed_dims=32, ffn_dims=64,
-                num_heads=4, mlp_topview=24, num_instances=5, backbone_width=8)
+    base = dict(
+        name="small",
+        image_size=(96, 160),
+        crop_top=0,
+        bev_size=(16, 8),
+        embed_dims=32,
+        ffn_dims=64,
+        num_heads=4,
+        mlp_topview=24,
+        num_instances=5,
+        backbone_width=8,
+    )
     base.update(kw)
     return get_preset("nano").replace(**base)
 
@@ -169,8 +179,12 @@ def test_sca_dense_matches_naive_per_camera():
             acc = torch.zeros(C).double()
             for c in hits:
                 loc = (ref[b, c, q][None, None, :, :] + off[b, q]).reshape(1, 1, M, 1, P, 2)
-                acc = acc + ms_deform_attn_reference(v[b, c].view(1, hf * wf, M, C // M), [(hf, wf)], loc,
-                                                     aw[b, q].view(1, 1, M, 1, P))[0, 0]
+                acc = (
+                    acc
+                    + ms_deform_attn_reference(
+                        v[b, c].view(1, hf * wf, M, C // M), [(hf, wf)], loc, aw[b, q].view(1, 1, M, 1, P)
+                    )[0, 0]
+                )
             expected[b, q] = acc / max(len(hits), 1)
     torch.testing.assert_close(out, query + sca.output_proj(expected), rtol=0, atol=1e-10)
 
@@ -234,8 +248,7 @@ def test_reference_midpoints_follow_refinement():
     ref0 = model.decoder.reference_points(model.decoder.initial_queries(1)[0]).sigmoid()
     ref0 = ref0.view(1, N, P, 2)
     delta = inverse_sigmoid(p0) - inverse_sigmoid(ref1[:, :, 0::2])
-    torch.testing.assert_close(inverse_sigmoid(ref1[:, :, 0::2]), inverse_sigmoid(ref0) + delta, rtol=1e-4,
-                               atol=1e-4)
+    torch.testing.assert_close(inverse_sigmoid(ref1[:, :, 0::2]), inverse_sigmoid(ref0) + delta, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(ref1[:, :, 1::2], 0.5 * (ref1[:, :, :-2:2] + ref1[:, :, 2::2]))
 
 
@@ -289,10 +302,17 @@ def _forward_backward(cfg, B):
     loss = out["pred_logits"].sigmoid().mean() + pts.mean() + out["drivable_logits"].mean()
     loss = loss + sum(o["pred_points"].mean() + o["pred_logits"].mean() for o in out["aux_outputs"][:2])
     loss.backward()
-    probes = ["backbone.layer2.0.conv1.weight", "neck.lateral_conv.weight", "encoder.bev_embedding.weight",
-              "encoder.layers.0.cross_attn.value_proj.weight", "fusion.merge.0.weight",
-              "decoder.layers.0.cross_attn.sampling_offsets.weight", "decoder.pts_embedding.weight",
-              "decoder.reg_branches.0.4.weight", "decoder.cls_branches.5.6.bias"]
+    probes = [
+        "backbone.layer2.0.conv1.weight",
+        "neck.lateral_conv.weight",
+        "encoder.bev_embedding.weight",
+        "encoder.layers.0.cross_attn.value_proj.weight",
+        "fusion.merge.0.weight",
+        "decoder.layers.0.cross_attn.sampling_offsets.weight",
+        "decoder.pts_embedding.weight",
+        "decoder.reg_branches.0.4.weight",
+        "decoder.cls_branches.5.6.bias",
+    ]
     if cfg.use_sgff:
         probes.append("instance.global_linear.weight")
     params = dict(model.named_parameters())

@@ -28,53 +28,127 @@ def build_fixture(root):
     v.mkdir(parents=True)
     sensors = [{"token": f"sen-{c}", "channel": c, "modality": "camera"} for c in CAMERA_ORDER]
     sensors.append({"token": "sen-lidar", "channel": "LIDAR_TOP", "modality": "lidar"})
-    calib = [{"token": f"cs-{c}", "sensor_token": f"sen-{c}", "translation": RIG[c]["sensor2ego"]["translation"],
-              "rotation": RIG[c]["sensor2ego"]["rotation"], "camera_intrinsic": RIG[c]["intrinsics"]}
-             for c in CAMERA_ORDER]
-    calib.append({"token": "cs-lidar", "sensor_token": "sen-lidar", "translation": [0.94, 0, 1.84],
-                  "rotation": [0.70711, 0, 0, -0.70711], "camera_intrinsic": []})
+    calib = [
+        {
+            "token": f"cs-{c}",
+            "sensor_token": f"sen-{c}",
+            "translation": RIG[c]["sensor2ego"]["translation"],
+            "rotation": RIG[c]["sensor2ego"]["rotation"],
+            "camera_intrinsic": RIG[c]["intrinsics"],
+        }
+        for c in CAMERA_ORDER
+    ]
+    calib.append(
+        {
+            "token": "cs-lidar",
+            "sensor_token": "sen-lidar",
+            "translation": [0.94, 0, 1.84],
+            "rotation": [0.70711, 0, 0, -0.70711],
+            "camera_intrinsic": [],
+        }
+    )
     poses = {"s1": ((100.0, 100.0), 0.0), "s2": ((130.0, 98.0), math.pi / 2), "s3": ((200.0, 100.0), 0.0)}
     samples, sample_data, ego_poses = [], [], []
     order = {"sc1": ["s1", "s2"], "sc2": ["s3"]}
     for scene, toks in order.items():
         for k, s in enumerate(toks):
-            samples.append({"token": s, "scene_token": scene, "timestamp": 1000 + k,
-                            "prev": toks[k - 1] if k else "", "next": toks[k + 1] if k + 1 < len(toks) else ""})
+            samples.append(
+                {
+                    "token": s,
+                    "scene_token": scene,
+                    "timestamp": 1000 + k,
+                    "prev": toks[k - 1] if k else "",
+                    "next": toks[k + 1] if k + 1 < len(toks) else "",
+                }
+            )
             (x, y), yaw = poses[s]
             for ch in [*CAMERA_ORDER, "LIDAR_TOP"]:
                 # CAM_FRONT of s1 fires when the car is 1 m further along global +x
                 dx = 1.0 if (s == "s1" and ch == "CAM_FRONT") else 0.0
                 ego_poses.append({"token": f"ep-{s}-{ch}", "translation": [x + dx, y, 0.0], "rotation": _yaw_q(yaw)})
                 fn = f"samples/{ch}/{s}.jpg"
-                sample_data.append({"token": f"sd-{s}-{ch}", "sample_token": s, "ego_pose_token": f"ep-{s}-{ch}",
-                                    "calibrated_sensor_token": "cs-lidar" if ch == "LIDAR_TOP" else f"cs-{ch}",
-                                    "filename": fn, "is_key_frame": True, "width": 1600, "height": 900})
+                sample_data.append(
+                    {
+                        "token": f"sd-{s}-{ch}",
+                        "sample_token": s,
+                        "ego_pose_token": f"ep-{s}-{ch}",
+                        "calibrated_sensor_token": "cs-lidar" if ch == "LIDAR_TOP" else f"cs-{ch}",
+                        "filename": fn,
+                        "is_key_frame": True,
+                        "width": 1600,
+                        "height": 900,
+                    }
+                )
                 if ch != "LIDAR_TOP":
                     (root / fn).parent.mkdir(parents=True, exist_ok=True)
                     Image.new("RGB", (16, 9)).save(root / fn)
             # a non-key-frame sweep must be ignored
-            sample_data.append({"token": f"sweep-{s}", "sample_token": s, "ego_pose_token": f"ep-{s}-CAM_FRONT",
-                                "calibrated_sensor_token": "cs-CAM_FRONT", "filename": "sweeps/x.jpg",
-                                "is_key_frame": False})
+            sample_data.append(
+                {
+                    "token": f"sweep-{s}",
+                    "sample_token": s,
+                    "ego_pose_token": f"ep-{s}-CAM_FRONT",
+                    "calibrated_sensor_token": "cs-CAM_FRONT",
+                    "filename": "sweeps/x.jpg",
+                    "is_key_frame": False,
+                }
+            )
     tables = {
-        "sample": samples, "sample_data": sample_data, "ego_pose": ego_poses, "calibrated_sensor": calib,
-        "sensor": sensors, "log": [{"token": "log1", "location": "singapore-onenorth"}],
-        "scene": [{"token": "sc1", "name": "scene-0061", "log_token": "log1", "first_sample_token": "s1"},
-                  {"token": "sc2", "name": "scene-0103", "log_token": "log1", "first_sample_token": "s3"}],
+        "sample": samples,
+        "sample_data": sample_data,
+        "ego_pose": ego_poses,
+        "calibrated_sensor": calib,
+        "sensor": sensors,
+        "log": [{"token": "log1", "location": "singapore-onenorth"}],
+        "scene": [
+            {"token": "sc1", "name": "scene-0061", "log_token": "log1", "first_sample_token": "s1"},
+            {"token": "sc2", "name": "scene-0103", "log_token": "log1", "first_sample_token": "s3"},
+        ],
     }
     for name, recs in tables.items():
         (v / f"{name}.json").write_text(json.dumps(recs))
-    nodes = {"a": (0, 96.5), "b": (300, 96.5), "c": (300, 103.5), "d": (0, 103.5), "m0": (0, 100), "m1": (300, 100),
-             "p0": (120, 96.5), "p1": (124, 96.5), "p2": (124, 103.5), "p3": (120, 103.5)}
-    m = {k: [] for k in ("polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
-                         "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
-                         "traffic_light", "lane_connector")}
+    nodes = {
+        "a": (0, 96.5),
+        "b": (300, 96.5),
+        "c": (300, 103.5),
+        "d": (0, 103.5),
+        "m0": (0, 100),
+        "m1": (300, 100),
+        "p0": (120, 96.5),
+        "p1": (124, 96.5),
+        "p2": (124, 103.5),
+        "p3": (120, 103.5),
+    }
+    m = {
+        k: []
+        for k in (
+            "polygon",
+            "line",
+            "node",
+            "drivable_area",
+            "road_segment",
+            "road_block",
+            "lane",
+            "ped_crossing",
+            "walkway",
+            "stop_line",
+            "carpark_area",
+            "road_divider",
+            "lane_divider",
+            "traffic_light",
+            "lane_connector",
+        )
+    }
     m.update(version="1.3", canvas_edge=[1585.6, 2025.0], arcline_path_3={}, connectivity={})
     m["node"] = [{"token": k, "x": float(x), "y": float(y)} for k, (x, y) in nodes.items()]
-    m["polygon"] = [{"token": "road", "exterior_node_tokens": ["a", "b", "c", "d"], "holes": []},
-                    {"token": "cross", "exterior_node_tokens": ["p0", "p1", "p2", "p3"], "holes": []}]
+    m["polygon"] = [
+        {"token": "road", "exterior_node_tokens": ["a", "b", "c", "d"], "holes": []},
+        {"token": "cross", "exterior_node_tokens": ["p0", "p1", "p2", "p3"], "holes": []},
+    ]
     m["line"] = [{"token": "mid", "node_tokens": ["m0", "m1"]}]
-    m["road_segment"] = [{"token": "rs", "polygon_token": "road", "is_intersection": False, "drivable_area_token": "da"}]
+    m["road_segment"] = [
+        {"token": "rs", "polygon_token": "road", "is_intersection": False, "drivable_area_token": "da"}
+    ]
     m["drivable_area"] = [{"token": "da", "polygon_tokens": ["road"]}]
     m["ped_crossing"] = [{"token": "pc", "polygon_token": "cross", "road_segment_token": "rs"}]
     m["road_divider"] = [{"token": "rd", "line_token": "mid", "road_segment_token": "rs"}]
@@ -148,8 +222,9 @@ def test_gt_rotated_pose(converted):
     (div,) = _by_cat(s2, "divider")
     np.testing.assert_allclose(div, [[2, 15], [2, -15]], atol=1e-9)  # map node order kept (global +x)
     (ped,) = _by_cat(s2, "ped_crossing")
-    np.testing.assert_allclose(sorted(map(tuple, np.round(ped[:-1], 9))),
-                               [(-1.5, 6), (-1.5, 10), (5.5, 6), (5.5, 10)], atol=1e-9)
+    np.testing.assert_allclose(
+        sorted(map(tuple, np.round(ped[:-1], 9))), [(-1.5, 6), (-1.5, 10), (5.5, 6), (5.5, 10)], atol=1e-9
+    )
     bnd = sorted(_by_cat(s2, "boundary"), key=lambda p: p[0, 0])
     assert len(bnd) == 2
     for p, xx in zip(bnd, (-1.5, 5.5)):

@@ -28,6 +28,11 @@ from scalablemap.client.testing import fake_prediction, write_synthetic_manifest
 from scalablemap.geometry import nuscenes_rig
 
 
+def _size(path) -> tuple[int, int]:
+    with Image.open(path) as im:
+        return im.size
+
+
 def _doc(elements, **extra):
     feats = []
     for cat, pts, closed in elements:
@@ -38,7 +43,7 @@ def _doc(elements, **extra):
 
 def _mask(img: Image.Image, colour, tol=30) -> np.ndarray:
     a = np.asarray(img.convert("RGB")).astype(int)
-    return (np.abs(a - np.array(colour)).sum(-1) < tol)
+    return np.abs(a - np.array(colour)).sum(-1) < tol
 
 
 def _panel_box(img: Image.Image):
@@ -58,7 +63,7 @@ def test_forward_is_up_and_left_is_left():
     ry, rx = np.nonzero(red[r0:r1, c0:c1])
     gy, gx = np.nonzero(green[r0:r1, c0:c1])
     h, w = r1 - r0, c1 - c0
-    assert ry.mean() < h / 3 and rx.mean() < w / 3          # ahead -> top, left -> left
+    assert ry.mean() < h / 3 and rx.mean() < w / 3  # ahead -> top, left -> left
     assert gy.mean() > 2 * h / 3 and gx.mean() > 2 * w / 3  # behind -> bottom, right -> right
     # metric: x = 20..25 m of a 60 m range, 300 px tall -> rows 25..50 of the plot
     assert ry.min() == pytest.approx(25, abs=4) and ry.max() == pytest.approx(50, abs=4)
@@ -87,12 +92,15 @@ def test_ground_truth_side_by_side_and_score_filter(tmp_path):
     assert hidden == legend_only and shown > legend_only + 20
 
 
-@pytest.mark.parametrize("points, expected", [
-    ([[1, 1], [-2, 3]], ((-30, 30), (-15, 15))),
-    ([[55, 1], [-2, 3]], ((-60, 60), (-15, 15))),
-    ([[75, 1], [-2, 23]], ((-80, 80), (-30, 30))),
-    ([], ((-30, 30), (-15, 15))),
-])
+@pytest.mark.parametrize(
+    "points, expected",
+    [
+        ([[1, 1], [-2, 3]], ((-30, 30), (-15, 15))),
+        ([[55, 1], [-2, 3]], ((-60, 60), (-15, 15))),
+        ([[75, 1], [-2, 23]], ((-80, 80), (-30, 30))),
+        ([], ((-30, 30), (-15, 15))),
+    ],
+)
 def test_auto_ranges(points, expected):
     els = [("divider", np.asarray(points, float).reshape(-1, 2), False, 1.0)] if points else []
     assert auto_ranges([els]) == expected
@@ -119,26 +127,31 @@ FRONT = RIG["cameras"]["CAM_FRONT"]
 
 
 def test_projection_matches_reference_pixel():
-    (piece,) = project_polyline(np.array([[10.0, 0.0], [10.0, 0.001]]), FRONT["intrinsics"], FRONT["sensor2ego"],
-                                (1600, 900))
+    (piece,) = project_polyline(
+        np.array([[10.0, 0.0], [10.0, 0.001]]), FRONT["intrinsics"], FRONT["sensor2ego"], (1600, 900)
+    )
     assert tuple(piece[0]) == pytest.approx((825.70, 714.71), abs=0.05)
 
 
 def test_points_behind_the_camera_are_never_drawn():
     # entirely behind CAM_FRONT (x < 1.7 m, the camera's position): nothing
-    assert project_polyline(np.array([[-20.0, -3.0], [0.0, 3.0]]), FRONT["intrinsics"], FRONT["sensor2ego"],
-                            (1600, 900)) == []
+    assert (
+        project_polyline(np.array([[-20.0, -3.0], [0.0, 3.0]]), FRONT["intrinsics"], FRONT["sensor2ego"], (1600, 900))
+        == []
+    )
     # crossing the camera plane: only the part in front, every pixel inside the image
-    segs = project_polyline(np.array([[-30.0, 0.5], [30.0, 0.5]]), FRONT["intrinsics"], FRONT["sensor2ego"],
-                            (1600, 900))
+    segs = project_polyline(
+        np.array([[-30.0, 0.5], [30.0, 0.5]]), FRONT["intrinsics"], FRONT["sensor2ego"], (1600, 900)
+    )
     assert segs
     pts = np.concatenate(segs)
     assert np.isfinite(pts).all()
     assert (pts[:, 0] >= -1e-6).all() and (pts[:, 0] <= 1600 + 1e-6).all()
     assert (pts[:, 1] >= -1e-6).all() and (pts[:, 1] <= 900 + 1e-6).all()
     # a mirrored point behind (x = -10) would land in the image without the clip: check we do not draw it
-    behind = project_polyline(np.array([[-10.0, 0.0], [-10.5, 0.0]]), FRONT["intrinsics"], FRONT["sensor2ego"],
-                              (1600, 900))
+    behind = project_polyline(
+        np.array([[-10.0, 0.0], [-10.5, 0.0]]), FRONT["intrinsics"], FRONT["sensor2ego"], (1600, 900)
+    )
     assert behind == []
 
 
@@ -150,7 +163,7 @@ def test_render_cameras_layout_and_overlay(tmp_path):
     th = round(180 * 200 / 320)
     assert grid.size == (3 * 200 + 4, 2 * th + 2)
     a = np.asarray(grid)
-    top, bottom = a[:th], a[th + 2:]
+    top, bottom = a[:th], a[th + 2 :]
     # FRONT (top middle) sees the crossing ahead in blue; BACK (bottom middle) does not
     assert _mask(Image.fromarray(top[:, 202:402]), COLOURS["ped_crossing"], 60).sum() > 20
     assert _mask(Image.fromarray(bottom[:, 202:402]), COLOURS["ped_crossing"], 60).sum() == 0
@@ -165,7 +178,7 @@ def test_prediction_render_method(tmp_path):
     png = pred.render()
     assert png[:4] == b"\x89PNG"
     out = tmp_path / "p.png"
-    assert pred.render(out, size=200) is None and Image.open(out).height > 200
+    assert pred.render(out, size=200) is None and _size(out)[1] > 200
 
 
 # --- the command ---------------------------------------------------------------------------------------------------
@@ -175,22 +188,43 @@ def test_render_cli(tmp_path):
     pred_file.write_text(json.dumps(fake_prediction("sample-0001")))
     out = tmp_path / "o.png"
     assert cli_main(["render", "--prediction", str(pred_file), "--out", str(out)]) == 0
-    bev_only = Image.open(out).size
-    assert cli_main(["render", "--prediction", str(pred_file), "--sample", str(m), "--ground-truth",
-                     "--out", str(out)]) == 0  # sample id from the prediction
-    full = Image.open(out).size
+    bev_only = _size(out)
+    assert (
+        cli_main(["render", "--prediction", str(pred_file), "--sample", str(m), "--ground-truth", "--out", str(out)])
+        == 0
+    )  # sample id from the prediction
+    full = _size(out)
     assert full[0] > 3 * 300 and full[0] > bev_only[0]
     assert cli_main(["render", "--prediction", str(pred_file), "--sample", f"{m}:2", "--out", str(out)]) == 0
-    assert cli_main(["render", "--prediction", str(pred_file), "--sample", str(m.parent), "--sample-id",
-                     "sample-0002", "--no-cameras", "--ground-truth", "--out", str(out)]) == 0
+    assert (
+        cli_main(
+            [
+                "render",
+                "--prediction",
+                str(pred_file),
+                "--sample",
+                str(m.parent),
+                "--sample-id",
+                "sample-0002",
+                "--no-cameras",
+                "--ground-truth",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
 
 
-@pytest.mark.parametrize("args, msg", [
-    (["--sample", "{m}:99"], "no line 99"),
-    (["--sample", "{m}", "--sample-id", "nope"], "no sample_id"),
-    (["--ground-truth"], "needs --sample"),
-    (["--sample", "{d}/missing"], "no manifest"),
-])
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["--sample", "{m}:99"], "no line 99"),
+        (["--sample", "{m}", "--sample-id", "nope"], "no sample_id"),
+        (["--ground-truth"], "needs --sample"),
+        (["--sample", "{d}/missing"], "no manifest"),
+    ],
+)
 def test_render_cli_errors(tmp_path, capsys, args, msg):
     m = write_synthetic_manifest(tmp_path / "ds", 2)
     pred_file = tmp_path / "p.geojson"
@@ -208,11 +242,13 @@ def test_render_cli_bad_prediction(tmp_path, capsys):
 
 
 def test_rendering_does_not_need_matplotlib():
-    code = ("import sys, tempfile; from scalablemap.client.render import render_bev_png, render_cameras; "
-            "from scalablemap.client.testing import fake_prediction, write_synthetic_manifest; "
-            "from scalablemap.client._manifest import find_sample, resolve_image_paths; "
-            "render_bev_png(fake_prediction('a')); m = write_synthetic_manifest(tempfile.mkdtemp(), 1); "
-            "s = find_sample(m, line_no=1); render_cameras(fake_prediction('a'), resolve_image_paths(s, m), "
-            "s.calibration()); "
-            "assert 'matplotlib' not in sys.modules and 'torch' not in sys.modules")
+    code = (
+        "import sys, tempfile; from scalablemap.client.render import render_bev_png, render_cameras; "
+        "from scalablemap.client.testing import fake_prediction, write_synthetic_manifest; "
+        "from scalablemap.client._manifest import find_sample, resolve_image_paths; "
+        "render_bev_png(fake_prediction('a')); m = write_synthetic_manifest(tempfile.mkdtemp(), 1); "
+        "s = find_sample(m, line_no=1); render_cameras(fake_prediction('a'), resolve_image_paths(s, m), "
+        "s.calibration()); "
+        "assert 'matplotlib' not in sys.modules and 'torch' not in sys.modules"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -91,9 +91,14 @@ def test_health_ready_model_metrics_docs(client, fake):
     H, W = fake.cfg.image_size
     assert len(m["checkpoint_sha256"]) == 64 and m["input_size"] == {"height": H, "width": W}
     text = client.get("/metrics").text
-    for name in ("scalablemap_http_requests_total", "scalablemap_stage_duration_seconds_bucket",
-                 "scalablemap_batch_size_bucket", "scalablemap_queue_depth", "scalablemap_model_info",
-                 "scalablemap_ready 1.0"):
+    for name in (
+        "scalablemap_http_requests_total",
+        "scalablemap_stage_duration_seconds_bucket",
+        "scalablemap_batch_size_bucket",
+        "scalablemap_queue_depth",
+        "scalablemap_model_info",
+        "scalablemap_ready 1.0",
+    ):
         assert name in text
     spec = client.get("/openapi.json").json()
     body = spec["paths"]["/v1/predict"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
@@ -162,7 +167,7 @@ def test_timings_in_headers_and_identical_bytes(client, sample):
         assert d1["timing"][k] >= 0
     assert d1["timing"]["total_ms"] >= d1["timing"]["inference_ms"]
     cut = r1.content.index(b',"timing":')
-    assert r1.content[:cut] == r2.content[:r2.content.index(b',"timing":')]
+    assert r1.content[:cut] == r2.content[: r2.content.index(b',"timing":')]
     d1.pop("timing"), d2.pop("timing")
     assert d1 == d2
     q1 = post(client, *sample, params={"timing": "false"})
@@ -226,9 +231,16 @@ def test_png_response(client, sample):
 
 @pytest.mark.parametrize(
     "accept, expected",
-    [(None, "application/json"), ("*/*", "application/json"), ("image/png", "image/png"),
-     ("application/json, image/png;q=0.5", "application/json"), ("image/png, application/json;q=0.9", "image/png"),
-     ("text/html", None), ("image/*", "image/png"), ("application/geo+json", "application/json")],
+    [
+        (None, "application/json"),
+        ("*/*", "application/json"),
+        ("image/png", "image/png"),
+        ("application/json, image/png;q=0.5", "application/json"),
+        ("image/png, application/json;q=0.9", "image/png"),
+        ("text/html", None),
+        ("image/*", "image/png"),
+        ("application/geo+json", "application/json"),
+    ],
 )
 def test_negotiate(accept, expected):
     assert negotiate(accept) == expected
@@ -242,7 +254,9 @@ def _png_header_only(w: int, h: int) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+    )
 
 
 def _calib(sample, mutate):
@@ -257,46 +271,85 @@ def _set(path, value):
         for k in path[:-1]:
             node = node[k]
         node[path[-1]] = value
+
     return m
 
 
 BAD_CASES = {
     "missing camera": (lambda s: ({k: v for k, v in s[0].items() if k != "CAM_BACK"}, s[1], []), 422, "CAM_BACK"),
-    "duplicate camera": (lambda s: (s[0], s[1], [("CAM_FRONT", ("x.jpg", s[0]["CAM_FRONT"], "image/jpeg"))]),
-                         422, "CAM_FRONT"),
+    "duplicate camera": (
+        lambda s: (s[0], s[1], [("CAM_FRONT", ("x.jpg", s[0]["CAM_FRONT"], "image/jpeg"))]),
+        422,
+        "CAM_FRONT",
+    ),
     "unknown part": (lambda s: (s[0], s[1], [("CAM_ROOF", ("x.jpg", b"zz", "image/jpeg"))]), 422, "CAM_ROOF"),
     "missing calibration": (lambda s: (s[0], None, []), 422, "calibration"),
-    "corrupt jpeg": (lambda s: ({**s[0], "CAM_FRONT": s[0]["CAM_FRONT"][:400] + b"\x00" * 300}, s[1], []),
-                     422, "CAM_FRONT"),
-    "truncated jpeg": (lambda s: ({**s[0], "CAM_BACK_LEFT": s[0]["CAM_BACK_LEFT"][: len(s[0]["CAM_BACK_LEFT"]) // 2]},
-                                  s[1], []), 422, "CAM_BACK_LEFT"),
+    "corrupt jpeg": (
+        lambda s: ({**s[0], "CAM_FRONT": s[0]["CAM_FRONT"][:400] + b"\x00" * 300}, s[1], []),
+        422,
+        "CAM_FRONT",
+    ),
+    "truncated jpeg": (
+        lambda s: ({**s[0], "CAM_BACK_LEFT": s[0]["CAM_BACK_LEFT"][: len(s[0]["CAM_BACK_LEFT"]) // 2]}, s[1], []),
+        422,
+        "CAM_BACK_LEFT",
+    ),
     "not an image": (lambda s: ({**s[0], "CAM_BACK": b"hello, this is text"}, s[1], []), 422, "CAM_BACK"),
-    "pixel limit": (lambda s: ({**s[0], "CAM_FRONT_LEFT": _png_header_only(7000, 7000)}, s[1], []), 413,
-                    "CAM_FRONT_LEFT"),
-    "decompression bomb": (lambda s: ({**s[0], "CAM_FRONT_LEFT": _png_header_only(60000, 60000)}, s[1], []), 413,
-                           "CAM_FRONT_LEFT"),
-    "image part too big": (lambda s: ({**s[0], "CAM_FRONT": s[0]["CAM_FRONT"] + b"\x00" * 1_100_000}, s[1], []),
-                           413, "CAM_FRONT"),
+    "pixel limit": (
+        lambda s: ({**s[0], "CAM_FRONT_LEFT": _png_header_only(7000, 7000)}, s[1], []),
+        413,
+        "CAM_FRONT_LEFT",
+    ),
+    "decompression bomb": (
+        lambda s: ({**s[0], "CAM_FRONT_LEFT": _png_header_only(60000, 60000)}, s[1], []),
+        413,
+        "CAM_FRONT_LEFT",
+    ),
+    "image part too big": (
+        lambda s: ({**s[0], "CAM_FRONT": s[0]["CAM_FRONT"] + b"\x00" * 1_100_000}, s[1], []),
+        413,
+        "CAM_FRONT",
+    ),
     "calibration not json": (lambda s: (s[0], b"{not json", []), 422, "calibration"),
     "calibration not an object": (lambda s: (s[0], b"[1, 2]", []), 422, "calibration"),
     "intrinsics wrong shape": (
         lambda s: (s[0], _calib(s, _set(["cameras", "CAM_FRONT", "intrinsics"], [[1, 0, 0], [0, 1, 0]])), []),
-        422, "calibration.cameras.CAM_FRONT.intrinsics"),
+        422,
+        "calibration.cameras.CAM_FRONT.intrinsics",
+    ),
     "intrinsics NaN": (
-        lambda s: (s[0], _calib(s, _set(["cameras", "CAM_BACK", "intrinsics"],
-                                        [[float("nan"), 0, 800], [0, 1000, 450], [0, 0, 1]])), []),
-        422, "calibration"),
+        lambda s: (
+            s[0],
+            _calib(s, _set(["cameras", "CAM_BACK", "intrinsics"], [[float("nan"), 0, 800], [0, 1000, 450], [0, 0, 1]])),
+            [],
+        ),
+        422,
+        "calibration",
+    ),
     "intrinsics singular": (
-        lambda s: (s[0], _calib(s, _set(["cameras", "CAM_BACK", "intrinsics"], [[0, 0, 800], [0, 0, 450], [0, 0, 1]])),
-                   []), 422, "calibration.cameras.CAM_BACK.intrinsics"),
+        lambda s: (
+            s[0],
+            _calib(s, _set(["cameras", "CAM_BACK", "intrinsics"], [[0, 0, 800], [0, 0, 450], [0, 0, 1]])),
+            [],
+        ),
+        422,
+        "calibration.cameras.CAM_BACK.intrinsics",
+    ),
     "intrinsics inf (1e999)": (
-        lambda s: (s[0], s[1].replace(b'"intrinsics":[[', b'"intrinsics":[[1e999,0,0],[0,1,0],[0,0,1]],"x":[[', 1),
-                   []), 422, "calibration"),
+        lambda s: (s[0], s[1].replace(b'"intrinsics":[[', b'"intrinsics":[[1e999,0,0],[0,1,0],[0,0,1]],"x":[[', 1), []),
+        422,
+        "calibration",
+    ),
     "translation wrong length": (
         lambda s: (s[0], _calib(s, _set(["cameras", "CAM_FRONT", "sensor2ego", "translation"], [1, 2])), []),
-        422, "calibration.cameras.CAM_FRONT.sensor2ego.translation"),
+        422,
+        "calibration.cameras.CAM_FRONT.sensor2ego.translation",
+    ),
     "calibration camera missing": (
-        lambda s: (s[0], _calib(s, lambda d: d["cameras"].pop("CAM_BACK_RIGHT")), []), 422, "calibration.cameras"),
+        lambda s: (s[0], _calib(s, lambda d: d["cameras"].pop("CAM_BACK_RIGHT")), []),
+        422,
+        "calibration.cameras",
+    ),
     "calibration extra field": (lambda s: (s[0], _calib(s, _set(["bogus"], 1)), []), 422, "calibration.bogus"),
 }
 
@@ -320,18 +373,29 @@ def test_calibration_as_text_field_is_accepted(client, sample):
 
 
 def test_wrong_content_type_is_415(client, sample):
-    problem(client.post("/v1/predict", content=b"{}", headers={"Content-Type": "application/json"}), 415,
-            "header.Content-Type")
+    problem(
+        client.post("/v1/predict", content=b"{}", headers={"Content-Type": "application/json"}),
+        415,
+        "header.Content-Type",
+    )
     problem(client.post("/v1/predict", content=b"x"), 415, "header.Content-Type")
-    problem(client.post("/v1/predict", content=b"x", headers={"Content-Type": "multipart/form-data"}), 400,
-            "header.Content-Type")
+    problem(
+        client.post("/v1/predict", content=b"x", headers={"Content-Type": "multipart/form-data"}),
+        400,
+        "header.Content-Type",
+    )
     good_request_works(client, sample)
 
 
 def test_malformed_and_truncated_multipart_is_400(client, sample):
     ct = {"Content-Type": "multipart/form-data; boundary=XYZ"}
-    problem(client.post("/v1/predict", content=b"--XYZ\r\nContent-Disposition: form-data; name=\"CAM_FRONT\"\r\n\r\nabc",
-                        headers=ct), 400, "body")
+    problem(
+        client.post(
+            "/v1/predict", content=b'--XYZ\r\nContent-Disposition: form-data; name="CAM_FRONT"\r\n\r\nabc', headers=ct
+        ),
+        400,
+        "body",
+    )
     problem(client.post("/v1/predict", content=b"garbage without boundary", headers=ct), 400, "body")
     good_request_works(client, sample)
 
@@ -359,14 +423,16 @@ def _raw(server, head: bytes, body_chunks=(), read_timeout=10.0) -> bytes:
                 if not got:
                     break
                 data += got
-        except (ConnectionResetError, socket.timeout):
+        except (TimeoutError, ConnectionResetError):
             pass
     return data
 
 
 def test_content_length_over_limit_is_413_before_the_body(server, client, sample):
-    head = (b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=B\r\n"
-            b"Content-Length: 50000000\r\n\r\n")
+    head = (
+        b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=B\r\n"
+        b"Content-Length: 50000000\r\n\r\n"
+    )
     reply = _raw(server, head)  # no body sent at all
     assert reply.startswith(b"HTTP/1.1 413"), reply[:200]
     assert b"application/problem+json" in reply
@@ -374,9 +440,11 @@ def test_content_length_over_limit_is_413_before_the_body(server, client, sample
 
 
 def test_chunked_body_over_limit_is_413_while_streaming(server, client, sample):
-    head = (b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=B\r\n"
-            b"Transfer-Encoding: chunked\r\n\r\n")
-    part = b"--B\r\nContent-Disposition: form-data; name=\"CAM_ROOF\"; filename=\"a\"\r\n\r\n"
+    head = (
+        b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=B\r\n"
+        b"Transfer-Encoding: chunked\r\n\r\n"
+    )
+    part = b'--B\r\nContent-Disposition: form-data; name="CAM_ROOF"; filename="a"\r\n\r\n'
     payload = b"\x00" * 65536
     chunks = [b"%x\r\n%s\r\n" % (len(part), part)]
     chunks += [b"%x\r\n%s\r\n" % (len(payload), payload)] * 40  # 2.6 MB > 2 MB limit, never terminated
@@ -389,8 +457,11 @@ def test_content_length_that_lies_short_is_400(server, client, sample):
     images, calib = sample
     req = httpx.Request("POST", server.url + "/v1/predict", files=multipart_files(images, calib))
     body = req.read()
-    head = (b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: " + req.headers["content-type"].encode()
-            + b"\r\nContent-Length: 5000\r\nConnection: close\r\n\r\n")
+    head = (
+        b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: "
+        + req.headers["content-type"].encode()
+        + b"\r\nContent-Length: 5000\r\nConnection: close\r\n\r\n"
+    )
     reply = _raw(server, head, [body[:5000]])
     assert reply.startswith(b"HTTP/1.1 400"), reply[:200]
     good_request_works(client, sample)
@@ -449,8 +520,12 @@ def test_deadline_passed_in_queue_is_dropped(sample):
             busy = ex.submit(lambda: httpx.post(st.url + "/v1/predict", files=multipart_files(*sample), timeout=30))
             time.sleep(0.3)
             n_before = len(slow.batches)
-            late = httpx.post(st.url + "/v1/predict", files=multipart_files(*sample),
-                              headers={"X-Request-Timeout-Ms": "100"}, timeout=30)
+            late = httpx.post(
+                st.url + "/v1/predict",
+                files=multipart_files(*sample),
+                headers={"X-Request-Timeout-Ms": "100"},
+                timeout=30,
+            )
             assert busy.result().status_code == 200
         assert late.status_code in (503, 504), late.text
         assert late.headers["content-type"].startswith("application/problem+json")
@@ -466,8 +541,11 @@ def test_client_disconnect_drops_the_request_before_inference(sample):
             time.sleep(0.3)
             req = httpx.Request("POST", st.url + "/v1/predict", files=multipart_files(*sample))
             body = req.read()
-            head = (b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: " + req.headers["content-type"].encode()
-                    + b"\r\nContent-Length: %d\r\n\r\n" % len(body))
+            head = (
+                b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: "
+                + req.headers["content-type"].encode()
+                + b"\r\nContent-Length: %d\r\n\r\n" % len(body)
+            )
             with socket.create_connection((st.settings.host, st.settings.port)) as s:
                 s.sendall(head + body)
                 time.sleep(0.2)  # parsed and queued behind the busy request
@@ -485,8 +563,9 @@ def test_api_keys(sample):
             r = c.post("/v1/predict", files=multipart_files(*sample))
             problem(r, 401, "header.Authorization")
             assert r.headers["www-authenticate"].startswith("Bearer")
-            problem(c.post("/v1/predict", files=multipart_files(*sample), headers={"Authorization": "Bearer nope"}),
-                    401)
+            problem(
+                c.post("/v1/predict", files=multipart_files(*sample), headers={"Authorization": "Bearer nope"}), 401
+            )
             r = c.post("/v1/predict", files=multipart_files(*sample), headers={"Authorization": "Bearer secret-key-2"})
             assert r.status_code == 200
             assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
@@ -557,7 +636,7 @@ def test_settings_from_env(monkeypatch):
     monkeypatch.setenv("SCALABLEMAP_API_KEYS", '["abcdefgh3"]')
     assert Settings().api_keys == ["abcdefgh3"]
     assert Settings(max_wait_ms=None).effective_max_wait_ms("sequential") == 0.0
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError):  # pydantic's ValidationError
         Settings(device="tpu")
     import os
 
@@ -580,8 +659,11 @@ def test_cli_arguments_override_env(monkeypatch):
     monkeypatch.setenv("SCALABLEMAP_MAX_QUEUE", "5")
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
-    s = cli.settings_from_args(p.parse_args(["--port", "9002", "--device", "cpu", "--max-wait-ms", "3",
-                                             "--decode-threads", "2", "--http", "h11"]))
+    s = cli.settings_from_args(
+        p.parse_args(
+            ["--port", "9002", "--device", "cpu", "--max-wait-ms", "3", "--decode-threads", "2", "--http", "h11"]
+        )
+    )
     assert s.port == 9002 and s.max_queue == 5 and s.device == "cpu" and s.max_wait_ms == 3.0
     assert s.decode_threads == 2 and s.http == "h11"
     with pytest.raises(SystemExit):
@@ -611,7 +693,7 @@ def test_each_image_is_handed_over_as_soon_as_its_part_has_arrived(sample):
 
     async def stream():
         for i in range(0, len(body), 4096):
-            chunk = body[i:i + 4096]
+            chunk = body[i : i + 4096]
             read[0] += len(chunk)
             yield chunk
 
@@ -620,10 +702,10 @@ def test_each_image_is_handed_over_as_soon_as_its_part_has_arrived(sample):
 
     raw = asyncio.run(read_multipart({"content-type": ctype}, stream(), Limits(), on_image=on_image))
     assert [e[0] for e in events] == list(CAMERA_ORDER)
-    for cam, at, data in events:
+    for cam, _at, data in events:
         assert data == raw.images[cam] == images[cam]
     offsets = [body.index(images[c]) + len(images[c]) for c in CAMERA_ORDER]
-    for (cam, at, _), end in zip(events, offsets):
+    for (_cam, at, _), end in zip(events, offsets):
         assert end <= at < end + 4096 + 512  # within a chunk of the part's last byte
     assert events[0][1] < len(body) // 2
 
@@ -634,8 +716,13 @@ def test_failure_after_decodes_started_is_clean_and_the_next_request_works(clien
     calib = json.loads(calib_bytes)
     files = [(c, (f"{c}.jpg", images[c], "image/jpeg")) for c in CAMERA_ORDER]
     bad = dict(calib)
-    bad["cameras"] = {**calib["cameras"], "CAM_FRONT": {"intrinsics": [[0, 0, 0], [0, 0, 0], [0, 0, 1]],
-                                                          "sensor2ego": calib["cameras"]["CAM_FRONT"]["sensor2ego"]}}
+    bad["cameras"] = {
+        **calib["cameras"],
+        "CAM_FRONT": {
+            "intrinsics": [[0, 0, 0], [0, 0, 0], [0, 0, 1]],
+            "sensor2ego": calib["cameras"]["CAM_FRONT"]["sensor2ego"],
+        },
+    }
     files.append(("calibration", ("calibration.json", json.dumps(bad).encode(), "application/json")))
     problem(client.post("/v1/predict", files=files), 422, "calibration")
     files[-1] = ("calibration", ("calibration.json", json.dumps(calib).encode(), "application/json"))

@@ -26,7 +26,9 @@ def _start(port: int, *args: str, env: dict | None = None) -> subprocess.Popen:
     e.setdefault("SCALABLEMAP_LOG_LEVEL", "WARNING")
     return subprocess.Popen(
         [sys.executable, "-m", "scalablemap.cli", "serve", "--port", str(port), *args],
-        env=e, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        env=e,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
 
 
@@ -52,6 +54,8 @@ def _stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+    if proc.stdout is not None:
+        proc.stdout.close()
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +99,12 @@ def test_becomes_ready_and_liveness_answers_during_load(served):
 
 def test_prediction_with_the_real_model(served, sample):
     url, _ = served
-    r = httpx.post(url + "/v1/predict", files=multipart_files(*sample), params={"score_threshold": 0.0, "max_elements": 1000},
-                   timeout=60)
+    r = httpx.post(
+        url + "/v1/predict",
+        files=multipart_files(*sample),
+        params={"score_threshold": 0.0, "max_elements": 1000},
+        timeout=60,
+    )
     assert r.status_code == 200, r.text
     doc = r.json()
     assert doc["type"] == "FeatureCollection" and doc["frame"] == EGO_FRAME and doc["sample_id"] == "e2e-0"
@@ -131,8 +139,20 @@ def test_curl_six_images_and_calibration_file(served, sample, tmp_path):
         p.write_bytes(images[cam])
         args += ["-F", f"{cam}=@{p}"]
     (tmp_path / "calib.json").write_bytes(calib)
-    out = subprocess.run(["curl", "-s", "-w", "\n%{http_code}", *args, "-F", f"calibration=@{tmp_path / 'calib.json'}",
-                          url + "/v1/predict"], capture_output=True, timeout=60)
+    out = subprocess.run(
+        [
+            "curl",
+            "-s",
+            "-w",
+            "\n%{http_code}",
+            *args,
+            "-F",
+            f"calibration=@{tmp_path / 'calib.json'}",
+            url + "/v1/predict",
+        ],
+        capture_output=True,
+        timeout=60,
+    )
     body, code = out.stdout.rsplit(b"\n", 1)
     assert code == b"200", body[:500]
     assert b'"type":"FeatureCollection"' in body
@@ -157,14 +177,17 @@ def _metric(url: str, name: str) -> float:
 def test_sigterm_during_load_completes_every_admitted_request(sample):
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = _start(port, "--max-batch-size", "2",
-                  env={"SCALABLEMAP_DRAIN_DELAY_S": "1.0", "SCALABLEMAP_DRAIN_TIMEOUT_S": "60"})
+    proc = _start(
+        port, "--max-batch-size", "2", env={"SCALABLEMAP_DRAIN_DELAY_S": "1.0", "SCALABLEMAP_DRAIN_TIMEOUT_S": "60"}
+    )
     try:
         _wait_ready(url, proc)
         n = 6
         with cf.ThreadPoolExecutor(n) as ex:
-            futs = [ex.submit(httpx.post, url + "/v1/predict", files=multipart_files(*sample), timeout=120)
-                    for _ in range(n)]
+            futs = [
+                ex.submit(httpx.post, url + "/v1/predict", files=multipart_files(*sample), timeout=120)
+                for _ in range(n)
+            ]
             t0 = time.monotonic()
             while _metric(url, "scalablemap_inflight_requests") < 3 and time.monotonic() - t0 < 30:
                 time.sleep(0.01)

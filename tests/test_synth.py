@@ -97,7 +97,7 @@ def _labels_near(raster, pts, radius=0.3):
     for x, y in pts:
         i = int((spec["x"][1] - x) / spec["res"])
         j = int((spec["y"][1] - y) / spec["res"])
-        out.append(set(np.unique(raster[max(i - r, 0): i + r + 1, max(j - r, 0): j + r + 1]).tolist()))
+        out.append(set(np.unique(raster[max(i - r, 0) : i + r + 1, max(j - r, 0) : j + r + 1]).tolist()))
     return out
 
 
@@ -125,8 +125,20 @@ def test_paint_and_edges_lie_on_the_gt():
                     assert painted[0], v["points"][:2]  # pieces start with paint (dashes restart at cuts)
                 fractions.append(np.mean(painted))
             elif v["category"] == "boundary":
-                edge = [synth_render.ASPHALT in s and bool(s - {synth_render.ASPHALT, synth_render.WHITE,
-                        synth_render.YELLOW, synth_render.SHADOW, synth_render.PATCH}) for s in near]
+                edge = [
+                    synth_render.ASPHALT in s
+                    and bool(
+                        s
+                        - {
+                            synth_render.ASPHALT,
+                            synth_render.WHITE,
+                            synth_render.YELLOW,
+                            synth_render.SHADOW,
+                            synth_render.PATCH,
+                        }
+                    )
+                    for s in near
+                ]
                 assert np.mean(edge) > 0.8
             checked += 1
     assert checked > 5 and np.mean(fractions) > 0.4
@@ -162,7 +174,7 @@ def test_generate_independent_of_workers(tmp_path):
     rows = list(read_manifest(tmp_path / "w1"))
     assert len(rows) == 2 and (tmp_path / "w2/preview" / f"{rows[0][1].sample_id}.png").is_file()
     for _, s in rows:
-        for cam, rel in s.images.items():
+        for _cam, rel in s.images.items():
             assert (tmp_path / "w1" / rel).is_file()
         assert (tmp_path / "w1" / s.drivable_mask).is_file()
     info = json.loads((tmp_path / "w1/dataset.json").read_text())

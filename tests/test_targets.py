@@ -187,8 +187,9 @@ def test_build_targets_shapes_and_clipping():
 
 def test_clip_ped_crossing_is_clockwise_closed_polygon():
     ccw = [[0, 0], [4, 0], [4, 3], [0, 3], [0, 0]]
-    (label, ring, closed), = clip_vectors([{"category": "ped_crossing", "points": ccw, "closed": True}],
-                                          CFG.x_range, CFG.y_range, CFG.classes)
+    ((label, ring, closed),) = clip_vectors(
+        [{"category": "ped_crossing", "points": ccw, "closed": True}], CFG.x_range, CFG.y_range, CFG.classes
+    )
     assert label == 1 and closed
     x, y = ring[:, 0], ring[:, 1]
     signed_area = 0.5 * np.sum(x[:-1] * y[1:] - x[1:] * y[:-1])
@@ -227,8 +228,9 @@ def test_layer_targets_subindex():
 
 def test_clip_boundary_ring_crossing_the_edge_becomes_one_open_line():
     ring = [[50, -5], [70, -5], [70, 5], [50, 5], [50, -5]]  # starts inside, crosses x = 60 twice
-    out = clip_vectors([{"category": "boundary", "points": ring, "closed": True}], CFG.x_range, CFG.y_range,
-                       CFG.classes)
+    out = clip_vectors(
+        [{"category": "boundary", "points": ring, "closed": True}], CFG.x_range, CFG.y_range, CFG.classes
+    )
     assert len(out) == 1
     _, line, closed = out[0]
     assert not closed
@@ -239,8 +241,9 @@ def test_clip_boundary_ring_crossing_the_edge_becomes_one_open_line():
 def test_clip_ped_crossing_split_into_two_polygons():
     # a U-shaped crossing whose base lies outside the range: two closed instances inside
     u = [[55, -4], [65, -4], [65, 4], [55, 4], [55, 2], [62, 2], [62, -2], [55, -2], [55, -4]]
-    out = clip_vectors([{"category": "ped_crossing", "points": u, "closed": True}], CFG.x_range, CFG.y_range,
-                       CFG.classes)
+    out = clip_vectors(
+        [{"category": "ped_crossing", "points": u, "closed": True}], CFG.x_range, CFG.y_range, CFG.classes
+    )
     assert len(out) == 2 and all(c for _, _, c in out)
     for _, ring, _ in out:
         assert ring[:, 0].max() <= 60 + 1e-9

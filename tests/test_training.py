@@ -26,8 +26,16 @@ def tiny_cfg():
     from scalablemap.model.config import get_preset
 
     return get_preset("nano").replace(
-        name="tiny", image_size=(64, 128), crop_top=16, bev_size=(16, 8), embed_dims=32, ffn_dims=64, num_heads=4,
-        mlp_topview=16, num_instances=6, backbone_width=8,
+        name="tiny",
+        image_size=(64, 128),
+        crop_top=16,
+        bev_size=(16, 8),
+        embed_dims=32,
+        ffn_dims=64,
+        num_heads=4,
+        mlp_topview=16,
+        num_instances=6,
+        backbone_width=8,
     )
 
 

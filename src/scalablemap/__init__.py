@@ -14,6 +14,6 @@ Subpackages:
 
 __version__ = "0.1.0"
 
-from scalablemap.geometry import CAMERA_ORDER, CLASSES, EGO_FRAME  # noqa: E402
+from scalablemap.geometry import CAMERA_ORDER, CLASSES, EGO_FRAME
 
 __all__ = ["CAMERA_ORDER", "CLASSES", "EGO_FRAME", "__version__"]

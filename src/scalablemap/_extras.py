@@ -23,11 +23,24 @@ PACKAGE = "scalablemap-serve"
 
 # import name -> distribution name, per extra (the import names are what `require` checks)
 EXTRAS: dict[str, dict[str, str]] = {
-    "model": {"torch": "torch", "safetensors": "safetensors", "scipy": "scipy", "matplotlib": "matplotlib",
-              "tqdm": "tqdm"},
-    "serve": {"torch": "torch", "safetensors": "safetensors", "fastapi": "fastapi", "starlette": "starlette",
-              "uvicorn": "uvicorn", "python_multipart": "python-multipart", "pydantic_settings": "pydantic-settings",
-              "prometheus_client": "prometheus-client", "orjson": "orjson"},
+    "model": {
+        "torch": "torch",
+        "safetensors": "safetensors",
+        "scipy": "scipy",
+        "matplotlib": "matplotlib",
+        "tqdm": "tqdm",
+    },
+    "serve": {
+        "torch": "torch",
+        "safetensors": "safetensors",
+        "fastapi": "fastapi",
+        "starlette": "starlette",
+        "uvicorn": "uvicorn",
+        "python_multipart": "python-multipart",
+        "pydantic_settings": "pydantic-settings",
+        "prometheus_client": "prometheus-client",
+        "orjson": "orjson",
+    },
     "nuscenes": {"nuscenes": "nuscenes-devkit"},
 }
 

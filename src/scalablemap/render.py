@@ -432,9 +432,9 @@ def _load_image(img: Any) -> Image.Image:
         if img.dtype != np.uint8:
             raise ValueError(f"image arrays must be uint8, got {img.dtype}")
         return Image.fromarray(img[..., :3] if img.ndim == 3 else img).convert("RGB")
-    if isinstance(img, (bytes, bytearray, memoryview)):
-        return Image.open(io.BytesIO(bytes(img))).convert("RGB")
-    return Image.open(img).convert("RGB")
+    source = io.BytesIO(bytes(img)) if isinstance(img, (bytes, bytearray, memoryview)) else img
+    with Image.open(source) as im:
+        return im.convert("RGB")
 
 
 def render_cameras(

@@ -10,7 +10,7 @@ The ego frame is nuScenes': x forward, y left, z up, metres, origin at the rear 
 from __future__ import annotations
 
 import math
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -57,9 +57,7 @@ class CameraCalibration(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    intrinsics: tuple[
-        tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]
-    ]
+    intrinsics: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
     sensor2ego: Pose
 
     @field_validator("intrinsics")
@@ -80,8 +78,8 @@ class Calibration(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     cameras: dict[str, CameraCalibration]
-    ego_pose: Optional[Pose] = None
-    sample_id: Optional[str] = Field(default=None, max_length=512)
+    ego_pose: Pose | None = None
+    sample_id: str | None = Field(default=None, max_length=512)
 
     @field_validator("cameras")
     @classmethod
@@ -145,10 +143,10 @@ class ManifestSample(BaseModel):
     sample_id: str = Field(min_length=1, max_length=512)
     images: dict[str, str]
     cameras: dict[str, CameraCalibration]
-    ego_pose: Optional[Pose] = None
-    vectors: Optional[list[VectorElement]] = None
-    drivable_mask: Optional[str] = None
-    meta: Optional[dict] = None
+    ego_pose: Pose | None = None
+    vectors: list[VectorElement] | None = None
+    drivable_mask: str | None = None
+    meta: dict | None = None
 
     @model_validator(mode="after")
     def _cameras_match(self):

@@ -27,11 +27,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--max-batch-size", type=int, default=8, help="the batched setting")
     s.add_argument("--max-wait-ms", type=float, default=10.0)
     s.add_argument("--requests-per-worker", type=int, default=6)
-    s.add_argument("--open-loop", type=float, nargs="*", default=[], metavar="RATE",
-                   help="also run open-loop Poisson arrivals at these rates (requests/s), batched setting")
+    s.add_argument(
+        "--open-loop",
+        type=float,
+        nargs="*",
+        default=[],
+        metavar="RATE",
+        help="also run open-loop Poisson arrivals at these rates (requests/s), batched setting",
+    )
     s.add_argument("--open-loop-duration", type=float, default=20.0)
-    s.add_argument("--model-repeats", type=int, default=8,
-                   help="bare forwards (and concurrency-1 requests) per interleaved round")
+    s.add_argument(
+        "--model-repeats", type=int, default=8, help="bare forwards (and concurrency-1 requests) per interleaved round"
+    )
     s.add_argument("--rounds", type=int, default=6, help="interleaved rounds for overhead_ratio")
     s.add_argument("--workdir", help="where to keep the sample and server logs")
     s.add_argument("--device", default="cpu", help="device for the server and the model-forward baseline")
@@ -64,21 +71,34 @@ def main(args) -> int:
         for p in presets:
             for b in sizes:
                 log(f"bench model {p} batch {b} on {args.device} ({args.dtype})...")
-                results.append(bench_model(p, b, args.device, args.repeats, args.warmup, args.dtype, args.compile,
-                                           args.checkpoint))
+                results.append(
+                    bench_model(p, b, args.device, args.repeats, args.warmup, args.dtype, args.compile, args.checkpoint)
+                )
         print(format_table(results))
-        print("stages: backbone (+FPN), position-aware encoder, instance branch + SGFF fusion, decoder + heads, "
-              "post-processing; medians in ms")
+        print(
+            "stages: backbone (+FPN), position-aware encoder, instance branch + SGFF fusion, decoder + heads, "
+            "post-processing; medians in ms"
+        )
         out = {"results": results}
     else:
         from scalablemap.bench.serve_bench import bench_serve
 
-        out = bench_serve(args.preset, args.checkpoint, tuple(args.concurrency), args.max_batch_size,
-                          args.max_wait_ms, args.requests_per_worker, open_loop_rates=tuple(args.open_loop),
-                          open_loop_duration=args.open_loop_duration, model_repeats=args.model_repeats,
-                          rounds=args.rounds,
-                          workdir=args.workdir, device=args.device, extra_server_args=tuple(args.server_arg),
-                          log=log)
+        out = bench_serve(
+            args.preset,
+            args.checkpoint,
+            tuple(args.concurrency),
+            args.max_batch_size,
+            args.max_wait_ms,
+            args.requests_per_worker,
+            open_loop_rates=tuple(args.open_loop),
+            open_loop_duration=args.open_loop_duration,
+            model_repeats=args.model_repeats,
+            rounds=args.rounds,
+            workdir=args.workdir,
+            device=args.device,
+            extra_server_args=tuple(args.server_arg),
+            log=log,
+        )
         print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain")}, indent=2))
     if args.json:
         with open(args.json, "w") as f:

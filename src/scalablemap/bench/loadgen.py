@@ -153,11 +153,18 @@ def _report(rec: _Recorder, wall: float, extra: dict) -> dict:
     from scalablemap.bench.stats import summarize_ms
 
     ok = len(rec.lat)
-    return {**extra, "ok": ok, "errors": rec.errors, "status": rec.status, "wall_s": wall,
-            "samples_per_s": ok / wall if wall > 0 else 0.0, "latency_ms": summarize_ms(rec.lat),
-            "latencies_s": [round(x, 6) for x in rec.lat],
-            # the server's own stage timings (X-Timing), medians over the successful requests
-            "server_stages_ms": {k: float(np.median(v)) for k, v in rec.stages.items()}}
+    return {
+        **extra,
+        "ok": ok,
+        "errors": rec.errors,
+        "status": rec.status,
+        "wall_s": wall,
+        "samples_per_s": ok / wall if wall > 0 else 0.0,
+        "latency_ms": summarize_ms(rec.lat),
+        "latencies_s": [round(x, 6) for x in rec.lat],
+        # the server's own stage timings (X-Timing), medians over the successful requests
+        "server_stages_ms": {k: float(np.median(v)) for k, v in rec.stages.items()},
+    }
 
 
 def main(argv=None) -> int:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import resource
 import time
-from typing import Optional
 
 import numpy as np
 import torch
@@ -29,8 +28,9 @@ def rig_ego2img(cfg, batch_size: int) -> torch.Tensor:
     mats = []
     for cam in CAMERA_ORDER:
         c = rig["cameras"][cam]
-        mats.append(ego_to_image(c["intrinsics"], c["sensor2ego"]["translation"], c["sensor2ego"]["rotation"],
-                                 (w / W0, h / H0)))
+        mats.append(
+            ego_to_image(c["intrinsics"], c["sensor2ego"]["translation"], c["sensor2ego"]["rotation"], (w / W0, h / H0))
+        )
     m = torch.tensor(np.stack(mats), dtype=torch.float32)
     return m.unsqueeze(0).repeat(batch_size, 1, 1, 1)
 
@@ -69,7 +69,7 @@ class ForwardTimer:
 
     The same forward as `bench_model`: preprocessed tensors -> post-processed elements, batch 1."""
 
-    def __init__(self, preset: str, device: str = "cpu", checkpoint: Optional[str] = None, warmup: int = 2):
+    def __init__(self, preset: str, device: str = "cpu", checkpoint: str | None = None, warmup: int = 2):
         self.device = torch.device(device)
         self.model, self.post, self.cfg = _load(preset, checkpoint)
         self.model.eval().to(self.device)
@@ -89,7 +89,7 @@ class ForwardTimer:
         return out
 
 
-def _load(preset: str, checkpoint: Optional[str]):
+def _load(preset: str, checkpoint: str | None):
     from scalablemap.model.config import get_preset
     from scalablemap.model.network import build_model
     from scalablemap.model.postprocess import PostProcess
@@ -105,8 +105,16 @@ def _load(preset: str, checkpoint: Optional[str]):
     return model, post, cfg
 
 
-def bench_model(preset: str, batch_size: int = 1, device: str = "cpu", repeats: int = 10, warmup: int = 2,
-                dtype: str = "float32", compile: bool = False, checkpoint: Optional[str] = None) -> dict:
+def bench_model(
+    preset: str,
+    batch_size: int = 1,
+    device: str = "cpu",
+    repeats: int = 10,
+    warmup: int = 2,
+    dtype: str = "float32",
+    compile: bool = False,
+    checkpoint: str | None = None,
+) -> dict:
     dev = torch.device(device)
     model, post, cfg = _load(preset, checkpoint)
     model.eval().to(dev)
@@ -123,8 +131,10 @@ def bench_model(preset: str, batch_size: int = 1, device: str = "cpu", repeats: 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     per_stage = {s: [] for s in STAGES}
     totals = []
-    with torch.inference_mode(), torch.autocast(device_type=dev.type, dtype=amp_dtype or torch.float32,
-                                                enabled=amp_dtype is not None):
+    with (
+        torch.inference_mode(),
+        torch.autocast(device_type=dev.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None),
+    ):
         for i in range(warmup + repeats):
             t, _ = run_stages(model, post, images, ego2img, dev)
             if i >= warmup:
@@ -157,13 +167,17 @@ def bench_model(preset: str, batch_size: int = 1, device: str = "cpu", repeats: 
 
 
 def format_table(results: list[dict]) -> str:
-    head = f"{'preset':18s} {'B':>3s} {'dtype':9s} {'p50 ms':>9s} {'samples/s':>10s} " + " ".join(
-        f"{s[:9]:>9s}" for s in STAGES) + f" {'peak MB':>9s}"
+    head = (
+        f"{'preset':18s} {'B':>3s} {'dtype':9s} {'p50 ms':>9s} {'samples/s':>10s} "
+        + " ".join(f"{s[:9]:>9s}" for s in STAGES)
+        + f" {'peak MB':>9s}"
+    )
     lines = [head, "-" * len(head)]
     for r in results:
         lines.append(
             f"{r['preset']:18s} {r['batch_size']:>3d} {r['dtype']:9s} {r['latency_ms']['p50']:9.1f} "
-            f"{r['samples_per_s']:10.2f} " + " ".join(f"{r['stages_ms'][s]:9.1f}" for s in STAGES)
+            f"{r['samples_per_s']:10.2f} "
+            + " ".join(f"{r['stages_ms'][s]:9.1f}" for s in STAGES)
             + f" {r['peak_memory_mb']:9.0f}"
         )
     return "\n".join(lines)

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 _SETTING_LABEL = {"max_batch_size_1": "max_batch_size 1", "batched": "batched"}
 
 
-def plot_serve(sources: Sequence[str | Path | dict], out_png: str | Path,
-               title: str | None = None) -> Path:
+def plot_serve(sources: Sequence[str | Path | dict], out_png: str | Path, title: str | None = None) -> Path:
     """One line per (result, setting): p50 latency (solid) and p99 (dotted) against samples/s, one point per
     closed-loop concurrency (annotated c=N); open-loop runs as crosses (p50 and p99 at the offered rate).
     Each source is a `bench serve --json` file or an already-loaded result dict."""
@@ -45,17 +44,29 @@ def plot_serve(sources: Sequence[str | Path | dict], out_png: str | Path,
                 ax.annotate(f"c={c}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=col)
             for key, r in res.items():
                 if key.startswith("open@") and r.get("ok"):
-                    ax.plot([r["samples_per_s"]] * 2, [r["latency_ms"]["p50"], r["latency_ms"]["p99"]], "x--",
-                            color=col, alpha=0.8)
-                    ax.annotate(f"open {key[5:]}/s", (r["samples_per_s"], r["latency_ms"]["p99"]),
-                                textcoords="offset points", xytext=(4, 0), fontsize=7, color=col)
+                    ax.plot(
+                        [r["samples_per_s"]] * 2,
+                        [r["latency_ms"]["p50"], r["latency_ms"]["p99"]],
+                        "x--",
+                        color=col,
+                        alpha=0.8,
+                    )
+                    ax.annotate(
+                        f"open {key[5:]}/s",
+                        (r["samples_per_s"], r["latency_ms"]["p99"]),
+                        textcoords="offset points",
+                        xytext=(4, 0),
+                        fontsize=7,
+                        color=col,
+                    )
     ax.set_xlabel("throughput (samples/s)")
     ax.set_ylabel("end-to-end HTTP latency (ms)")
     ax.set_yscale("log")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="upper left")
-    ax.set_title(title or f"scalablemap serve: latency vs throughput ({', '.join(sorted(map(str, machines)))})",
-                 fontsize=9)
+    ax.set_title(
+        title or f"scalablemap serve: latency vs throughput ({', '.join(sorted(map(str, machines)))})", fontsize=9
+    )
     fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Optional
 
 import httpx
 import numpy as np
@@ -43,9 +42,22 @@ def make_sample(out_dir: Path, seed: int = 0) -> Path:
     """One synthetic long-range sample with 1600x900 JPEGs, written by `scalablemap synth`."""
     if not (out_dir / "manifest.jsonl").exists():
         subprocess.run(
-            [sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(out_dir), "--samples", "1",
-             "--seed", str(seed), "--workers", "1"],
-            check=True, stdout=subprocess.DEVNULL,
+            [
+                sys.executable,
+                "-m",
+                "scalablemap.cli",
+                "synth",
+                "--out",
+                str(out_dir),
+                "--samples",
+                "1",
+                "--seed",
+                str(seed),
+                "--workers",
+                "1",
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
         )
     return out_dir
 
@@ -53,14 +65,15 @@ def make_sample(out_dir: Path, seed: int = 0) -> Path:
 class Server:
     """A `scalablemap serve` subprocess on a free loopback port."""
 
-    def __init__(self, args: list[str], env: Optional[dict] = None, log_path: Optional[Path] = None):
+    def __init__(self, args: list[str], env: dict | None = None, log_path: Path | None = None):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = open(log_path, "w") if log_path else subprocess.DEVNULL
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "scalablemap.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             *args],
-            env={**os.environ, **(env or {})}, stdout=self.log, stderr=subprocess.STDOUT,
+            [sys.executable, "-m", "scalablemap.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port), *args],
+            env={**os.environ, **(env or {})},
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
         )
 
     def wait_ready(self, timeout: float = 600.0) -> None:
@@ -93,11 +106,37 @@ class Server:
         self.stop()
 
 
-def drive(url: str, sample: Path, mode: str, concurrency: int = 1, requests: int = 20, duration: float = 60.0,
-          rate: float = 1.0, warmup: int = 2) -> dict:
-    cmd = [sys.executable, "-m", "scalablemap.bench.loadgen", "--url", url + "/v1/predict", "--sample", str(sample),
-           "--mode", mode, "--concurrency", str(concurrency), "--requests", str(requests),
-           "--duration", str(duration), "--rate", str(rate), "--warmup", str(warmup)]
+def drive(
+    url: str,
+    sample: Path,
+    mode: str,
+    concurrency: int = 1,
+    requests: int = 20,
+    duration: float = 60.0,
+    rate: float = 1.0,
+    warmup: int = 2,
+) -> dict:
+    cmd = [
+        sys.executable,
+        "-m",
+        "scalablemap.bench.loadgen",
+        "--url",
+        url + "/v1/predict",
+        "--sample",
+        str(sample),
+        "--mode",
+        mode,
+        "--concurrency",
+        str(concurrency),
+        "--requests",
+        str(requests),
+        "--duration",
+        str(duration),
+        "--rate",
+        str(rate),
+        "--warmup",
+        str(warmup),
+    ]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
 
@@ -107,7 +146,7 @@ class DecodeTimer:
     resize/normalise them into the input buffer, on a pool of the server's default decode thread count.
     It is the floor under the HTTP overhead at concurrency 1 (nothing else can overlap it there)."""
 
-    def __init__(self, sample: Path, cfg, threads: Optional[int] = None):
+    def __init__(self, sample: Path, cfg, threads: int | None = None):
         from concurrent.futures import ThreadPoolExecutor
 
         from scalablemap.bench.loadgen import load_sample
@@ -133,16 +172,28 @@ class DecodeTimer:
         for _ in range(n):
             b = self._builder(self.cfg)
             t0 = time.perf_counter()
-            list(self.pool.map(lambda i: self._one(b, i), range(len(self.items))))
+            list(self.pool.map(lambda i, b=b: self._one(b, i), range(len(self.items))))
             out.append(time.perf_counter() - t0)
         return out
 
 
-def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, concurrency=(1, 8),
-                batched_max_batch_size: int = 8, max_wait_ms: float = 10.0, requests_per_worker: int = 6,
-                min_requests: int = 12, open_loop_rates=(), open_loop_duration: float = 20.0,
-                model_repeats: int = 10, rounds: int = 6, workdir: Optional[str] = None, device: str = "cpu",
-                extra_server_args: tuple = (), log=print) -> dict:
+def bench_serve(
+    preset: str | None = None,
+    checkpoint: str | None = None,
+    concurrency=(1, 8),
+    batched_max_batch_size: int = 8,
+    max_wait_ms: float = 10.0,
+    requests_per_worker: int = 6,
+    min_requests: int = 12,
+    open_loop_rates=(),
+    open_loop_duration: float = 20.0,
+    model_repeats: int = 10,
+    rounds: int = 6,
+    workdir: str | None = None,
+    device: str = "cpu",
+    extra_server_args: tuple = (),
+    log=print,
+) -> dict:
     """Run the benchmark; returns the JSON-able result (see the module docstring).
 
     Args:
@@ -174,49 +225,70 @@ def bench_serve(preset: Optional[str] = None, checkpoint: Optional[str] = None, 
     per_round: list[dict] = []
     for name, mbs in settings.items():
         res = {}
-        with Server(server_args + ["--max-batch-size", str(mbs), "--max-wait-ms", str(max_wait_ms)],
-                    log_path=tmp / f"server-{name}.log") as srv:
+        with Server(
+            server_args + ["--max-batch-size", str(mbs), "--max-wait-ms", str(max_wait_ms)],
+            log_path=tmp / f"server-{name}.log",
+        ) as srv:
             srv.wait_ready()
             if name == "max_batch_size_1" and 1 in concurrency:
                 for k in range(rounds):
                     f = timer.measure(model_repeats)
                     dec_s += decoder.measure(model_repeats)
-                    r = drive(srv.url, sample, "closed", concurrency=1, requests=model_repeats,
-                              warmup=2 if k == 0 else 1)
+                    r = drive(
+                        srv.url, sample, "closed", concurrency=1, requests=model_repeats, warmup=2 if k == 0 else 1
+                    )
                     fwd_s += f
                     http_s += r["latencies_s"]
-                    per_round.append({"forward_p50_ms": float(np.median(f) * 1e3),
-                                      "http_p50_ms": r["latency_ms"].get("p50"),
-                                      "samples_per_s": r["samples_per_s"],
-                                      "server_stages_ms": r.get("server_stages_ms", {})})
-                    log(f"round {k + 1}/{rounds}: model forward p50 {per_round[-1]['forward_p50_ms']:.1f} ms, "
-                        f"HTTP concurrency 1 p50 {r['latency_ms'].get('p50', float('nan')):.1f} ms")
+                    per_round.append(
+                        {
+                            "forward_p50_ms": float(np.median(f) * 1e3),
+                            "http_p50_ms": r["latency_ms"].get("p50"),
+                            "samples_per_s": r["samples_per_s"],
+                            "server_stages_ms": r.get("server_stages_ms", {}),
+                        }
+                    )
+                    log(
+                        f"round {k + 1}/{rounds}: model forward p50 {per_round[-1]['forward_p50_ms']:.1f} ms, "
+                        f"HTTP concurrency 1 p50 {r['latency_ms'].get('p50', float('nan')):.1f} ms"
+                    )
                 lat = summarize_ms(http_s)
                 stage_names = sorted({k for x in per_round for k in x["server_stages_ms"]})
-                res["1"] = {"mode": "closed", "concurrency": 1, "ok": len(http_s), "latency_ms": lat,
-                            "samples_per_s": float(np.median([x["samples_per_s"] for x in per_round])),
-                            # where the time goes, by the server's X-Timing: median over the rounds
-                            "server_stages_ms": {k: float(np.median([x["server_stages_ms"][k] for x in per_round
-                                                                     if k in x["server_stages_ms"]]))
-                                                 for k in stage_names},
-                            "rounds": per_round}
-                log("server stages at concurrency 1 (ms): " + ", ".join(
-                    f"{k[:-3]} {v:.1f}" for k, v in res["1"]["server_stages_ms"].items()))
+                res["1"] = {
+                    "mode": "closed",
+                    "concurrency": 1,
+                    "ok": len(http_s),
+                    "latency_ms": lat,
+                    "samples_per_s": float(np.median([x["samples_per_s"] for x in per_round])),
+                    # where the time goes, by the server's X-Timing: median over the rounds
+                    "server_stages_ms": {
+                        k: float(np.median([x["server_stages_ms"][k] for x in per_round if k in x["server_stages_ms"]]))
+                        for k in stage_names
+                    },
+                    "rounds": per_round,
+                }
+                log(
+                    "server stages at concurrency 1 (ms): "
+                    + ", ".join(f"{k[:-3]} {v:.1f}" for k, v in res["1"]["server_stages_ms"].items())
+                )
             for c in concurrency:
                 if name == "max_batch_size_1" and c == 1:
                     continue
                 n = max(min_requests, requests_per_worker * c)
                 r = drive(srv.url, sample, "closed", concurrency=c, requests=n, warmup=max(2, c))
                 r.pop("latencies_s", None)
-                log(f"{name:18s} concurrency {c:3d}: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} ms  "
-                    f"{r['samples_per_s']:6.2f} samples/s  status {r['status']}")
+                log(
+                    f"{name:18s} concurrency {c:3d}: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} ms  "
+                    f"{r['samples_per_s']:6.2f} samples/s  status {r['status']}"
+                )
                 res[str(c)] = r
             if name == "batched":
                 for rate in open_loop_rates:
                     r = drive(srv.url, sample, "open", rate=rate, duration=open_loop_duration)
                     r.pop("latencies_s", None)
-                    log(f"{name:18s} open loop {rate:5.2f}/s: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} "
-                        f"ms  p99 {r['latency_ms'].get('p99', float('nan')):8.1f} ms")
+                    log(
+                        f"{name:18s} open loop {rate:5.2f}/s: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} "
+                        f"ms  p99 {r['latency_ms'].get('p99', float('nan')):8.1f} ms"
+                    )
                     res[f"open@{rate}"] = r
         results[name] = res
 

@@ -108,7 +108,9 @@ class MapDataset(Dataset):
             for key in ("x_range", "y_range"):
                 if tuple(self.info[key]) != tuple(map(float, getattr(cfg, key))):
                     raise ManifestError(
-                        self.root / "dataset.json", None, key,
+                        self.root / "dataset.json",
+                        None,
+                        key,
                         f"dataset {key} {self.info[key]} does not match the model config {getattr(cfg, key)}",
                     )
         self.samples = [s for _, s in read_manifest(self.root)]

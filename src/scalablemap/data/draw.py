@@ -14,7 +14,6 @@ import numpy as np
 # polyline densification and projection into a camera image have one owner, the core renderer
 from scalablemap.render import densify, project_polyline_to_image
 
-
 CLASS_COLORS = {
     "divider": (255, 140, 0),
     "ped_crossing": (0, 120, 255),

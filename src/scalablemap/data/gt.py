@@ -12,7 +12,7 @@ Both the synthetic generator and the nuScenes converter call `extract_vectors`.
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 import shapely

@@ -32,8 +32,16 @@ from scalablemap.geometry import CAMERA_ORDER, pose_matrix, quat_to_rot, rot_to_
 log = logging.getLogger("scalablemap.nuscenes")
 
 MINI_SPLITS = {
-    "train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094",
-              "scene-1100"],
+    "train": [
+        "scene-0061",
+        "scene-0553",
+        "scene-0655",
+        "scene-0757",
+        "scene-0796",
+        "scene-1077",
+        "scene-1094",
+        "scene-1100",
+    ],
     "val": ["scene-0103", "scene-0916"],
 }
 MAP_LAYERS = ("road_divider", "lane_divider", "ped_crossing", "road_segment", "lane", "drivable_area")
@@ -60,8 +68,9 @@ def _field(rec: dict, key: str, where: str):
     try:
         return rec[key]
     except (KeyError, TypeError):
-        raise NuScenesFormatError(f"{where}: record {rec.get('token', '?') if isinstance(rec, dict) else rec!r} "
-                                  f"has no field {key!r}") from None
+        raise NuScenesFormatError(
+            f"{where}: record {rec.get('token', '?') if isinstance(rec, dict) else rec!r} has no field {key!r}"
+        ) from None
 
 
 def split_scenes(version: str, split: str) -> list[str]:
@@ -100,19 +109,29 @@ class MapExpansion:
             if key not in data:
                 raise NuScenesFormatError(f"{self.path}: missing layer {key!r}")
         where = str(self.path)
-        self.nodes = {_field(n, "token", where): (float(_field(n, "x", where)), float(_field(n, "y", where)))
-                      for n in data["node"]}
+        self.nodes = {
+            _field(n, "token", where): (float(_field(n, "x", where)), float(_field(n, "y", where)))
+            for n in data["node"]
+        }
         self._lines = {_field(rec, "token", where): rec for rec in data["line"]}
         self._polys = {_field(rec, "token", where): rec for rec in data["polygon"]}
         self.layers: dict[str, list] = {}
         for layer in ("road_divider", "lane_divider"):
-            self.layers[layer] = [g for g in (self._line(_field(r, "line_token", f"{where} {layer}"))
-                                              for r in data[layer]) if g is not None]
+            self.layers[layer] = [
+                g
+                for g in (self._line(_field(r, "line_token", f"{where} {layer}")) for r in data[layer])
+                if g is not None
+            ]
         for layer in ("ped_crossing", "road_segment", "lane"):
-            self.layers[layer] = [g for g in (self._polygon(_field(r, "polygon_token", f"{where} {layer}"))
-                                              for r in data[layer]) if g is not None]
+            self.layers[layer] = [
+                g
+                for g in (self._polygon(_field(r, "polygon_token", f"{where} {layer}")) for r in data[layer])
+                if g is not None
+            ]
         self.layers["drivable_area"] = [
-            g for r in data["drivable_area"] for t in _field(r, "polygon_tokens", f"{where} drivable_area")
+            g
+            for r in data["drivable_area"]
+            for t in _field(r, "polygon_tokens", f"{where} drivable_area")
             if (g := self._polygon(t)) is not None
         ]
         self.trees = {k: STRtree(v) if v else None for k, v in self.layers.items()}
@@ -240,8 +259,10 @@ def convert_sample(tables: NuScenesTables, sample: dict, nmap: MapExpansion, out
         T_ego_cam = pose_matrix(cs["translation"], cs["rotation"])
         pose = tables.ego_pose.get(sd["ego_pose_token"])
         T = T_ego_cam if pose is None else T_ref_global @ pose_matrix(pose["translation"], pose["rotation"]) @ T_ego_cam
-        cameras[cam] = {"intrinsics": K, "sensor2ego": {"translation": T[:3, 3].tolist(),
-                                                        "rotation": rot_to_quat(T[:3, :3]).tolist()}}
+        cameras[cam] = {
+            "intrinsics": K,
+            "sensor2ego": {"translation": T[:3, 3].tolist(), "rotation": rot_to_quat(T[:3, :3]).tolist()},
+        }
         images[cam] = os.path.relpath(tables.dataroot / sd["filename"], out)
     x, y = ref_pose["translation"][:2]
     vectors, drivable = map_gt(nmap, (float(x), float(y), _yaw(ref_pose["rotation"])), x_range, y_range)
@@ -252,17 +273,30 @@ def convert_sample(tables: NuScenesTables, sample: dict, nmap: MapExpansion, out
         "sample_id": sample["token"],
         "images": images,
         "cameras": cameras,
-        "ego_pose": {"translation": list(map(float, ref_pose["translation"])),
-                     "rotation": list(map(float, ref_pose["rotation"]))},
+        "ego_pose": {
+            "translation": list(map(float, ref_pose["translation"])),
+            "rotation": list(map(float, ref_pose["rotation"])),
+        },
         "vectors": vectors,
         "drivable_mask": mask_rel,
-        "meta": {"scene": scene["name"], "timestamp": sample.get("timestamp"),
-                 "location": tables.log[scene["log_token"]]["location"], "frame": "ego"},
+        "meta": {
+            "scene": scene["name"],
+            "timestamp": sample.get("timestamp"),
+            "location": tables.log[scene["log_token"]]["location"],
+            "frame": "ego",
+        },
     }
 
 
-def convert(dataroot, version: str, split: str, out, range_name: str = "long", scenes: list[str] | None = None,
-            skip_empty: bool = False) -> int:
+def convert(
+    dataroot,
+    version: str,
+    split: str,
+    out,
+    range_name: str = "long",
+    scenes: list[str] | None = None,
+    skip_empty: bool = False,
+) -> int:
     """Convert a split to a manifest dataset in `out`; returns the number of samples written."""
     out = Path(out)
     (out / "masks").mkdir(parents=True, exist_ok=True)
@@ -286,8 +320,16 @@ def convert(dataroot, version: str, split: str, out, range_name: str = "long", s
                 f.write(sample_to_json(rec) + "\n")
                 n += 1
     tmp.replace(out / "manifest.jsonl")
-    write_dataset_info(out, r["x_range"], r["y_range"], range_name, "scalablemap.convert-nuscenes",
-                       version=version, split=split, dataroot=str(Path(dataroot).resolve()))
+    write_dataset_info(
+        out,
+        r["x_range"],
+        r["y_range"],
+        range_name,
+        "scalablemap.convert-nuscenes",
+        version=version,
+        split=split,
+        dataroot=str(Path(dataroot).resolve()),
+    )
     return n
 
 
@@ -296,7 +338,9 @@ def add_arguments(p) -> None:
     p.add_argument("--version", default="v1.0-mini", choices=["v1.0-mini", "v1.0-trainval"])
     p.add_argument("--split", default="train", choices=["train", "val"])
     p.add_argument("--out", required=True, type=Path, help="output dataset folder")
-    p.add_argument("--range", choices=sorted(RANGES), default="long", help="GT range: long (x +-60 m) or regular (+-30 m)")
+    p.add_argument(
+        "--range", choices=sorted(RANGES), default="long", help="GT range: long (x +-60 m) or regular (+-30 m)"
+    )
     p.add_argument("--skip-empty", action="store_true", help="drop samples without any GT element")
 
 
@@ -311,5 +355,15 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["MINI_SPLITS", "MapExpansion", "NuScenesFormatError", "NuScenesTables", "add_arguments", "convert",
-           "convert_sample", "main", "map_gt", "split_scenes"]
+__all__ = [
+    "MINI_SPLITS",
+    "MapExpansion",
+    "NuScenesFormatError",
+    "NuScenesTables",
+    "add_arguments",
+    "convert",
+    "convert_sample",
+    "main",
+    "map_gt",
+    "split_scenes",
+]

@@ -44,8 +44,9 @@ def offset_polyline(center: np.ndarray, normals: np.ndarray, d: float) -> np.nda
     return center + d * normals
 
 
-def centerline(origin, heading: float, curves: list[tuple[float, float, float]], s0: float, s1: float,
-               step: float = 1.0) -> np.ndarray:
+def centerline(
+    origin, heading: float, curves: list[tuple[float, float, float]], s0: float, s1: float, step: float = 1.0
+) -> np.ndarray:
     """Centreline (N, 2) through `origin` at s = 0 with `heading` there, sampled every `step` m on [s0, s1].
 
     curves: (s_start, s_end, curvature 1/m) intervals; the curvature is 0 elsewhere (heading integrated
@@ -231,12 +232,20 @@ def _random_layout(rng, two_way_p: float = 0.8) -> dict:
         m = n if rng.random() < 0.8 else max(1, n + int(rng.choice([-1, 1])))
         p = [0.4, 0.2, 0.1, 0.3] if n >= 2 else [0.55, 0.3, 0.1, 0.05]
         median = str(rng.choice(["double_yellow", "dashed_yellow", "solid_white", "island"], p=p))
-        return {"right_widths": [width() for _ in range(n)], "left_widths": [width() for _ in range(m)],
-                "median": median, "median_width": float(rng.uniform(1.0, 4.0))}
+        return {
+            "right_widths": [width() for _ in range(n)],
+            "left_widths": [width() for _ in range(m)],
+            "median": median,
+            "median_width": float(rng.uniform(1.0, 4.0)),
+        }
     n = int(rng.choice([1, 2, 2, 3, 4]))
     k = int(rng.integers(0, n))  # lanes left of the centreline (the centreline is then a lane divider)
-    return {"right_widths": [width() for _ in range(n - k)], "left_widths": [width() for _ in range(k)],
-            "median": "oneway", "median_width": 0.0}
+    return {
+        "right_widths": [width() for _ in range(n - k)],
+        "left_widths": [width() for _ in range(k)],
+        "median": "oneway",
+        "median_width": 0.0,
+    }
 
 
 def _oneway_center_marking(rng, road: Road):
@@ -259,8 +268,12 @@ def _arm_crossing(road: Road, zone, outward: int, gap: float, width: float):
     a, b = sorted((i0, i1))
     D = max(road.left_edge, -road.right_edge) + 3.0
     cut = Polygon(
-        [road.center[a] + D * road.normals[a], road.center[b] + D * road.normals[b],
-         road.center[b] - D * road.normals[b], road.center[a] - D * road.normals[a]]
+        [
+            road.center[a] + D * road.normals[a],
+            road.center[b] + D * road.normals[b],
+            road.center[b] - D * road.normals[b],
+            road.center[a] - D * road.normals[a],
+        ]
     )
     poly = cut.intersection(road.footprint())
     if poly.geom_type != "Polygon" or poly.area <= 1.0:
@@ -281,8 +294,12 @@ def _mid_crossing(rng, road: Road):
         return None
     D = max(road.left_edge, -road.right_edge)
     cut = Polygon(
-        [road.center[i] + (D + 3) * road.normals[i], road.center[i + w] + (D + 3) * road.normals[i + w],
-         road.center[i + w] - (D + 3) * road.normals[i + w], road.center[i] - (D + 3) * road.normals[i]]
+        [
+            road.center[i] + (D + 3) * road.normals[i],
+            road.center[i + w] + (D + 3) * road.normals[i + w],
+            road.center[i + w] - (D + 3) * road.normals[i + w],
+            road.center[i] - (D + 3) * road.normals[i],
+        ]
     )
     poly = cut.intersection(road.footprint())
     if poly.geom_type != "Polygon" or poly.area <= 1.0:
@@ -304,8 +321,9 @@ def _place_vehicles(rng, roads, area, n: int) -> list[Box3D]:
             direction = 1
         else:
             d, direction = lanes[int(rng.integers(0, len(lanes)))]
-        i = int(np.clip(np.argmin(np.linalg.norm(road.center, axis=1)) + rng.integers(-80, 81), 1,
-                        len(road.center) - 2))
+        i = int(
+            np.clip(np.argmin(np.linalg.norm(road.center, axis=1)) + rng.integers(-80, 81), 1, len(road.center) - 2)
+        )
         p = road.center[i] + d * road.normals[i]
         t = road.center[i + 1] - road.center[i - 1]
         yaw = math.atan2(t[1], t[0]) + (0.0 if direction > 0 else math.pi) + float(rng.normal(0, 0.03))
@@ -313,8 +331,9 @@ def _place_vehicles(rng, roads, area, n: int) -> list[Box3D]:
         length = float(rng.uniform(7.0, 12.0) if truck else rng.uniform(3.8, 5.2))
         width = float(rng.uniform(2.3, 2.6) if truck else rng.uniform(1.7, 2.0))
         height = float(rng.uniform(2.8, 3.6) if truck else rng.uniform(1.4, 1.9))
-        color = tuple(int(c) for c in (rng.integers(20, 235, 3) if rng.random() < 0.6
-                                       else np.full(3, rng.integers(20, 240))))
+        color = tuple(
+            int(c) for c in (rng.integers(20, 235, 3) if rng.random() < 0.6 else np.full(3, rng.integers(20, 240)))
+        )
         b = Box3D(float(p[0]), float(p[1]), yaw, length, width, height, color)
         fp = Polygon(b.footprint())
         if any(fp.buffer(0.5).intersects(o) for o in taken) or not area.contains(fp.centroid):
@@ -340,8 +359,15 @@ def _place_buildings(rng, road: Road, area, outer: float) -> list[Box3D]:
             t = road.center[j + 1] - road.center[j - 1]
             g = int(rng.integers(90, 220))
             color = (g + int(rng.integers(-20, 21)), g, g - int(rng.integers(0, 30)))
-            b = Box3D(float(p[0]), float(p[1]), math.atan2(t[1], t[0]), length, depth,
-                      float(rng.uniform(4, 22)), tuple(int(np.clip(c, 0, 255)) for c in color))
+            b = Box3D(
+                float(p[0]),
+                float(p[1]),
+                math.atan2(t[1], t[0]),
+                length,
+                depth,
+                float(rng.uniform(4, 22)),
+                tuple(int(np.clip(c, 0, 255)) for c in color),
+            )
             if not Polygon(b.footprint()).buffer(1.0).intersects(area):
                 boxes.append(b)
             i += int(length + rng.uniform(2, 15))
@@ -362,8 +388,12 @@ def random_scene(rng: np.random.Generator) -> Scene:
     main = Road(center, traffic_right=traffic_right, **layout)
     roads = [main]
     junction = rng.random() < 0.45
-    meta = {"traffic": "right" if traffic_right else "left", "junction": junction,
-            "lanes": [len(main.right_widths), len(main.left_widths)], "median": main.median}
+    meta = {
+        "traffic": "right" if traffic_right else "left",
+        "junction": junction,
+        "lanes": [len(main.right_widths), len(main.left_widths)],
+        "median": main.median,
+    }
     if junction:
         i_ego = int(np.argmin(np.linalg.norm(main.center, axis=1)))
         ic = int(np.clip(i_ego + rng.integers(-75, 76), 5, len(main.center) - 6))
@@ -441,8 +471,9 @@ def random_scene(rng: np.random.Generator) -> Scene:
     surround = str(rng.choice(["sidewalk", "sidewalk", "grass", "dirt"]))
     buildings = _place_buildings(rng, main, area, sidewalk) if surround == "sidewalk" and rng.random() < 0.5 else []
     style = {"sidewalk_width": sidewalk, "surround": surround, "curb": surround == "sidewalk"}
-    meta.update({"vehicles": len(vehicles), "buildings": len(buildings), "crossings": len(crossings),
-                 "surround": surround})
+    meta.update(
+        {"vehicles": len(vehicles), "buildings": len(buildings), "crossings": len(crossings), "surround": surround}
+    )
     style["crossing_style"] = str(rng.choice(["zebra", "zebra", "zebra", "ladder"]))
     return Scene(roads, area, islands, dividers, paint, crossings, crossing_dirs, vehicles + buildings, style, meta)
 
@@ -482,12 +513,16 @@ def rig_cameras(rng: np.random.Generator | None, image_size=(1600, 900), jitter:
             K[1, 1] = K[0, 0]
             K[:2, 2] += rng.normal(0, 4.0, 2)
         K = np.diag([sx, sy, 1.0]) @ K
-        out[cam] = {"intrinsics": K.tolist(), "sensor2ego": {"translation": t.tolist(), "rotation": list(map(float, q))}}
+        out[cam] = {
+            "intrinsics": K.tolist(),
+            "sensor2ego": {"translation": t.tolist(), "rotation": list(map(float, q))},
+        }
     return out
 
 
-def make_sample(seed: int, index: int, image_size=(1600, 900), jitter: bool = False,
-                x_range=(-60.0, 60.0), y_range=(-15.0, 15.0)) -> dict:
+def make_sample(
+    seed: int, index: int, image_size=(1600, 900), jitter: bool = False, x_range=(-60.0, 60.0), y_range=(-15.0, 15.0)
+) -> dict:
     """Generate sample `index` of `seed` (deterministic): images, calibration, GT vectors, drivable PNG array.
 
     Returns {"sample_id", "images" [6 uint8 (H, W, 3)] in CAMERA_ORDER, "cameras" {name: calibration},

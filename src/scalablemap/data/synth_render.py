@@ -201,9 +201,11 @@ def random_palette(rng, scene) -> dict:
     tint = rng.uniform(0.92, 1.08, 3)
     asphalt = rng.uniform(55, 120) * np.array([1.0, 1.0, 1.0]) + rng.uniform(-6, 6, 3)
     surround = scene.style["surround"]
-    bg = {"sidewalk": rng.uniform(80, 150) * np.array([0.85, 0.95, 0.7]),
-          "grass": np.array([rng.uniform(50, 90), rng.uniform(80, 130), rng.uniform(30, 70)]),
-          "dirt": np.array([rng.uniform(110, 160), rng.uniform(90, 130), rng.uniform(60, 100)])}[surround]
+    bg = {
+        "sidewalk": rng.uniform(80, 150) * np.array([0.85, 0.95, 0.7]),
+        "grass": np.array([rng.uniform(50, 90), rng.uniform(80, 130), rng.uniform(30, 70)]),
+        "dirt": np.array([rng.uniform(110, 160), rng.uniform(90, 130), rng.uniform(60, 100)]),
+    }[surround]
     pal = np.zeros((NUM_LABELS, 3), np.float32)
     pal[BG] = bg
     pal[SIDEWALK] = rng.uniform(130, 200) * np.array([1.0, 0.98, 0.95])
@@ -287,8 +289,12 @@ def _render_ground(K, R, t, W, H, fine_rgb, coarse_rgb, look) -> np.ndarray:
     r1 = int(sky_rows[-1]) + 1 if len(sky_rows) else 0
     if r1 > 0:  # the sky is smooth: evaluate it on a 4x coarser grid and repeat
         us, vs = u[::4] + 1.5, v[:r1:4] + 1.5
-        sky = _sky(M[0, 0] * us + M[0, 1] * vs + M[0, 2], M[1, 0] * us + M[1, 1] * vs + M[1, 2],
-                   M[2, 0] * us + M[2, 1] * vs + M[2, 2], look)
+        sky = _sky(
+            M[0, 0] * us + M[0, 1] * vs + M[0, 2],
+            M[1, 0] * us + M[1, 1] * vs + M[1, 2],
+            M[2, 0] * us + M[2, 1] * vs + M[2, 2],
+            look,
+        )
         img[:r1] = np.repeat(np.repeat(sky, 4, axis=0), 4, axis=1)[:r1, :W]
     if len(hit_rows) == 0:
         return img
@@ -348,8 +354,9 @@ def _draw_boxes(image: Image.Image, boxes, K, R, t, look):
             cab_fp = loc @ R2 + [b.x, b.y] + shift
             z1 = b.z0 + b.height
             z2 = z1 + 0.45 * b.height if b.length < 6 else z1 + 0.15
-            cb = np.concatenate([np.concatenate([cab_fp, np.full((4, 1), z1)], 1),
-                                 np.concatenate([cab_fp, np.full((4, 1), z2)], 1)])
+            cb = np.concatenate(
+                [np.concatenate([cab_fp, np.full((4, 1), z1)], 1), np.concatenate([cab_fp, np.full((4, 1), z2)], 1)]
+            )
             items.append((d - 1e-3, cb, None))
     items.sort(key=lambda it: -it[0])
     Rt = R.T
@@ -388,7 +395,7 @@ def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng) -> np.n
     noise = _sensor_noise()
     if H <= noise.shape[0] and W <= noise.shape[1]:
         oy, ox = int(rng.integers(0, noise.shape[0] - H + 1)), int(rng.integers(0, noise.shape[1] - W + 1))
-        img += noise[oy:oy + H, ox:ox + W]
+        img += noise[oy : oy + H, ox : ox + W]
     else:  # larger than the tile: repeat it
         img += np.resize(noise, (H, W, 3))
     np.clip(img, 0, 255, out=img)

@@ -31,7 +31,8 @@ Deliberate choices, documented:
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import shapely
@@ -240,7 +241,7 @@ class _Instances:
         self.score.append(score)
         self.closed.append(closed)
 
-    def clipped_to_band(self, lo: float, hi: float) -> "_Instances":
+    def clipped_to_band(self, lo: float, hi: float) -> _Instances:
         out = _Instances()
         for c, s, pts, sc, ring in zip(self.cls, self.sample, self.points, self.score, self.closed):
             for part in clip_to_x_band(pts, lo, hi, closed=ring):

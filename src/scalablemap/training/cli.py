@@ -24,14 +24,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, help="override the warm-up iterations")
     p.add_argument("--init", help="warm-start weights from this checkpoint")
     p.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
-    p.add_argument("--save-dtype", choices=["float32", "float16"], default="float32",
-                   help="dtype of the final checkpoint's weights")
-    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
-                   help="forward-pass precision: auto = bf16 autocast on CUDA, fp32 on CPU; bf16 on CPU uses AMX / "
-                        "AVX-512-BF16 where present (faster, not bit-identical to fp32)")
-    p.add_argument("--ema", type=float, metavar="DECAY",
-                   help="also keep an exponential moving average of the weights with this decay (e.g. 0.999); "
-                        "written as model_ema_last / model_ema_final.safetensors")
+    p.add_argument(
+        "--save-dtype",
+        choices=["float32", "float16"],
+        default="float32",
+        help="dtype of the final checkpoint's weights",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["auto", "fp32", "bf16"],
+        default="auto",
+        help="forward-pass precision: auto = bf16 autocast on CUDA, fp32 on CPU; bf16 on CPU uses AMX / "
+        "AVX-512-BF16 where present (faster, not bit-identical to fp32)",
+    )
+    p.add_argument(
+        "--ema",
+        type=float,
+        metavar="DECAY",
+        help="also keep an exponential moving average of the weights with this decay (e.g. 0.999); "
+        "written as model_ema_last / model_ema_final.safetensors",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -53,10 +65,22 @@ def main(args) -> int:
         optim = dataclasses.replace(optim, warmup_iters=args.warmup)
     cfg = cfg.replace(optim=optim)
     opts = TrainOptions(
-        data=args.data, out=args.out, steps=args.steps, epochs=args.epochs, batch_size=args.batch_size,
-        resume=args.resume, device=args.device, seed=args.seed, workers=args.workers,
-        ckpt_every=args.ckpt_every, log_every=args.log_every, init=args.init, augment=not args.no_augment,
-        progress=not args.no_progress, save_dtype=args.save_dtype, precision=args.precision,
+        data=args.data,
+        out=args.out,
+        steps=args.steps,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        resume=args.resume,
+        device=args.device,
+        seed=args.seed,
+        workers=args.workers,
+        ckpt_every=args.ckpt_every,
+        log_every=args.log_every,
+        init=args.init,
+        augment=not args.no_augment,
+        progress=not args.no_progress,
+        save_dtype=args.save_dtype,
+        precision=args.precision,
         ema_decay=args.ema,
     )
     result = train(cfg, opts)

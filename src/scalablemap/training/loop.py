@@ -25,7 +25,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -76,8 +75,8 @@ class WeightEMA:
 class TrainOptions:
     data: str
     out: str
-    steps: Optional[int] = None
-    epochs: Optional[float] = None
+    steps: int | None = None
+    epochs: float | None = None
     batch_size: int = 2
     resume: bool = False
     device: str = "cpu"
@@ -85,12 +84,12 @@ class TrainOptions:
     workers: int = 0
     ckpt_every: int = 200
     log_every: int = 10
-    init: Optional[str] = None  # warm-start weights from a checkpoint (not a resume)
+    init: str | None = None  # warm-start weights from a checkpoint (not a resume)
     augment: bool = True
     progress: bool = True
     save_dtype: str = "float32"
     precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), fp32, bf16
-    ema_decay: Optional[float] = None  # keep an exponential moving average of the weights (e.g. 0.999)
+    ema_decay: float | None = None  # keep an exponential moving average of the weights (e.g. 0.999)
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -136,8 +135,14 @@ def param_groups(model: torch.nn.Module, cfg: ModelConfig):
     o = cfg.optim
     groups = []
     if backbone:
-        groups.append({"params": backbone, "lr": o.lr * o.backbone_lr_mult, "base_lr": o.lr * o.backbone_lr_mult,
-                       "name": "backbone"})
+        groups.append(
+            {
+                "params": backbone,
+                "lr": o.lr * o.backbone_lr_mult,
+                "base_lr": o.lr * o.backbone_lr_mult,
+                "name": "backbone",
+            }
+        )
     groups.append({"params": rest, "lr": o.lr, "base_lr": o.lr, "name": "rest"})
     return groups
 
@@ -149,8 +154,9 @@ def _move_targets(targets, device):
 # ------------------------------------------------------------------ training state (de)serialisation
 
 
-def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, extra: dict,
-                     ema: Optional[dict] = None) -> None:
+def save_train_state(
+    path: Path, model, optimizer, step: int, epoch_seed: int, extra: dict, ema: dict | None = None
+) -> None:
     tensors = {f"ema.{k}": v for k, v in (ema or {}).items()}
     opt_sd = optimizer.state_dict()
     for pid, st in opt_sd["state"].items():
@@ -171,7 +177,7 @@ def save_train_state(path: Path, model, optimizer, step: int, epoch_seed: int, e
     os.replace(tmp, path)
 
 
-def load_train_state(path: Path, optimizer) -> tuple[int, dict, Optional[dict]]:
+def load_train_state(path: Path, optimizer) -> tuple[int, dict, dict | None]:
     """Restore the optimiser and RNG state; returns (step, extra, weight-EMA tensors or None if the run kept none)."""
     from safetensors import safe_open
 
@@ -188,7 +194,7 @@ def load_train_state(path: Path, optimizer) -> tuple[int, dict, Optional[dict]]:
     groups = json.loads(meta["param_groups"])
     optimizer.load_state_dict({"state": state, "param_groups": groups})
     torch.set_rng_state(tensors["rng.torch"])
-    ema = {k[len("ema."):]: v for k, v in tensors.items() if k.startswith("ema.")}
+    ema = {k[len("ema.") :]: v for k, v in tensors.items() if k.startswith("ema.")}
     return int(meta["step"]), json.loads(meta.get("extra", "{}")), ema or None
 
 
@@ -215,8 +221,9 @@ def plot_loss_curve(metrics_path: Path, out_png: Path) -> None:
     ax.plot(steps, losses, lw=0.8, color="tab:blue", alpha=0.35, label="logged steps")
     if len(losses) >= 5:  # moving average over ~1/20 of the run (at least 5 logged points)
         k = max(5, len(losses) // 20)
-        avg = [sum(losses[max(0, i - k + 1): i + 1]) / len(losses[max(0, i - k + 1): i + 1])
-               for i in range(len(losses))]
+        avg = [
+            sum(losses[max(0, i - k + 1) : i + 1]) / len(losses[max(0, i - k + 1) : i + 1]) for i in range(len(losses))
+        ]
         ax.plot(steps, avg, lw=1.8, color="tab:blue", label=f"moving average ({k} points)")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_yscale("log")
@@ -283,87 +290,108 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
 
     (out / "config.json").write_text(cfg.to_json())
     metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w")
-    collate = _Collate(cfg)
-    use_amp = use_bf16_autocast(opts.precision, device)
-    o = cfg.optim
+    try:
+        collate = _Collate(cfg)
+        use_amp = use_bf16_autocast(opts.precision, device)
+        o = cfg.optim
 
-    pbar = None
-    if opts.progress:
-        from tqdm import tqdm
+        pbar = None
+        if opts.progress:
+            from tqdm import tqdm
 
-        pbar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, file=sys.stderr)
+            pbar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, file=sys.stderr)
 
-    t_window, n_window = time.perf_counter(), 0
-    last_loss = float("nan")
-    model.train()
-    while step < total_steps:
-        epoch, within = divmod(step, steps_per_epoch)
-        if hasattr(dataset, "set_epoch"):
-            dataset.set_epoch(epoch)
-        g = torch.Generator().manual_seed(opts.seed * 1_000_003 + epoch)
-        perm = torch.randperm(n, generator=g)[: steps_per_epoch * bs]
-        indices = perm[within * bs:].tolist()
-        loader = torch.utils.data.DataLoader(
-            torch.utils.data.Subset(dataset, indices),
-            batch_size=bs,
-            shuffle=False,
-            drop_last=True,
-            num_workers=opts.workers,
-            collate_fn=collate,
-            generator=torch.Generator().manual_seed(opts.seed + epoch),
-            persistent_workers=False,
-        )
-        for images, ego2img, targets, drivable, _ids in loader:
-            factor = lr_factor(step, total_steps, o.warmup_iters, o.warmup_ratio, o.min_lr_ratio)
-            for grp in optimizer.param_groups:
-                grp["lr"] = grp["base_lr"] * factor
-            images, ego2img = images.to(device, non_blocking=True), ego2img.to(device)
-            targets = _move_targets(targets, device)
-            drivable = drivable.to(device) if drivable is not None else None
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-                outputs = model(images, ego2img)
-            outputs = as_float32(outputs)
-            loss, terms = criterion(outputs, targets, drivable)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
-            optimizer.step()
-            if ema is not None:
-                ema.update(model)
-            step += 1
-            n_window += images.shape[0]
-            last_loss = float(loss.detach())
-
-            if step % opts.log_every == 0 or step == total_steps or step == 1:
-                dt = time.perf_counter() - t_window
-                sps = n_window / dt if dt > 0 else 0.0
-                t_window, n_window = time.perf_counter(), 0
-                rec = {"step": step, "epoch": epoch, "loss": last_loss, "lr": optimizer.param_groups[-1]["lr"],
-                       "grad_norm": float(grad_norm), "samples_per_s": round(sps, 3),
-                       "terms": {k: round(float(v), 6) for k, v in terms.items()}}
-                metrics_f.write(json.dumps(rec) + "\n")
-                metrics_f.flush()
-                if pbar is not None:
-                    pbar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{rec['lr']:.2e}", sps=f"{sps:.2f}")
-            if pbar is not None:
-                pbar.update(1)
-            if step % opts.ckpt_every == 0 or step == total_steps:
-                save_checkpoint(out / LAST_MODEL, model, cfg, meta={"step": str(step)})
+        t_window, n_window = time.perf_counter(), 0
+        last_loss = float("nan")
+        model.train()
+        while step < total_steps:
+            epoch, within = divmod(step, steps_per_epoch)
+            if hasattr(dataset, "set_epoch"):
+                dataset.set_epoch(epoch)
+            g = torch.Generator().manual_seed(opts.seed * 1_000_003 + epoch)
+            perm = torch.randperm(n, generator=g)[: steps_per_epoch * bs]
+            indices = perm[within * bs :].tolist()
+            loader = torch.utils.data.DataLoader(
+                torch.utils.data.Subset(dataset, indices),
+                batch_size=bs,
+                shuffle=False,
+                drop_last=True,
+                num_workers=opts.workers,
+                collate_fn=collate,
+                generator=torch.Generator().manual_seed(opts.seed + epoch),
+                persistent_workers=False,
+            )
+            for images, ego2img, targets, drivable, _ids in loader:
+                factor = lr_factor(step, total_steps, o.warmup_iters, o.warmup_ratio, o.min_lr_ratio)
+                for grp in optimizer.param_groups:
+                    grp["lr"] = grp["base_lr"] * factor
+                images, ego2img = images.to(device, non_blocking=True), ego2img.to(device)
+                targets = _move_targets(targets, device)
+                drivable = drivable.to(device) if drivable is not None else None
+                with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+                    outputs = model(images, ego2img)
+                outputs = as_float32(outputs)
+                loss, terms = criterion(outputs, targets, drivable)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
+                optimizer.step()
                 if ema is not None:
-                    save_checkpoint(out / EMA_LAST_MODEL, ema.module, cfg,
-                                    meta={"step": str(step), "ema": str(ema.decay)})
-                save_train_state(state_path, model, optimizer, step, opts.seed, {"total_steps": total_steps},
-                                 ema=ema.state_dict() if ema is not None else None)
-                plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
-            if step >= total_steps:
-                break
-    if pbar is not None:
-        pbar.close()
-    metrics_f.close()
+                    ema.update(model)
+                step += 1
+                n_window += images.shape[0]
+                last_loss = float(loss.detach())
+
+                if step % opts.log_every == 0 or step == total_steps or step == 1:
+                    dt = time.perf_counter() - t_window
+                    sps = n_window / dt if dt > 0 else 0.0
+                    t_window, n_window = time.perf_counter(), 0
+                    rec = {
+                        "step": step,
+                        "epoch": epoch,
+                        "loss": last_loss,
+                        "lr": optimizer.param_groups[-1]["lr"],
+                        "grad_norm": float(grad_norm),
+                        "samples_per_s": round(sps, 3),
+                        "terms": {k: round(float(v), 6) for k, v in terms.items()},
+                    }
+                    metrics_f.write(json.dumps(rec) + "\n")
+                    metrics_f.flush()
+                    if pbar is not None:
+                        pbar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{rec['lr']:.2e}", sps=f"{sps:.2f}")
+                if pbar is not None:
+                    pbar.update(1)
+                if step % opts.ckpt_every == 0 or step == total_steps:
+                    save_checkpoint(out / LAST_MODEL, model, cfg, meta={"step": str(step)})
+                    if ema is not None:
+                        save_checkpoint(
+                            out / EMA_LAST_MODEL, ema.module, cfg, meta={"step": str(step), "ema": str(ema.decay)}
+                        )
+                    save_train_state(
+                        state_path,
+                        model,
+                        optimizer,
+                        step,
+                        opts.seed,
+                        {"total_steps": total_steps},
+                        ema=ema.state_dict() if ema is not None else None,
+                    )
+                    plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+                if step >= total_steps:
+                    break
+        if pbar is not None:
+            pbar.close()
+    finally:
+        metrics_f.close()
     dtype = torch.float16 if opts.save_dtype == "float16" else torch.float32
     save_checkpoint(out / FINAL_MODEL, model, cfg, meta={"step": str(step), "seed": str(opts.seed)}, dtype=dtype)
     if ema is not None:
-        save_checkpoint(out / EMA_FINAL_MODEL, ema.module, cfg,
-                        meta={"step": str(step), "seed": str(opts.seed), "ema": str(ema.decay)}, dtype=dtype)
+        save_checkpoint(
+            out / EMA_FINAL_MODEL,
+            ema.module,
+            cfg,
+            meta={"step": str(step), "seed": str(opts.seed), "ema": str(ema.decay)},
+            dtype=dtype,
+        )
     plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
     return {"steps": step, "final_loss": last_loss, "out": str(out)}
