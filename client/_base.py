@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import stat
 import threading
 import time
 import uuid
@@ -74,6 +75,61 @@ def _encode_pil(img, fmt: str, quality: int) -> tuple[bytes, str]:
     return buf.getvalue(), "image/jpeg"
 
 
+_FILE_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _not_regular(mode: int) -> str | None:
+    if stat.S_ISREG(mode):
+        return None
+    return next((what for test, what in _FILE_KINDS if test(mode)), "not a regular file")
+
+
+def read_image_file(path: str | os.PathLike, *, max_bytes: int | None = None, name: str = "image") -> bytes:
+    """The bytes of an image file, read only if it is a regular file (a FIFO, a device such as /dev/zero, a folder
+    or a socket is refused without blocking: the file is opened with O_NONBLOCK and checked with fstat) and, with
+    `max_bytes`, only if it is at most that long (at most max_bytes + 1 bytes are ever read, so a file that grows
+    meanwhile cannot hold memory). Raises InvalidInputError naming the camera and the path."""
+    p = Path(path)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        kind = _not_regular(os.stat(p).st_mode)  # before opening: opening a device can have side effects
+        fd = None if kind is not None else os.open(p, flags)
+    except (OSError, ValueError) as e:  # ValueError: an embedded NUL byte
+        raise InvalidInputError(f"{name}: cannot read image file {p}: {getattr(e, 'strerror', None) or e}") from e
+    if fd is None:
+        raise InvalidInputError(f"{name}: image path {p} is {kind}, not a regular file")
+    try:
+        st = os.fstat(fd)
+        kind = _not_regular(st.st_mode)  # it may have been swapped since the stat
+        if kind is not None:
+            raise InvalidInputError(f"{name}: image path {p} is {kind}, not a regular file")
+        if max_bytes is not None and st.st_size > max_bytes:
+            raise InvalidInputError(f"{name}: image file {p} is {st.st_size} bytes, over the limit of {max_bytes}")
+        limit = None if max_bytes is None else max_bytes + 1
+        chunks, total = [], 0
+        while limit is None or total < limit:
+            want = 1 << 20 if limit is None else min(1 << 20, limit - total)
+            try:
+                b = os.read(fd, want)
+            except OSError as e:
+                raise InvalidInputError(f"{name}: cannot read image file {p}: {e.strerror or e}") from e
+            if not b:
+                break
+            chunks.append(b)
+            total += len(b)
+        if max_bytes is not None and total > max_bytes:
+            raise InvalidInputError(f"{name}: image file {p} is over the limit of {max_bytes} bytes")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
 def encode_image(
     image: Any, *, image_format: str = C.DEFAULT_IMAGE_FORMAT, quality: int = C.JPEG_QUALITY, name: str = "image"
 ) -> tuple[bytes, str]:
@@ -86,10 +142,7 @@ def encode_image(
         raise InvalidInputError(f"image_format must be 'jpeg' or 'png', got {image_format!r}")
     if isinstance(image, (str, os.PathLike)):
         p = Path(image)
-        try:
-            data = p.read_bytes()
-        except OSError as e:
-            raise InvalidInputError(f"{name}: cannot read image file {p}: {e.strerror or e}") from e
+        data = read_image_file(p, name=name)
         what = f"{name} ({p})"
     elif isinstance(image, (bytes, bytearray, memoryview)):
         data = bytes(image)

@@ -1,14 +1,26 @@
 """`scalablemap label`: label a dataset manifest through one or more servers, resumably, exactly once per sample.
 
     scalablemap label --manifest data/manifest.jsonl --server http://gpu-a:8000 --server http://gpu-b:8000 \\
-        --out labels/ [--concurrency 8] [--api-key K] [--retries 5] [--timeout 60]
+        --out labels/ [--concurrency 8] [--api-key K] [--retries 5] [--timeout 60] \\
+        [--max-image-bytes 16777216] [--allow-outside-paths]
 
 Output folder (every coordinate in the nuScenes ego frame: x forward, y left, z up, metres, origin rear axle):
 - `<name>.geojson`: one FeatureCollection per sample (the service's GeoJSON profile, with `frame` and
   `sample_id`), written atomically (temp file in the folder, fsync, os.replace). `<name>` is `safe_name(sample_id)`.
 - `index.jsonl`: one line per finished sample: sample_id, file, status ("ok"), server, ms, request_id, elements.
   Appended and flushed per line; a line cut short by a crash is dropped at the next start.
-- `failures.jsonl`: the samples that failed after retries in the latest run (sample_id, line, reason, ...).
+- `failures.jsonl`: the lines and samples that failed in the latest run (sample_id, line, error, reason, field,
+  ...), one JSON object per line. Writing it never fails on what it is given: text that is not valid Unicode (a
+  lone surrogate in a sample id) is stored escaped (`\\ud800` as the six characters), long text is cut to
+  `MAX_RECORD_TEXT` characters, values that are not JSON are stored as their (capped) repr.
+
+No line or image stops the run: every one is a failure record and the run goes on. A bad line (invalid UTF-8 or
+JSON, a lone surrogate, a line over the manifest reader's length limit, a schema error, a sample id repeated from
+an earlier line) is recorded with its line number and field. Image paths are relative to the manifest's folder; an
+absolute path, or one that resolves (`..`, symlinks) outside that folder, is refused unless `--allow-outside-paths`
+is given. An image is read only if it is a regular file (a FIFO, a device such as /dev/zero, a folder or a socket
+is refused without blocking) of at most `--max-image-bytes` (default 16 MiB, the service's per-image limit; never
+more than that plus one byte is read).
 
 Resuming: the existence of `<name>.geojson` is the source of truth. A rerun removes leftover temp files, skips
 finished samples, adds the index line of a sample whose file was written just before a crash, and never writes a
@@ -38,8 +50,8 @@ from typing import TextIO
 
 from scalablemap.client import _constants as C
 from scalablemap.client._async import AsyncMapClient
-from scalablemap.client._errors import APIStatusError, MapClientError
-from scalablemap.client._manifest import resolve_image_paths
+from scalablemap.client._base import read_image_file
+from scalablemap.client._errors import APIStatusError, InvalidInputError, MapClientError
 from scalablemap.formats.manifest import ManifestError, count_manifest_lines, iter_manifest_lines
 
 INDEX_NAME = "index.jsonl"
@@ -47,6 +59,8 @@ FAILURES_NAME = "failures.jsonl"
 LOCK_NAME = ".label.lock"
 SUFFIX = ".geojson"
 _TMP_RE = re.compile(r"^\..+\.tmp$")
+DEFAULT_MAX_IMAGE_BYTES = 16 * 1024 * 1024  # the service's default per-image limit (ServiceSettings.max_image_bytes)
+MAX_RECORD_TEXT = 4000  # characters of one text value in a failures.jsonl record
 
 # --- file names ----------------------------------------------------------------------------------------------------
 _SAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
@@ -150,13 +164,85 @@ def load_index(path: Path) -> set[str]:
     return done
 
 
+def _safe_str(value: object) -> str:
+    """str(value), or a stand-in when its __str__ raises (or returns something that is not a str)."""
+    try:
+        text = value if isinstance(value, str) else str(value)
+        if not isinstance(text, str):
+            raise TypeError
+        return text
+    except Exception:
+        return f"<{_type_name(value)} whose str() failed>"
+
+
+def _type_name(value: object) -> str:
+    try:
+        return str(type(value).__name__)
+    except Exception:  # pragma: no cover - a metaclass with a hostile __name__
+        return "object"
+
+
+def _safe_text(value: str, cap: int = MAX_RECORD_TEXT) -> str:
+    """Valid Unicode of at most about `cap` characters: lone surrogates become backslash escapes."""
+    more = len(value) - cap
+    if more > 0:
+        value = value[:cap]
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        value = value.encode("utf-8", "backslashreplace").decode("utf-8")
+    return value + (f"... ({more} more characters)" if more > 0 else "")
+
+
+def _jsonable(value: object, depth: int = 0) -> object:
+    """A copy of `value` that json.dumps(allow_nan=False) writes and UTF-8 encodes whatever `value` was: valid
+    text of bounded length, at most 50 items per container and 4 levels, finite numbers, other values as text."""
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, int):
+        return int(value) if -(2**63) <= value < 2**63 else f"<int of {value.bit_length()} bits>"
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else _safe_str(value)
+    if isinstance(value, str):
+        return _safe_text(value)
+    if isinstance(value, dict) and depth < 4:
+        out = {}
+        for k, v in list(value.items())[:50]:
+            key = k if isinstance(k, str) else _safe_str(k)
+            out[_safe_text(key, 200)] = _jsonable(v, depth + 1)
+        return out
+    if isinstance(value, (list, tuple)) and depth < 4:
+        return [_jsonable(v, depth + 1) for v in list(value)[:50]]
+    return _safe_text(_safe_str(value))
+
+
 class _JsonlAppender:
-    def __init__(self, path: Path, mode: str = "a"):
-        self._f = path.open(mode, encoding="utf-8")
+    """One JSON object per line, flushed per line. With `strict=False` (failures.jsonl) `write` never raises: the
+    record is made JSON-safe first (`_jsonable`), and a record that still cannot be written is reported once on
+    stderr and counted in `lost`."""
+
+    def __init__(self, path: Path, mode: str = "a", *, strict: bool = True):
+        self._f = path.open(mode, encoding="utf-8", errors="backslashreplace")
+        self._strict = strict
+        self.lost = 0
 
     def write(self, doc: dict) -> None:
-        self._f.write(json.dumps(doc, ensure_ascii=False, separators=(",", ":")) + "\n")
-        self._f.flush()
+        if self._strict:
+            self._f.write(json.dumps(doc, ensure_ascii=False, separators=(",", ":")) + "\n")
+            self._f.flush()
+            return
+        try:
+            try:
+                line = json.dumps(_jsonable(doc), ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+            except Exception:
+                line = json.dumps({"error": "UnwritableRecord", "reason": "this failure record could not be written"})
+            self._f.write(line + "\n")
+            self._f.flush()
+        except Exception as e:  # a full disk: keep labelling, say so once
+            self.lost += 1
+            if self.lost == 1:
+                with contextlib.suppress(Exception):
+                    print(f"scalablemap label: cannot write {self._f.name}: {_safe_str(e)}", file=sys.stderr)
 
     def close(self) -> None:
         self._f.close()
@@ -299,14 +385,73 @@ def _now() -> str:
 
 
 def _reason(exc: BaseException) -> dict:
-    doc = {"error": type(exc).__name__, "reason": str(exc)}
-    if isinstance(exc, ManifestError) and exc.field:
-        doc["field"] = exc.field
-    if isinstance(exc, APIStatusError):
-        doc["status"] = exc.status_code
-        if exc.errors:
-            doc["errors"] = exc.errors
+    """error (the exception's type), reason (its text), field, status and errors where known; never raises."""
+    doc: dict = {"error": _type_name(exc), "reason": _safe_str(exc)}
+    try:
+        if isinstance(exc, ManifestError) and exc.field:
+            doc["field"] = exc.field
+        if isinstance(exc, APIStatusError):
+            doc["status"] = exc.status_code
+            if exc.errors:
+                doc["errors"] = exc.errors
+    except Exception:
+        pass
     return doc
+
+
+def resolve_sample_images(
+    images: dict, root: Path, *, allow_outside: bool = False, manifest: Path | str = "<manifest>", line_no=None
+) -> dict[str, Path]:
+    """camera -> image path, each relative to the manifest's folder `root` (resolved). Without `allow_outside`, an
+    absolute path or one that resolves (through '..' or symlinks) outside `root` is a ManifestError naming the
+    line and the field `images.<camera>`; with it, absolute paths are kept and relative ones joined to `root`."""
+    out: dict[str, Path] = {}
+    for cam, rel in images.items():
+        where = f"images.{cam}"
+        shown = repr(rel if len(rel) <= 200 else rel[:200] + "...")
+        if "\x00" in rel:
+            raise ManifestError(manifest, line_no, where, f"image path {shown} contains a NUL character")
+        p = Path(rel)
+        if p.is_absolute() and not allow_outside:
+            raise ManifestError(
+                manifest,
+                line_no,
+                where,
+                f"absolute image path {shown} refused: paths are relative to the manifest's folder"
+                " (--allow-outside-paths allows it)",
+            )
+        full = p if p.is_absolute() else root / p
+        if not allow_outside:
+            try:
+                resolved = full.resolve()
+            except (OSError, RuntimeError, ValueError) as e:  # a symlink loop, a name too long
+                raise ManifestError(manifest, line_no, where, f"cannot resolve image path {shown}: {e}") from None
+            if not resolved.is_relative_to(root):
+                raise ManifestError(
+                    manifest,
+                    line_no,
+                    where,
+                    f"image path {shown} resolves to {resolved}, outside the manifest's folder {root}"
+                    " (--allow-outside-paths allows it)",
+                )
+            full = resolved
+        out[cam] = full
+    return out
+
+
+def read_sample_images(
+    paths: dict[str, Path], max_bytes: int | None, *, manifest: Path | str = "<manifest>", line_no=None
+) -> dict[str, bytes]:
+    """camera -> the image file's bytes (`read_image_file`: regular files only, at most `max_bytes`); a file that
+    cannot be read is a ManifestError naming the line and the field `images.<camera>`."""
+    out: dict[str, bytes] = {}
+    for cam, p in paths.items():
+        try:
+            out[cam] = read_image_file(p, max_bytes=max_bytes, name="image")
+        except InvalidInputError as e:
+            msg = _safe_str(e).removeprefix("image: ")
+            raise ManifestError(manifest, line_no, f"images.{cam}", msg) from None
+    return out
 
 
 async def label_manifest(
@@ -323,19 +468,25 @@ async def label_manifest(
     progress: Progress | None = None,
     client: AsyncMapClient | None = None,
     stop: asyncio.Event | None = None,
+    max_image_bytes: int | None = DEFAULT_MAX_IMAGE_BYTES,
+    allow_outside_paths: bool = False,
 ) -> LabelSummary:
     """Label every sample of `manifest` into `out_dir` (see the module docstring). `client` overrides the one
     built from `servers` (tests pass a transport this way); setting `stop` ends the run after the in-flight
-    samples."""
+    samples. `max_image_bytes` caps each image file (None: no cap); `allow_outside_paths` lets image paths be
+    absolute or lead outside the manifest's folder."""
     manifest, out_dir = Path(manifest), Path(out_dir)
     if concurrency < 1:
         raise LabelUsageError("--concurrency must be >= 1")
+    if max_image_bytes is not None and max_image_bytes < 1:
+        raise LabelUsageError("--max-image-bytes must be >= 1")
     if not manifest.is_file():
         raise LabelUsageError(f"manifest {manifest} does not exist or is not a file")
     if out_dir.exists() and not out_dir.is_dir():
         raise LabelUsageError(f"--out {out_dir} exists and is not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     out_dir = out_dir.resolve()
+    root = manifest.resolve().parent
     stop = stop or asyncio.Event()
     summary = LabelSummary()
     t0 = time.monotonic()
@@ -349,9 +500,9 @@ async def label_manifest(
         if client is None:  # before the output files: a bad --server raises here and leaves nothing open
             client = AsyncMapClient(list(servers), api_key=api_key, timeout=timeout, max_retries=retries)
         index = _JsonlAppender(out_dir / INDEX_NAME, "a")
-        failures = _JsonlAppender(out_dir / FAILURES_NAME, "w")
+        failures = _JsonlAppender(out_dir / FAILURES_NAME, "w", strict=False)
         queue: asyncio.Queue = asyncio.Queue(maxsize=2 * concurrency)
-        in_flight: set[str] = set()
+        first_line: dict[str, int] = {}  # sample id -> the line it was first seen on in this run
 
         def count(what: str) -> None:
             setattr(summary, what, getattr(summary, what) + 1)
@@ -359,8 +510,11 @@ async def label_manifest(
                 progress.add(what)
 
         def fail(line_no: int, sample_id: str | None, exc: BaseException) -> None:
-            failures.write({"sample_id": sample_id, "line": line_no, **_reason(exc), "time": _now()})
-            count("failed")
+            """Record one failure; never raises (whatever the id or the exception)."""
+            with contextlib.suppress(Exception):
+                failures.write({"sample_id": sample_id, "line": line_no, **_reason(exc), "time": _now()})
+            with contextlib.suppress(Exception):
+                count("failed")
 
         async def produce() -> None:
             for k, ml in enumerate(iter_manifest_lines(manifest)):
@@ -371,33 +525,50 @@ async def label_manifest(
                 if ml.error is not None:
                     fail(ml.line_no, ml.error.sample_id, ml.error)
                     continue
-                sample = ml.sample
-                sid = sample.sample_id
-                path = output_path(out_dir, sid)
-                if path.exists():
-                    if sid not in indexed:  # written just before a crash, index line lost
-                        index.write(
-                            {
-                                "sample_id": sid,
-                                "file": path.name,
-                                "status": "ok",
-                                "server": None,
-                                "ms": None,
-                                "recovered": True,
-                                "time": _now(),
-                            }
-                        )
-                        indexed.add(sid)
-                        summary.recovered += 1
-                    count("skipped")
+                try:
+                    job = prepare(ml)
+                except Exception as e:  # one line never ends the run
+                    fail(ml.line_no, getattr(ml.sample, "sample_id", None), e)
                     continue
-                if sid in in_flight:  # the same sample twice in a row in the manifest
-                    count("skipped")
-                    continue
-                in_flight.add(sid)
-                await queue.put(
-                    _Job(ml.line_no, sid, path, resolve_image_paths(sample, manifest), sample.calibration())
+                if job is not None:
+                    await queue.put(job)
+
+        def prepare(ml) -> _Job | None:
+            """The job of a valid line, or None when its sample is done already; raises on a repeated sample id
+            and on image paths that are refused."""
+            sample = ml.sample
+            sid = sample.sample_id
+            if sid in first_line:
+                raise ManifestError(
+                    manifest,
+                    ml.line_no,
+                    "sample_id",
+                    f"duplicate sample_id {_safe_text(sid, 200)!r} (first on line {first_line[sid]}); line ignored",
+                    sid,
                 )
+            first_line[sid] = ml.line_no
+            path = output_path(out_dir, sid)
+            if path.exists():
+                if sid not in indexed:  # written just before a crash, index line lost
+                    index.write(
+                        {
+                            "sample_id": sid,
+                            "file": path.name,
+                            "status": "ok",
+                            "server": None,
+                            "ms": None,
+                            "recovered": True,
+                            "time": _now(),
+                        }
+                    )
+                    indexed.add(sid)
+                    summary.recovered += 1
+                count("skipped")
+                return None
+            images = resolve_sample_images(
+                sample.images, root, allow_outside=allow_outside_paths, manifest=manifest, line_no=ml.line_no
+            )
+            return _Job(ml.line_no, sid, path, images, sample.calibration())
 
         async def work() -> None:
             while True:
@@ -410,15 +581,16 @@ async def label_manifest(
                         continue
                     await handle(job)
                 finally:
-                    if job is not None:
-                        in_flight.discard(job.sample_id)
                     queue.task_done()
 
         async def handle(job: _Job) -> None:
             t = time.perf_counter()
             try:
+                images = await asyncio.to_thread(
+                    read_sample_images, job.images, max_image_bytes, manifest=manifest, line_no=job.line_no
+                )
                 pred = await client.predict(
-                    job.images,
+                    images,
                     job.calibration,
                     sample_id=job.sample_id,
                     score_threshold=score_threshold,
@@ -500,6 +672,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--score-threshold", type=float, default=None, help="server-side score filter")
     parser.add_argument("--max-elements", type=int, default=None, help="server-side cap on elements per sample")
+    parser.add_argument(
+        "--max-image-bytes",
+        type=int,
+        default=DEFAULT_MAX_IMAGE_BYTES,
+        metavar="N",
+        help=f"largest image file read, in bytes (default {DEFAULT_MAX_IMAGE_BYTES}, the service's per-image limit);"
+        " a larger file, or one that is not a regular file (FIFO, device, folder), is a failure of its sample",
+    )
+    parser.add_argument(
+        "--allow-outside-paths",
+        action="store_true",
+        help="accept absolute image paths and paths that lead ('..', symlinks) outside the manifest's folder"
+        " (refused by default: such a line is a failure)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
 
 
@@ -509,6 +695,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if args.timeout is not None and args.timeout <= 0:
         print("scalablemap label: --timeout must be > 0", file=sys.stderr)
+        return 2
+    if args.max_image_bytes < 1:
+        print("scalablemap label: --max-image-bytes must be >= 1", file=sys.stderr)
         return 2
     progress = Progress(None, sys.stderr, enabled=not args.quiet)
 
@@ -530,6 +719,8 @@ def main(args: argparse.Namespace) -> int:
             max_elements=args.max_elements,
             progress=progress,
             stop=stop,
+            max_image_bytes=args.max_image_bytes,
+            allow_outside_paths=args.allow_outside_paths,
         )
 
     try:
@@ -554,6 +745,7 @@ def _on_signal(stop: asyncio.Event, loop: asyncio.AbstractEventLoop, sig: int) -
 
 
 __all__ = [
+    "DEFAULT_MAX_IMAGE_BYTES",
     "LabelSummary",
     "Progress",
     "add_arguments",
@@ -561,7 +753,9 @@ __all__ = [
     "load_index",
     "main",
     "output_path",
+    "read_sample_images",
     "remove_temp_files",
+    "resolve_sample_images",
     "safe_name",
     "write_atomic",
 ]
