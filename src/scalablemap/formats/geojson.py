@@ -13,6 +13,8 @@ serialise to identical bytes.
 - foreign members: `profile`, `frame` (EGO_FRAME), `model`, `sample_id`; with an ego pose also `global_frame` and
   `global_features` (the same features in the request's global frame, [x, y, z] metres, via the ego pose; still
   not WGS 84: the project has no geodetic encoding). The service appends `timing` last unless asked not to.
+- every number is finite: an element with a non-finite score or position (in either frame, after rounding) is
+  left out of both feature lists, and `dropped_non_finite` (after `features`, only when > 0) counts them.
 
 Decoding reads `features` only (ego metres); a Polygon contributes its exterior ring (holes are ignored), a z is
 dropped, a closed element's first point is repeated at its end. Every error is a `GeoJSONError` naming the field,
@@ -129,21 +131,49 @@ def feature_collection(
     """The profile's FeatureCollection of post-processed elements ({"category", "score", "points" (P, 2) ego
     metres, "closed", "query_id"}, best first). `model_info` is copied into `model`; an `ego_pose` adds
     `global_frame` and `global_features`."""
+    to_global = None
+    if ego_pose is not None:
+        t, q = ego_pose.translation, ego_pose.rotation
+
+        def to_global(p):
+            return ego_to_global(p, t, q)
+
+    kept = [el for el in elements if finite_element(el, decimals, to_global)]
     doc = {
         "type": "FeatureCollection",
         "profile": GEOJSON_PROFILE,
         "frame": EGO_FRAME,
         "model": model_info,
         "sample_id": sample_id,
-        "features": encode_features(elements, decimals=decimals, closed_property=closed_property),
+        "features": encode_features(kept, decimals=decimals, closed_property=closed_property),
     }
-    if ego_pose is not None:
-        t, q = ego_pose.translation, ego_pose.rotation
+    if len(kept) < len(elements):
+        doc["dropped_non_finite"] = len(elements) - len(kept)
+    if to_global is not None:
         doc["global_frame"] = global_frame(ego_pose)
         doc["global_features"] = encode_features(
-            elements, decimals=decimals, closed_property=closed_property, transform=lambda p: ego_to_global(p, t, q)
+            kept, decimals=decimals, closed_property=closed_property, transform=to_global
         )
     return doc
+
+
+def finite_element(element: Mapping, decimals: int | None = 3, transform=None) -> bool:
+    """Whether every number the element would be written with is finite: its score and its points, rounded to
+    `decimals`, in the ego frame and (with `transform`) the global one. A non-finite number has no JSON form
+    (orjson would write null, the stdlib NaN), so `feature_collection` leaves such an element out (counted in
+    `dropped_non_finite`) rather than failing the whole answer."""
+    try:
+        score = float(element["score"])
+        pts = np.asarray(element["points"], dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    if not math.isfinite(score) or not np.isfinite(pts).all():
+        return False
+    with np.errstate(all="ignore"):  # overflow in the transform or the rounding is the finding, not a warning
+        for p in (pts,) if transform is None else (pts, np.asarray(transform(pts), dtype=np.float64)):
+            if not np.isfinite(p if decimals is None else np.round(p, decimals)).all():
+                return False
+    return True
 
 
 def dumps(doc: dict) -> bytes:
@@ -304,6 +334,7 @@ __all__ = [
     "encode_features",
     "encode_geometry",
     "feature_collection",
+    "finite_element",
     "global_frame",
     "positions",
     "score",

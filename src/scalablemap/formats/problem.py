@@ -1,7 +1,8 @@
 """The error body of every non-2xx answer: RFC 9457 problem details, `application/problem+json`.
 
-Shape (members in this order): `{type, title, status, detail, instance, request_id (when known), errors}`, where
-`type` is `https://scalablemap.dev/problems/<slug>` and `errors` is a list of `{field, message}`. `field` names the
+Shape (members in this order): `{type, title, status, detail, instance, request_id (when known), errors,
+errors_total (only when errors were left off)}`, where `type` is `https://scalablemap.dev/problems/<slug>` and
+`errors` is a list of at most MAX_ERRORS (20) `{field, message}`. `field` names the
 offending input: a multipart part (`CAM_FRONT`, `calibration`), a path inside the calibration JSON
 (`calibration.cameras.CAM_BACK.intrinsics`), a query parameter (`query.score_threshold`), a header
 (`header.X-Request-Timeout-Ms`) or `body`.
@@ -18,6 +19,9 @@ from typing import Any
 
 PROBLEM_TYPE_BASE = "https://scalablemap.dev/problems/"
 PROBLEM_MEDIA_TYPE = "application/problem+json"
+MAX_ERRORS = 20
+"""A body lists the first MAX_ERRORS entries of `errors`; when there were more, `errors_total` (after `errors`)
+says how many (so a request of 20,000 bad parts or keys gets a small answer)."""
 
 TITLES = {
     400: "Bad Request",
@@ -60,6 +64,9 @@ def pydantic_errors(errors: Iterable[dict], prefix: str = "") -> list[dict]:
     out = []
     for e in errors:
         loc = list(e.get("loc", ()))
+        ctx = e.get("ctx")
+        if isinstance(ctx, dict) and isinstance(ctx.get("path"), tuple):  # a path below the field (schema bounds)
+            loc += list(ctx["path"])
         field = _loc_to_field(loc) if not prefix else ".".join([prefix] + [str(p) for p in loc])
         msg = str(e.get("msg", "invalid value"))
         if msg.startswith("Value error, "):
@@ -87,7 +94,10 @@ def problem_document(
     }
     if request_id:
         body["request_id"] = request_id
-    body["errors"] = errors or []
+    errors = errors or []
+    body["errors"] = errors[:MAX_ERRORS]
+    if len(errors) > MAX_ERRORS:
+        body["errors_total"] = len(errors)
     return body
 
 
@@ -128,6 +138,7 @@ def problem_errors(problem: dict) -> list:
 
 
 __all__ = [
+    "MAX_ERRORS",
     "PROBLEM_MEDIA_TYPE",
     "PROBLEM_TYPE_BASE",
     "TITLES",
