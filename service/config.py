@@ -46,6 +46,8 @@ class Settings(BaseSettings):
     max_calibration_bytes: int = Field(default=256 * 1024, ge=256)
     max_image_pixels: int = Field(default=40_000_000, ge=1)  # W * H read from the header, before decoding
     max_image_side: int = Field(default=8192, ge=16)
+    # multipart parts read per request: 6 cameras + calibration + a few extras (reported by name); beyond: 413
+    max_parts: int = Field(default=16, ge=7, le=1024)
     max_request_timeout_ms: int = Field(default=600_000, ge=1)
 
     # --- auth ---

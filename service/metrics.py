@@ -1,14 +1,15 @@
 """Prometheus metrics, one registry per app (so several apps can live in one test process).
 
 Names (the HPA uses `scalablemap_queue_depth`):
-- scalablemap_http_requests_total{route, method, status}
+- scalablemap_http_requests_total{route, method, status}: status 499 is a client that went away (mid-upload,
+  queued or running; see service/predict.py), never counted as a 5xx
 - scalablemap_http_request_duration_seconds{route} (histogram)
 - scalablemap_stage_duration_seconds{stage} (histogram): parse, decode, preprocess, queue_wait, inference,
   serialise
 - scalablemap_batch_size (histogram), scalablemap_batch_exec_seconds (histogram)
 - scalablemap_queue_depth, scalablemap_inflight_requests, scalablemap_ready (gauges)
 - scalablemap_rejected_total{reason}: queue_full, deadline_unmeetable, deadline (expired in the queue),
-  cancelled (skipped by the batcher), client_disconnected, not_ready, draining, unauthorized, invalid_input,
+  cancelled (skipped by the batcher), client_disconnected (every 499), not_ready, draining, unauthorized, invalid_input,
   too_large, backend_error
 - scalablemap_model_info{preset, checkpoint_sha256, device, batch_mode} = 1
 """

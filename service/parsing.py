@@ -4,7 +4,11 @@
   the total size is counted while streaming, so a body over `max_body_bytes` gets 413 without reading the
   rest, whether Content-Length is absent (chunked), honest or too small. Each part has its own cap.
 - Parts: the six cameras (CAM_FRONT, ...) as files and `calibration` (file or text field, JSON). Unknown,
-  unnamed or repeated parts are reported by name; their bytes are discarded, never buffered.
+  unnamed or repeated parts are reported by name; their bytes are discarded, never buffered. At most
+  `max_parts` parts are read: the first part beyond it ends the request (413 `too-many-parts`) and the rest of
+  the body is never parsed, so a body of thousands of tiny parts costs no more than a valid one.
+- A client that closes the connection before the body is complete raises `ClientGone` (not a ProblemError:
+  nobody is left to answer; the service records it as 499).
 - Images: JPEG or PNG by content sniffing (not by the declared type). Dimensions are read from the header
   and checked against `max_image_pixels` / `max_image_side` BEFORE any pixel is decoded (decompression
   bombs). JPEGs larger than the network input are decoded at reduced scale with `Image.draft` (1/2, 1/4,
@@ -22,10 +26,11 @@ import orjson
 from PIL import Image, UnidentifiedImageError
 from pydantic import ValidationError
 from python_multipart.multipart import MultipartParseError, MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect
 
 from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.imaging import draft_reduced
-from scalablemap.schema import Calibration
+from scalablemap.schema import Calibration, image_size_errors
 
 from .errors import ProblemError, field_error, pydantic_errors
 
@@ -40,10 +45,26 @@ class Limits:
     max_calibration_bytes: int = 256 * 1024
     max_image_pixels: int = 40_000_000
     max_image_side: int = 8192
+    max_parts: int = 16  # the six cameras and the calibration, plus a few tolerated (and reported) extras
 
     @classmethod
     def from_settings(cls, s) -> Limits:
-        return cls(s.max_body_bytes, s.max_image_bytes, s.max_calibration_bytes, s.max_image_pixels, s.max_image_side)
+        return cls(
+            s.max_body_bytes,
+            s.max_image_bytes,
+            s.max_calibration_bytes,
+            s.max_image_pixels,
+            s.max_image_side,
+            max_parts=s.max_parts,
+        )
+
+
+class ClientGone(Exception):
+    """The client closed the connection before its body was complete (after `bytes_received` body bytes)."""
+
+    def __init__(self, bytes_received: int):
+        self.bytes_received = bytes_received
+        super().__init__(f"client disconnected after {bytes_received} body bytes")
 
 
 @dataclass
@@ -69,6 +90,16 @@ def _too_large(field_name: str, what: str, limit: int) -> ProblemError:
         "content-too-large",
         f"{what} exceeds the limit of {limit} bytes",
         [field_error(field_name, f"larger than {limit} bytes")],
+    )
+
+
+def _too_many_parts(limit: int) -> ProblemError:
+    return ProblemError(
+        413,
+        "too-many-parts",
+        f"the multipart body has more than {limit} parts (max_parts); a request needs the six cameras and the "
+        "calibration",
+        [field_error("body", f"more than {limit} parts")],
     )
 
 
@@ -124,7 +155,8 @@ async def read_multipart(
     limits: Limits,
     on_image: Callable[[str, bytes], None] | None = None,
 ) -> RawRequest:
-    """Stream-parse the prediction request. Raises ProblemError (400/413/415/422) naming the field.
+    """Stream-parse the prediction request. Raises ProblemError (400/413/415/422) naming the field, or
+    ClientGone when the stream ends in a disconnect (starlette's ClientDisconnect).
 
     Args:
         on_image: called on the event loop with (camera, bytes) as soon as each camera part is complete and
@@ -142,9 +174,13 @@ async def read_multipart(
     hdr_value = bytearray()
     hdrs: dict[bytes, bytes] = {}
     size_error: list[ProblemError] = []
+    n_parts = 0
 
     def on_part_begin():
-        nonlocal cur
+        nonlocal cur, n_parts
+        n_parts += 1
+        if n_parts > limits.max_parts:  # raised through the parser: the rest of the body is never parsed
+            raise _too_many_parts(limits.max_parts)
         cur = _Part()
         hdrs.clear()
 
@@ -228,6 +264,8 @@ async def read_multipart(
             if size_error:
                 raise size_error[0]
         parser.finalize()
+    except ClientDisconnect:
+        raise ClientGone(total) from None
     except MultipartParseError as e:
         raise ProblemError(
             400,
@@ -256,6 +294,7 @@ async def read_multipart(
             errors,
         )
     images = {cam: parts[cam] for cam in CAMERA_ORDER}
+    check_calibration_images(parts[CALIBRATION_PART], images, limits)  # 422: intrinsics that do not fit the images
     return RawRequest(images=images, calibration=parts[CALIBRATION_PART], body_bytes=total)
 
 
@@ -296,6 +335,62 @@ def parse_calibration(data: bytes) -> Calibration:
             "calibration failed validation: " + "; ".join(f"{x['field']}: {x['message']}" for x in errs[:5]),
             errs,
         ) from None
+
+
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame: carries the image size
+_MAX_JPEG_SEGMENTS = 256  # real files have a few dozen before the frame header; the scan is on the event loop
+
+
+def image_header_size(data: bytes) -> tuple[int, int] | None:
+    """(W, H) from a PNG IHDR or a JPEG start-of-frame header, without PIL and without decoding; None when the
+    header is not found in the first _MAX_JPEG_SEGMENTS segments (the decode then reports what is wrong)."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    for _ in range(_MAX_JPEG_SEGMENTS):
+        while i < n and data[i] == 0xFF:  # fill bytes before a marker
+            i += 1
+        if i + 2 >= n or data[i - 1] != 0xFF:
+            return None
+        marker = data[i]
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length
+            i += 1
+            continue
+        length = int.from_bytes(data[i + 1 : i + 3], "big")
+        if marker in _SOF_MARKERS:
+            if length < 7 or i + 8 > n:
+                return None
+            return int.from_bytes(data[i + 6 : i + 8], "big"), int.from_bytes(data[i + 4 : i + 6], "big")
+        if marker == 0xDA or length < 2:  # scan data before any frame header: not a JPEG we can read
+            return None
+        i += 1 + length
+    return None
+
+
+def check_calibration_images(calibration: bytes, images: Mapping[str, bytes], limits: Limits) -> None:
+    """The calibration's image-size rules (`scalablemap.schema.image_size_errors`: focal lengths and principal
+    point plausible for each image's size, read from its header) -> 422 invalid-calibration naming the entry,
+    e.g. `calibration.cameras.CAM_FRONT.intrinsics.0.0`. An invalid calibration raises parse_calibration's 422
+    here; an image whose header cannot be read, or whose size breaks the limits, is skipped (its decode reports
+    it: 413 or 422 on the image). Parses the calibration once more than the caller does (a few hundred
+    microseconds for a valid one, bounded by max_calibration_bytes)."""
+    calib = parse_calibration(calibration)
+    sizes = {}
+    for cam, data in images.items():
+        size = image_header_size(data)
+        ok = size is not None and min(size) >= 2 and max(size) <= limits.max_image_side
+        sizes[cam] = size if ok and size[0] * size[1] <= limits.max_image_pixels else None
+    errs = image_size_errors(calib, sizes)
+    if errs:
+        fields = pydantic_errors(errs, prefix=CALIBRATION_PART)
+        raise ProblemError(
+            422,
+            "invalid-calibration",
+            "calibration does not fit the images: " + "; ".join(f"{x['field']}: {x['message']}" for x in fields[:3]),
+            fields,
+        )
 
 
 @dataclass(frozen=True)
@@ -381,13 +476,16 @@ def decode_into(builder, name: str, data: bytes, limits: Limits, target_size=Non
 
 __all__ = [
     "CALIBRATION_PART",
+    "ClientGone",
     "DecodedImage",
     "Limits",
     "RawRequest",
+    "check_calibration_images",
     "check_content_length",
     "check_content_type",
     "decode_image",
     "decode_into",
+    "image_header_size",
     "parse_calibration",
     "read_multipart",
 ]

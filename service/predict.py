@@ -11,6 +11,11 @@ hidden in `parse_ms`.
 The request path is three steps, each a function: `receive` (parse, decode, preprocess -> `Received`), `infer`
 (queue wait and inference on the batcher's worker -> `Inferred`, or None when the client left) and `respond`
 (serialise: JSON or PNG, the timing member and headers).
+
+A client that goes away is not a server error: mid-upload (`ClientGone` from the body stream) or while its
+request waits for inference, the request is answered with status 499 (which nobody reads; the access log and
+`scalablemap_http_requests_total` record it), counted as `client_disconnected`, logged once at INFO without a
+traceback, and leaves nothing behind: decodes not yet running are cancelled, a queued job is skipped.
 """
 
 from __future__ import annotations
@@ -32,13 +37,15 @@ from .batcher import BatcherStopped, DeadlineExceeded, QueueFull
 from .deps import AuthDep, PredictorDep, RuntimeDep
 from .errors import ProblemError, field_error
 from .geojson import dumps, feature_collection
-from .parsing import Limits, decode_into, parse_calibration, read_multipart
+from .parsing import ClientGone, Limits, decode_into, parse_calibration, read_multipart
 from .protocol import InputBuilder, Predictor
 from .routes.info import model_member
 from .runtime import Runtime, WorkItem
 
 log = logging.getLogger("scalablemap.service")
 router = APIRouter()
+
+CLIENT_GONE_STATUS = 499  # nginx's "client closed request": never sent, recorded in the metrics and access log
 
 _OPENAPI_BODY = {
     "requestBody": {
@@ -199,12 +206,20 @@ async def _predict(
     with_timing: bool = True,
 ) -> Response:
     """One admitted request: receive (body, images, input), infer (queue and batch), respond (encode)."""
-    received = await receive(request, runtime, predictor)
+    try:
+        received = await receive(request, runtime, predictor)
+    except ClientGone as e:  # the decodes it started are already cancelled or collected
+        runtime.metrics.rejected.labels("client_disconnected").inc()
+        log.info(
+            "client disconnected during upload; request dropped",
+            extra={"stage": "upload", "bytes_received": e.bytes_received},
+        )
+        return Response(status_code=CLIENT_GONE_STATUS)
     inferred = await infer(
         request, runtime, WorkItem(predictor, received.prepared, score_threshold, max_elements), deadline
     )
     if inferred is None:  # the client went away
-        return Response(status_code=499)
+        return Response(status_code=CLIENT_GONE_STATUS)
     return await respond(request, runtime, predictor, media, received, inferred, with_timing)
 
 
@@ -222,7 +237,8 @@ class Received:
 
 async def receive(request: Request, runtime: Runtime, predictor: Predictor) -> Received:
     """Stream the body with limits (each camera's decode starts as soon as its part is complete), wait for the
-    six images, then finish the input. Invalid input is a ProblemError (413/422), counted as a rejection."""
+    six images, then finish the input. Invalid input is a ProblemError (413/422), counted as a rejection; a
+    client that hangs up mid-body raises ClientGone."""
     builder = predictor.begin_prepare()
     t0 = time.perf_counter()
     pending, calib = await _read_body(request, runtime, builder, tuple(predictor.cfg.image_size))
@@ -309,7 +325,7 @@ async def infer(request: Request, runtime: Runtime, item: WorkItem, deadline: fl
     if job.future not in done:
         job.future.cancel()  # counted as "cancelled" by the batcher when it skips the job
         runtime.metrics.rejected.labels("client_disconnected").inc()
-        log.info("client disconnected before inference finished; request dropped")
+        log.info("client disconnected before inference finished; request dropped", extra={"stage": "inference"})
         return None
     try:
         elements = job.future.result()
