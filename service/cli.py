@@ -25,7 +25,26 @@ _FLAGS = {
     "decode_threads": ("--decode-threads", int, "image decode threads (default auto: one per core, at most 6)"),
     "http": ("--http", str, "auto | httptools | h11: HTTP/1.1 parser (default auto: httptools when installed)"),
     "log_level": ("--log-level", str, "DEBUG | INFO | WARNING (default INFO)"),
+    "api_keys_file": (
+        "--api-keys-file",
+        str,
+        "file of bearer keys, one per line ('#' comments); protects every route but /healthz and /readyz",
+    ),
 }
+# Keys themselves are never accepted on argv (every local user can read a process list): these flags only say so.
+_REFUSED_KEY_FLAGS = ("--api-key", "--api-keys")
+_REFUSED_KEY_MESSAGE = (
+    "scalablemap serve: {flag} is not accepted: a key on the command line is visible in the process list; "
+    "set SCALABLEMAP_API_KEYS in the environment or pass --api-keys-file FILE (SCALABLEMAP_API_KEYS_FILE), "
+    "one key per line"
+)
+
+
+class _RefuseKey(argparse.Action):
+    """Records which refused flag was given and drops its value (the key is not kept anywhere)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, option_string)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(
             flag, dest=field, type=typ, default=None, help=help_text + f" [env SCALABLEMAP_{field.upper()}]", **kw
         )
+    for flag in _REFUSED_KEY_FLAGS:
+        parser.add_argument(flag, dest="refused_key_flag", nargs="?", action=_RefuseKey, help=argparse.SUPPRESS)
 
 
 def settings_from_args(args: argparse.Namespace):
@@ -54,6 +75,10 @@ def main(args: argparse.Namespace) -> int:
 
     # fail before binding the port when the [serve] extra is incomplete (not later, in the model load)
     require(*EXTRAS["serve"], extra="serve", what="scalablemap serve")
+    refused = getattr(args, "refused_key_flag", None)
+    if refused:
+        print(_REFUSED_KEY_MESSAGE.format(flag=refused))
+        return 2
     from pydantic import ValidationError
 
     from .logs import setup_logging
@@ -63,7 +88,8 @@ def main(args: argparse.Namespace) -> int:
     except ValidationError as e:
         for err in e.errors():
             loc = ".".join(str(p) for p in err["loc"])
-            print(f"scalablemap serve: invalid setting {loc}: {err['msg']}")
+            msg = err["msg"].removeprefix("Value error, ")
+            print(f"scalablemap serve: invalid setting {loc}: {msg}" if loc else f"scalablemap serve: {msg}")
         return 2
     setup_logging(settings.log_level, settings.log_json)
     from .server import serve

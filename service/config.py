@@ -1,6 +1,8 @@
 """Service settings: one pydantic-settings object, every field settable as SCALABLEMAP_<FIELD> (env) or by CLI.
 
-List values (api_keys) take JSON (`["k1","k2"]`) or a comma-separated string.
+List values (api_keys) take JSON (`["k1","k2"]`) or a comma-separated string. `api_keys_file` names a file of
+keys, one per line (blank lines and lines starting with `#` ignored); its keys are added to `api_keys`. Keys are
+never taken from argv (a process list shows argv to every local user).
 """
 
 from __future__ import annotations
@@ -8,8 +10,45 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+def _key_problem(key: str) -> str | None:
+    """Why `key` cannot be a bearer key (None when it can): at least 8 visible ASCII characters, no whitespace.
+
+    A key with a space, a non-breaking space or any non-ASCII character cannot be sent exactly in a header."""
+    if len(key) < 8:
+        return "has fewer than 8 characters"
+    if not all("!" <= c <= "~" for c in key):
+        return "contains whitespace, a control character or a non-ASCII character (only visible ASCII is allowed)"
+    return None
+
+
+def read_keys_file(path: Path) -> list[str]:
+    """The keys in `path`: one per line, surrounding ASCII spaces/tabs and the line ending removed, blank and
+    '#' lines ignored. Raises ValueError naming the file (and the line) when it cannot be used."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise ValueError(f"api_keys_file {path}: cannot read: {e.strerror or e}") from None
+    keys: list[str] = []
+    for n, line in enumerate(raw.split(b"\n"), 1):
+        line = line.rstrip(b"\r").strip(b" \t")
+        if not line or line.startswith(b"#"):
+            continue
+        try:
+            key = line.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError(f"api_keys_file {path} line {n}: not valid UTF-8") from None
+        problem = _key_problem(key)
+        if problem:
+            raise ValueError(f"api_keys_file {path} line {n}: the key {problem}")
+        if key not in keys:
+            keys.append(key)
+    if not keys:
+        raise ValueError(f"api_keys_file {path}: no key in the file (one key per line; '#' starts a comment)")
+    return keys
 
 
 class Settings(BaseSettings):
@@ -31,6 +70,11 @@ class Settings(BaseSettings):
     # HTTP/1.1 parser: auto = httptools (C, llhttp) when installed, else h11 (pure Python)
     http: Literal["auto", "httptools", "h11"] = "auto"
     root_path: str = ""
+    # The request head (request line + headers), one limit for both parsers, enforced before the application
+    # runs (service/http_protocol.py). 32 KiB: twice Node.js's 16 KiB, above nginx's 8 KiB per line, room for
+    # large cookies / auth tokens behind a proxy. A longer request line -> 414, a longer head -> 431.
+    max_header_bytes: int = Field(default=32 * 1024, ge=1024, le=1024 * 1024)
+    max_headers: int = Field(default=100, ge=8, le=10_000)  # header lines per request; beyond: 431
 
     # --- batching ---
     max_batch_size: int = Field(default=4, ge=1, le=256)
@@ -52,6 +96,7 @@ class Settings(BaseSettings):
 
     # --- auth ---
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)  # empty = no authentication
+    api_keys_file: Path | None = None  # one key per line; blank and '#' lines ignored; read once at startup
 
     # --- lifecycle ---
     drain_delay_s: float = Field(default=1.0, ge=0)  # after SIGTERM: readiness 503, still admitting
@@ -65,23 +110,31 @@ class Settings(BaseSettings):
         if v is None:
             return []
         if isinstance(v, str):
-            s = v.strip()
+            s = v.strip(" \t\r\n")  # ASCII only: a Unicode space stays and is refused by the check below
             if not s:
                 return []
             if s.startswith("["):
                 import json
 
                 return [str(k) for k in json.loads(s)]
-            return [k.strip() for k in s.split(",") if k.strip()]
+            return [k.strip(" \t") for k in s.split(",") if k.strip(" \t")]
         return v
 
     @field_validator("api_keys")
     @classmethod
     def _non_empty_keys(cls, v):
-        for k in v:
-            if len(k) < 8:
-                raise ValueError("api_keys: every key must have at least 8 characters")
+        for i, k in enumerate(v):
+            problem = _key_problem(k)
+            if problem:
+                raise ValueError(f"api_keys: key #{i + 1} {problem}")
         return v
+
+    @model_validator(mode="after")
+    def _read_keys_file(self):
+        if self.api_keys_file is not None:
+            extra = read_keys_file(self.api_keys_file)
+            self.api_keys = list(self.api_keys) + [k for k in extra if k not in self.api_keys]
+        return self
 
     def effective_decode_threads(self) -> int:
         if self.decode_threads is not None:
@@ -101,4 +154,4 @@ class Settings(BaseSettings):
         return 0.0 if batch_mode == "sequential" else 5.0
 
 
-__all__ = ["Settings"]
+__all__ = ["Settings", "read_keys_file"]

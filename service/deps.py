@@ -13,7 +13,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from .config import Settings
-from .errors import ProblemError, field_error
+from .errors import PROBLEM_MEDIA_TYPE, ProblemError, field_error, problem_body
 from .protocol import Predictor
 from .runtime import Runtime
 
@@ -42,38 +42,128 @@ def get_predictor(runtime: RuntimeDep) -> Predictor:
 PredictorDep = Annotated[Predictor, Depends(get_predictor)]
 
 
-def require_api_key(request: Request, settings: SettingsDep) -> None:
-    """Bearer-token check against `settings.api_keys` (no-op when empty); constant-time comparison."""
-    keys = settings.api_keys
+PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})  # the only routes a configured key does not protect
+BEARER_SCHEME = "bearerAuth"  # the OpenAPI security scheme's name
+_UNAUTHORIZED_DETAIL = "a valid API key is required (Authorization: Bearer <key>)"
+
+
+def check_authorization(raw_headers, keys) -> ProblemError | None:
+    """None when the request's raw ASGI headers carry `Authorization: Bearer <key>` for one of `keys`, else the
+    problem to answer (401; 400 when the field appears more than once). No-op (None) when `keys` is empty.
+
+    The token is the exact bytes after the one ASCII space that follows the scheme (`Bearer`, any case): no
+    Unicode stripping, so `<key>` followed by a non-breaking space is refused. Every key is compared in constant
+    time (hmac.compare_digest), with no early exit."""
     if not keys:
-        return
-    header = request.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    ok = False
-    if scheme.lower() == "bearer" and token:
-        tok = token.strip().encode()
-        for k in keys:  # compare against every key: no early exit
-            ok |= hmac.compare_digest(tok, k.encode())
-    if not ok:
-        request.app.state.runtime.metrics.rejected.labels("unauthorized").inc()
-        raise ProblemError(
-            401,
-            "unauthorized",
-            "a valid API key is required (Authorization: Bearer <key>)",
-            [field_error("header.Authorization", "missing or invalid bearer token")],
-            headers={"WWW-Authenticate": 'Bearer realm="scalablemap"'},
+        return None
+    values = [v for k, v in raw_headers if k.lower() == b"authorization"]
+    if len(values) > 1:
+        return ProblemError(
+            400,
+            "duplicate-header",
+            f"the Authorization header field appears {len(values)} times; send it once",
+            [field_error("header.Authorization", f"sent {len(values)} times, at most once is allowed")],
         )
+    ok = False
+    if values:
+        scheme, sep, token = bytes(values[0]).partition(b" ")
+        if sep and scheme.lower() == b"bearer" and token:
+            for k in keys:  # compare against every key: no early exit
+                ok |= hmac.compare_digest(token, k.encode("utf-8"))
+    if ok:
+        return None
+    return ProblemError(
+        401,
+        "unauthorized",
+        _UNAUTHORIZED_DETAIL,
+        [field_error("header.Authorization", "missing or invalid bearer token")],
+        headers={"WWW-Authenticate": 'Bearer realm="scalablemap"'},
+    )
+
+
+def _route_path(scope) -> str:
+    path = scope.get("path", "")
+    root = scope.get("root_path", "")
+    if root and path.startswith(root):
+        path = path[len(root) :] or "/"
+    return path
+
+
+class AuthMiddleware:
+    """Pure ASGI: when `keys` is non-empty, every HTTP request except GET /healthz and /readyz (any method) needs a
+    valid bearer key; it is checked before the body is read, and rejected requests never reach a route
+    (/metrics, /docs, /redoc, /openapi.json and unknown paths included). Sits inside the request-context
+    middleware, so rejections carry X-Request-Id and are counted."""
+
+    def __init__(self, app, keys, metrics=None):
+        self.app = app
+        self.keys = tuple(keys)
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or not self.keys or _route_path(scope) in PUBLIC_PATHS:
+            return await self.app(scope, receive, send)
+        err = check_authorization(scope.get("headers", ()), self.keys)
+        if err is None:
+            return await self.app(scope, receive, send)
+        if self.metrics is not None:
+            self.metrics.rejected.labels("unauthorized").inc()  # the 400 (duplicate field) too
+        rid = scope.get("state", {}).get("request_id")
+        body = problem_body(err.status, err.slug, err.detail, scope.get("path", ""), err.errors, err.title, rid)
+        headers = [(b"content-type", PROBLEM_MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode())]
+        headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in err.headers.items()]
+        await send({"type": "http.response.start", "status": err.status, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+
+
+def secure_openapi(schema: dict) -> dict:
+    """Mark `schema` (an OpenAPI document, changed in place and returned): a bearer security scheme, and on every
+    operation except /healthz and /readyz `security` plus the 400/401 problem responses. Idempotent."""
+    comps = schema.setdefault("components", {})
+    comps.setdefault("securitySchemes", {})[BEARER_SCHEME] = {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "an API key from SCALABLEMAP_API_KEYS or SCALABLEMAP_API_KEYS_FILE, sent as "
+        "`Authorization: Bearer <key>` (exactly once); /healthz and /readyz need none",
+    }
+    problem = {PROBLEM_MEDIA_TYPE: {"schema": {"type": "object"}}}
+    for path, item in schema.get("paths", {}).items():
+        if path in PUBLIC_PATHS:
+            continue
+        for method, op in item.items():
+            if method not in ("get", "put", "post", "delete", "patch", "head", "options", "trace"):
+                continue
+            op["security"] = [{BEARER_SCHEME: []}]
+            responses = op.setdefault("responses", {})
+            responses.setdefault("401", {"description": "missing or invalid bearer key", "content": problem})
+            responses.setdefault(
+                "400", {"description": "bad request (e.g. Authorization sent more than once)", "content": problem}
+            )
+    return schema
+
+
+def require_api_key(request: Request, settings: SettingsDep) -> None:
+    """The bearer-key check as a dependency (no-op when `settings.api_keys` is empty). `create_app` already
+    checks every protected route in `AuthMiddleware`; this keeps routes safe when mounted elsewhere."""
+    err = check_authorization(request.scope.get("headers", ()), settings.api_keys)
+    if err is not None:
+        request.app.state.runtime.metrics.rejected.labels("unauthorized").inc()
+        raise err
 
 
 AuthDep = Annotated[None, Depends(require_api_key)]
 
 __all__ = [
+    "PUBLIC_PATHS",
     "AuthDep",
+    "AuthMiddleware",
     "PredictorDep",
     "RuntimeDep",
     "SettingsDep",
+    "check_authorization",
     "get_predictor",
     "get_runtime",
     "get_settings",
     "require_api_key",
+    "secure_openapi",
 ]

@@ -18,6 +18,7 @@ import uvicorn
 
 from .app import create_app
 from .config import Settings
+from .http_protocol import protocol_class
 from .protocol import Predictor
 
 log = logging.getLogger("scalablemap.service")
@@ -71,7 +72,10 @@ def build_server(
         log_config=None,  # our JSON logging (service/logs.py)
         access_log=False,
         lifespan="on",
-        http=settings.http,  # httptools (C parser) when installed: the 1-2 MB bodies parse faster than with h11
+        # httptools (C parser) when installed: the 1-2 MB bodies parse faster than with h11. Our subclasses add
+        # one request-head limit for both parsers and problem+json framing errors (service/http_protocol.py).
+        http=protocol_class(settings.http),
+        h11_max_incomplete_event_size=settings.max_header_bytes,
         loop="auto",  # uvloop when installed
         timeout_keep_alive=int(settings.timeout_keep_alive_s),
         # Connections still open after our own drain: give them a short, bounded grace.
@@ -79,6 +83,8 @@ def build_server(
         server_header=False,
         backlog=2048,
     )
+    config.scalablemap_max_header_bytes = settings.max_header_bytes  # read by the protocol classes
+    config.scalablemap_max_headers = settings.max_headers
     server = DrainingServer(config, app.state.runtime, settings)
     app.state.runtime.fatal_callback = server.fatal
     return server
