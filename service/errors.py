@@ -50,16 +50,7 @@ class ProblemError(Exception):
         super().__init__(detail)
 
 
-def problem_body(
-    status: int,
-    slug: str,
-    detail: str,
-    instance: str = "",
-    errors: list | None = None,
-    title: str | None = None,
-    request_id: str | None = None,
-) -> bytes:
-    return problem_bytes(status, slug, detail, instance, errors, title, request_id)
+problem_body = problem_bytes  # the service's name for the one problem+json encoder
 
 
 def problem_response(

@@ -12,16 +12,15 @@ import concurrent.futures as cf
 import json
 import os
 import re
-import signal
 import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import pytest
+from test_service_e2e import _start, _stop, _wait_ready
 
 from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.service.errors import ProblemError
@@ -63,35 +62,13 @@ def served(tmp_path_factory):
         SCALABLEMAP_BATCH_MODE="sequential",
     )
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "scalablemap.cli", "serve", "--port", str(port)],
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
+        proc = _start(port, env=env, stdout=log)
     url = f"http://127.0.0.1:{port}"
     try:
-        t0 = time.monotonic()
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"server exited: {log_path.read_text(errors='replace')[-3000:]}")
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() - t0 > 180:
-                raise RuntimeError("server did not become ready")
-            time.sleep(0.1)
+        _wait_ready(url, proc, log_path=log_path)
         yield Served(url, port, proc, log_path)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop(proc)
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -20,23 +21,26 @@ from scalablemap.service.testing import free_port, multipart_files, synthetic_re
 pytest.importorskip("torch")
 
 
-def _start(port: int, *args: str, env: dict | None = None) -> subprocess.Popen:
+def _start(port: int, *args: str, env: dict | None = None, stdout=subprocess.PIPE) -> subprocess.Popen:
+    """`scalablemap serve --port PORT ARGS` in a subprocess; its output goes to `stdout` (a pipe by default)."""
     e = dict(os.environ)
     e.update(env or {})
     e.setdefault("SCALABLEMAP_LOG_LEVEL", "WARNING")
     return subprocess.Popen(
         [sys.executable, "-m", "scalablemap.cli", "serve", "--port", str(port), *args],
         env=e,
-        stdout=subprocess.PIPE,
+        stdout=stdout,
         stderr=subprocess.STDOUT,
     )
 
 
-def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 180.0) -> None:
+def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 180.0, log_path: Path | None = None) -> None:
+    """Until /readyz is 200; a server that exits first raises with the end of its output (pipe or `log_path`)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if proc.poll() is not None:
-            raise RuntimeError(f"server exited: {proc.stdout.read().decode(errors='replace')[-3000:]}")
+            out = log_path.read_bytes() if log_path is not None else proc.stdout.read()
+            raise RuntimeError(f"server exited: {out.decode(errors='replace')[-3000:]}")
         try:
             if httpx.get(url + "/readyz", timeout=2).status_code == 200:
                 return
