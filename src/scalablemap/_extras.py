@@ -10,6 +10,9 @@ the extras in agreement):
     serve     pip install 'scalablemap-serve[serve]'    the HTTP service: torch and safetensors for inference, the
                                                          web stack; no training dependencies
     nuscenes  pip install 'scalablemap-serve[nuscenes]' the nuScenes devkit (trainval split lists)
+    ray       pip install 'scalablemap-serve[ray]'      fleet labeling on Ray Data (`label --engine ray`): ray[data],
+                                                         torch and safetensors for in-process predictors
+    geo       pip install 'scalablemap-serve[geo]'      WGS 84 output (`--crs wgs84`): pyproj
     dev       pip install -e '.[dev]'                   everything above that the tests need, plus test tools
 
 A missing optional dependency raises `MissingDependency` (a ModuleNotFoundError) whose message names the extra.
@@ -42,6 +45,8 @@ EXTRAS: dict[str, dict[str, str]] = {
         "orjson": "orjson",
     },
     "nuscenes": {"nuscenes": "nuscenes-devkit"},
+    "ray": {"ray": "ray", "torch": "torch", "safetensors": "safetensors"},
+    "geo": {"pyproj": "pyproj"},
 }
 
 
