@@ -29,6 +29,8 @@ timeout 300 scalablemap bench model --preset $P --device cuda --batch-size 1 --b
 timeout 300 scalablemap bench serve --preset $P --device cuda --concurrency 1 16 --max-batch-size 8 \
   --max-wait-ms 5 --requests-per-worker 8 --server-arg=--dtype=bfloat16 --workdir "$OUT/serve" \
   --json "$OUT/serve_bf16.json" || echo "HTTP run failed or timed out"
+timeout 300 scalablemap bench train --device cuda --preset $P --processes 1 --steps 5 --warmup 2 \
+  --batch-size $P=2 --workdir "$OUT/train" --json "$OUT/train.json" || echo "train run failed or timed out"
 
 python - "$OUT" <<'PY'
 import json, sys, pathlib

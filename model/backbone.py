@@ -144,6 +144,17 @@ class ResNet(nn.Module):
                     for p in m.parameters():
                         p.requires_grad_(False)
 
+    def set_freeze(self, frozen_stages: int, freeze_bn: bool) -> None:
+        """Re-apply freezing: every parameter trainable again, then `frozen_stages` and `freeze_bn` as in the
+        constructor. Training calls it after loading ImageNet weights (OD-35); `set_freeze(0, False)` unfreezes."""
+        if not 0 <= frozen_stages <= self.out_stage:
+            raise ValueError(f"frozen_stages {frozen_stages} must be in 0..{self.out_stage}")
+        self.frozen_stages, self.freeze_bn = int(frozen_stages), bool(freeze_bn)
+        for p in self.parameters():
+            p.requires_grad_(True)
+        self._freeze()
+        self.train(self.training)
+
     def train(self, mode: bool = True) -> ResNet:
         super().train(mode)
         if mode:
@@ -178,21 +189,83 @@ class FPNNeck(nn.Module):
         return self.fpn_conv(self.lateral_conv(x))
 
 
-def load_torchvision_weights(backbone: ResNet, state_dict: dict) -> None:
+class BackboneWeightsError(ValueError):
+    """Backbone weights that cannot be read or do not fit the configured backbone (the message names the file
+    and the first mismatching keys)."""
+
+
+def _first(keys, n: int = 5) -> str:
+    keys = list(keys)
+    more = f" (+{len(keys) - n} more)" if len(keys) > n else ""
+    return ", ".join(keys[:n]) + more
+
+
+def load_torchvision_weights(backbone: ResNet, state_dict: dict, source: str = "torchvision weights") -> None:
     """Load a torchvision ResNet state dict (e.g. from `torch.load(path, weights_only=True)`) into `backbone`.
 
-    Drops `fc.*` and the stages that `backbone` does not build; everything else must match (strict).
+    Drops `fc.*` and the stages that `backbone` does not build; everything else must match key for key and shape
+    for shape (strict). Raises BackboneWeightsError naming the first missing keys, unexpected keys and shape
+    mismatches.
     """
-    built = {f"layer{i}." for i in range(backbone.out_stage + 1, 5)}
-    sd = {k: v for k, v in state_dict.items() if not k.startswith("fc.") and not any(k.startswith(p) for p in built)}
+    not_built = tuple(f"layer{i}." for i in range(backbone.out_stage + 1, 5))
+    sd = {k: v for k, v in state_dict.items() if not k.startswith("fc.") and not k.startswith(not_built)}
+    not_tensors = [k for k, v in sd.items() if not torch.is_tensor(v)]
+    if not_tensors:
+        raise BackboneWeightsError(f"{source}: entries that are not tensors: {_first(not_tensors)}")
     expected = backbone.state_dict()
-    bad = sorted(k for k in sd.keys() & expected.keys() if tuple(sd[k].shape) != tuple(expected[k].shape))
+    problems = []
+    # in state-dict order, so the first names are the first layers
+    missing = [k for k in expected if k not in sd]
+    unexpected = [k for k in sd if k not in expected]
+    bad = [k for k in expected if k in sd and tuple(sd[k].shape) != tuple(expected[k].shape)]
+    if missing:
+        problems.append(f"missing keys: {_first(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys: {_first(unexpected)}")
     if bad:
-        raise ValueError(f"torchvision weights do not fit the backbone: shape mismatches in {bad[:10]}")
-    backbone.load_state_dict(sd, strict=True)
+        first = bad[:5]
+        shown = "; ".join(f"{k} {tuple(sd[k].shape)} != expected {tuple(expected[k].shape)}" for k in first)
+        problems.append(f"shape mismatches: {shown}" + (f" (+{len(bad) - 5} more)" if len(bad) > 5 else ""))
+    if problems:
+        arch = f"{type(backbone.layer1[0]).__name__} width {backbone.conv1.out_channels}"
+        raise BackboneWeightsError(f"{source} do not fit the backbone ({arch}): " + "; ".join(problems))
+    with torch.no_grad():
+        for k, v in expected.items():
+            v.copy_(sd[k].to(v.dtype))
+
+
+def read_backbone_weights(path) -> dict:
+    """A torchvision-format state dict from FILE: `.pth` / `.pt` through `torch.load(weights_only=True)` (a plain
+    state dict, or one wrapped as {"state_dict": ...}), or `.safetensors`."""
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise BackboneWeightsError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            sd = load_file(str(path))
+        elif suffix in (".pth", ".pt"):
+            sd = torch.load(str(path), map_location="cpu", weights_only=True)
+        else:
+            raise BackboneWeightsError(f"{path}: expected a .pth, .pt or .safetensors file")
+    except BackboneWeightsError:
+        raise
+    except Exception as e:  # unpickling refused, truncated file, not a safetensors header ...
+        raise BackboneWeightsError(f"{path}: cannot read backbone weights: {e}") from None
+    if isinstance(sd, dict) and isinstance(sd.get("state_dict"), dict):
+        sd = sd["state_dict"]
+    if not isinstance(sd, dict) or not sd:
+        raise BackboneWeightsError(f"{path}: expected a state dict (name -> tensor), got {type(sd).__name__}")
+    return dict(sd)
 
 
 def build_backbone(cfg: ModelConfig) -> tuple[ResNet, FPNNeck]:
-    backbone = ResNet(cfg.backbone, cfg.backbone_width, cfg.backbone_out_stage, cfg.frozen_stages, cfg.freeze_bn)
+    """The backbone with nothing frozen: `cfg.frozen_stages` / `cfg.freeze_bn` take effect only when ImageNet
+    weights are loaded (training calls `ResNet.set_freeze` then, OD-35)."""
+    backbone = ResNet(cfg.backbone, cfg.backbone_width, cfg.backbone_out_stage, frozen_stages=0, freeze_bn=False)
     assert backbone.stride == cfg.stride, (backbone.stride, cfg.stride)
     return backbone, FPNNeck(backbone.out_channels, cfg.embed_dims)

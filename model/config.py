@@ -31,6 +31,9 @@ class CostWeights:
 
 @dataclass(frozen=True)
 class OptimConfig:
+    """The official recipe: AdamW 6e-4 (backbone x 0.1), weight decay 0.01, clip 35, 500 warm-up iterations from
+    lr / 3, cosine to 1e-3 x lr, 110 epochs at a global batch of 64 (8 per GPU x 8 GPUs)."""
+
     lr: float = 6e-4
     weight_decay: float = 0.01
     backbone_lr_mult: float = 0.1
@@ -38,6 +41,30 @@ class OptimConfig:
     warmup_iters: int = 500
     warmup_ratio: float = 1.0 / 3.0
     min_lr_ratio: float = 1e-3
+    batch_size: int = 64  # global batch (all processes together); `train --batch-size` is per process
+    epochs: float = 110.0  # the run length when `train` gets neither --steps nor --epochs
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training-time augmentation (never applied at inference). Photometric jitter: brightness, contrast,
+    saturation, hue (official PhotoMetricDistortion). GridMask as in the official config: rotate 1 (no
+    rotation), ratio 0.5, mode 1 (the grid squares are dropped, the lines between them kept), prob 0.7, no
+    offset, on the normalised padded images. Both are functions of (seed, epoch, sample index)."""
+
+    photometric: bool = True
+    grid_mask: bool = True
+    grid_mask_prob: float = 0.7
+    grid_mask_ratio: float = 0.5
+    grid_mask_mode: int = 1  # 1 = drop the squares (official), 0 = drop the lines
+
+    def __post_init__(self):
+        if not 0.0 <= self.grid_mask_prob <= 1.0:
+            raise ValueError("augment.grid_mask_prob must be in [0, 1]")
+        if not 0.0 < self.grid_mask_ratio < 1.0:
+            raise ValueError("augment.grid_mask_ratio must be in (0, 1)")
+        if self.grid_mask_mode not in (0, 1):
+            raise ValueError("augment.grid_mask_mode must be 0 or 1")
 
 
 @dataclass(frozen=True)
@@ -59,7 +86,10 @@ class ModelConfig:
     backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50
     backbone_width: int = 64  # stem width; 64 = torchvision
     backbone_out_stage: int = 4  # 4 = C5 (stride 32), 3 = C4 (stride 16)
-    frozen_stages: int = 1  # 1 freezes the stem and layer1
+    # Freezing applies only when ImageNet weights are loaded (`train --backbone-weights FILE`, OD-35): then
+    # frozen_stages 1 freezes the stem and layer1 and freeze_bn keeps every backbone BatchNorm in eval mode with
+    # fixed affine parameters. A from-scratch run trains every stage and every BatchNorm.
+    frozen_stages: int = 1
     freeze_bn: bool = True
     # --- transformer sizes ---
     embed_dims: int = 256
@@ -92,6 +122,7 @@ class ModelConfig:
     max_dets: int = 50
     # --- optimisation ---
     optim: OptimConfig = field(default_factory=OptimConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self):
         sched = self.points_schedule
@@ -162,7 +193,12 @@ class ModelConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown config keys {unknown}")
-        sub = {"loss_weights": LossWeights, "cost_weights": CostWeights, "optim": OptimConfig}
+        sub = {
+            "loss_weights": LossWeights,
+            "cost_weights": CostWeights,
+            "optim": OptimConfig,
+            "augment": AugmentConfig,
+        }
         for k, typ in sub.items():
             if k in d and isinstance(d[k], dict):
                 d[k] = typ(**d[k])
@@ -179,17 +215,26 @@ class ModelConfig:
 
 
 def paper_r50_long() -> ModelConfig:
-    """The paper's long-range setting: x in [-60, 60], y in [-15, 15], BEV 200x100, input 480x800 (padded)."""
+    """The paper's long-range setting: x in [-60, 60], y in [-15, 15], BEV 200x100, input 480x800 (padded).
+
+    Recipe (official): global batch 64, AdamW 6e-4, 500 warm-up iterations, cosine over 110 epochs, GridMask
+    and photometric jitter. Backbone: with `--backbone-weights` (ImageNet ResNet-50, torchvision format) the stem,
+    layer1 and every backbone BatchNorm stay frozen; without, everything trains (OD-35).
+    """
     return ModelConfig(name="paper-r50-long")
 
 
 def paper_r50_regular() -> ModelConfig:
-    """The regular range x in [-30, 30]: BEV 200x100 cells of 0.3 x 0.3 m."""
+    """The regular range x in [-30, 30]: BEV 200x100 cells of 0.3 x 0.3 m; recipe and freezing as paper-r50-long."""
     return ModelConfig(name="paper-r50-regular", x_range=(-30.0, 30.0))
 
 
 def nano() -> ModelConfig:
-    """Small enough to train on a 2-core CPU in about an hour on the synthetic data (long range)."""
+    """Small enough to train on a 2-core CPU in about an hour on the synthetic data (long range).
+
+    Its own recipe: batch 4, lr 1e-3, 100 warm-up steps, 10 epochs by default, no GridMask (the small crops
+    lose too much to it), nothing frozen (frozen_stages 0, freeze_bn off) with or without backbone weights.
+    """
     return ModelConfig(
         name="nano",
         bev_size=(80, 20),  # 1.5 m x 1.5 m cells over 120 m x 30 m
@@ -206,7 +251,8 @@ def nano() -> ModelConfig:
         dropout=0.0,
         mlp_topview=200,
         num_instances=30,
-        optim=OptimConfig(lr=1e-3, backbone_lr_mult=1.0, warmup_iters=100),
+        optim=OptimConfig(lr=1e-3, backbone_lr_mult=1.0, warmup_iters=100, batch_size=4, epochs=10.0),
+        augment=AugmentConfig(grid_mask=False),
     )
 
 
@@ -224,6 +270,149 @@ def get_preset(name: str) -> ModelConfig:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}") from None
 
 
+# Table 3 of the paper, row by row: (use_hsmr, use_sqg, use_sgff)
+ABLATION_ROWS: dict[str, tuple[bool, bool, bool]] = {
+    "baseline": (False, False, False),
+    "hsmr": (True, False, False),
+    "hsmr-sqg": (True, True, False),
+    "full": (True, True, True),
+}
+
+
 def ablation(cfg: ModelConfig, *, hsmr: bool = True, sqg: bool = True, sgff: bool = True) -> ModelConfig:
     """Switch the three ablated components of the paper's Table 3 on or off."""
     return cfg.replace(use_hsmr=hsmr, use_sqg=sqg, use_sgff=sgff, name=f"{cfg.name}+abl")
+
+
+def ablation_row(cfg: ModelConfig, row: str) -> ModelConfig:
+    """One row of Table 3 (`baseline`, `hsmr`, `hsmr-sqg`, `full`); the name gains `+row`."""
+    if row not in ABLATION_ROWS:
+        raise ValueError(f"unknown ablation row {row!r}; choose from {', '.join(ABLATION_ROWS)}")
+    hsmr, sqg, sgff = ABLATION_ROWS[row]
+    return cfg.replace(use_hsmr=hsmr, use_sqg=sqg, use_sgff=sgff, name=f"{cfg.name}+{row}")
+
+
+# ------------------------------------------------------------------ KEY=VALUE overrides
+
+
+class ConfigOverrideError(ValueError):
+    """A `--set KEY=VALUE` that names no config field or whose value does not fit the field's type."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"--set {key}: {message}")
+        self.key = key
+
+
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def _type_name(tp) -> str:
+    import typing
+
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a comma-separated list of {_type_name(args[0])}"
+        return f"{len(args)} comma-separated values ({', '.join(_type_name(a) for a in args)})"
+    return {bool: "bool (true/false)", int: "int", float: "float", str: "str"}.get(tp, str(tp))
+
+
+def _parse_scalar(text: str, tp, key: str):
+    t = text.strip()
+    if tp is bool:
+        if t.lower() in _TRUE:
+            return True
+        if t.lower() in _FALSE:
+            return False
+    elif tp is int:
+        try:
+            return int(t)
+        except ValueError:
+            pass
+    elif tp is float:
+        try:
+            v = float(t)
+        except ValueError:
+            pass
+        else:
+            if v == v and abs(v) != float("inf"):
+                return v
+    elif tp is str:
+        if t:
+            return t
+    raise ConfigOverrideError(key, f"expected {_type_name(tp)}, got {text!r}")
+
+
+def _parse_value(text: str, tp, key: str):
+    import typing
+
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        body = text.strip()
+        if body.startswith(("[", "(")) and body.endswith(("]", ")")):
+            body = body[1:-1]
+        parts = [x for x in (p.strip() for p in body.split(",")) if x]
+        if len(args) == 2 and args[1] is Ellipsis:
+            if not parts:
+                raise ConfigOverrideError(key, f"expected {_type_name(tp)}, got {text!r}")
+            return tuple(_parse_scalar(x, args[0], key) for x in parts)
+        if len(parts) != len(args):
+            raise ConfigOverrideError(key, f"expected {_type_name(tp)}, got {text!r}")
+        return tuple(_parse_scalar(x, a, key) for x, a in zip(parts, args))
+    return _parse_scalar(text, tp, key)
+
+
+def _parse_override(cls, path: list[str], text: str, full_key: str, changes: dict) -> None:
+    """Check KEY against the dataclass `cls`, parse VALUE as the field's type, record it in `changes` (nested
+    dicts for the groups)."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    name = path[0]
+    fields = [f.name for f in dataclasses.fields(cls)]
+    if name not in fields:
+        parts = full_key.split(".")
+        where = ".".join(parts[: len(parts) - len(path)]) or "the model config"
+        raise ConfigOverrideError(full_key, f"unknown key {name!r} in {where}; known keys: {', '.join(fields)}")
+    tp = hints[name]
+    if dataclasses.is_dataclass(tp):
+        if len(path) == 1:
+            sub = ", ".join(f"{name}.{f.name}" for f in dataclasses.fields(tp))
+            raise ConfigOverrideError(full_key, f"{name!r} is a group of settings; set one of {sub}")
+        _parse_override(tp, path[1:], text, full_key, changes.setdefault(name, {}))
+    else:
+        if len(path) > 1:
+            raise ConfigOverrideError(full_key, f"{name!r} is a {_type_name(tp)}, it has no sub-keys")
+        changes[name] = _parse_value(text, tp, full_key)
+
+
+def _apply_changes(obj, changes: dict):
+    kw = {k: (_apply_changes(getattr(obj, k), v) if isinstance(v, dict) else v) for k, v in changes.items()}
+    return dataclasses.replace(obj, **kw)
+
+
+def apply_overrides(cfg: ModelConfig, items: list[str] | tuple[str, ...]) -> ModelConfig:
+    """Apply `KEY=VALUE` overrides (a later one wins over an earlier one for the same key). KEY is a field of
+    ModelConfig or a dotted path into one of its groups (`optim.lr`, `augment.grid_mask`, `loss_weights.pts`);
+    VALUE is parsed as the field's type (bool: true/false/1/0/yes/no/on/off; tuples: comma-separated). The config's
+    own checks run once on the result, so fields that depend on each other (image_size and crop_top) can be set
+    together. Unknown keys, groups set as a whole, values of the wrong type and values the checks refuse raise
+    ConfigOverrideError naming the key(s)."""
+    changes: dict = {}
+    keys: list[str] = []
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigOverrideError(item, "expected KEY=VALUE")
+        if key == "name":
+            raise ConfigOverrideError(key, "the name follows the preset; it cannot be set")
+        _parse_override(type(cfg), key.split("."), text, key, changes)
+        keys.append(key)
+    if not changes:
+        return cfg
+    try:
+        return _apply_changes(cfg, changes)
+    except ValueError as e:
+        raise ConfigOverrideError(", ".join(dict.fromkeys(keys)), str(e)) from None

@@ -106,6 +106,10 @@ class SetCriterion(nn.Module):
         self.w = cfg.loss_weights
         self.alpha, self.gamma = cfg.focal_alpha, cfg.focal_gamma
         self.legacy_inside_test = cfg.legacy_inside_test
+        # count_fn(K, device) -> the normaliser of the per-element sums; data-parallel training sets it to the
+        # global count / world size (scalablemap.training.distributed.global_count), so W processes give the
+        # single-process loss
+        self.count_fn = None
 
     def layer_losses(self, logits: torch.Tensor, points: torch.Tensor, targets: list[dict]) -> dict:
         """Losses of one layer. logits (B, N, C), points (B, N, P, 2) normalised."""
@@ -118,7 +122,7 @@ class SetCriterion(nn.Module):
         b_idx = torch.cat([torch.full_like(src, b) for b, (src, _, _) in enumerate(indices)]).to(dev)
         q_idx = torch.cat([src for src, _, _ in indices]).to(dev)
         K = len(q_idx)
-        num_pos = max(K, 1)
+        num_pos = max(K, 1) if self.count_fn is None else self.count_fn(K, dev)
 
         # classification
         cls_t = torch.zeros_like(logits)

@@ -27,6 +27,11 @@ def summarize(cfg: ModelConfig) -> dict:
         model = ScalableMap(cfg)
     total = _count(model)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    model.backbone.set_freeze(cfg.frozen_stages, cfg.freeze_bn)  # what --backbone-weights does (OD-35)
+    trainable_pretrained = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    frozen = (["stem"] if cfg.frozen_stages >= 1 else []) + [f"layer{i}" for i in range(1, cfg.frozen_stages + 1)]
+    if cfg.freeze_bn:
+        frozen.append("every backbone BatchNorm (eval mode)")
     components = {
         "backbone": _count(model.backbone),
         "neck": _count(model.neck),
@@ -59,6 +64,18 @@ def summarize(cfg: ModelConfig) -> dict:
         "classes": list(cfg.classes),
         "cameras": list(cfg.cameras),
         "ablation": {"hsmr": cfg.use_hsmr, "sqg": cfg.use_sqg, "sgff": cfg.use_sgff},
+        "backbone_init": {
+            "from_scratch": {"frozen": [], "trainable_parameters": trainable},
+            "with_backbone_weights": {"frozen": frozen, "trainable_parameters": trainable_pretrained},
+        },
+        "recipe": {
+            "batch_size": cfg.optim.batch_size,
+            "lr": cfg.optim.lr,
+            "epochs": cfg.optim.epochs,
+            "warmup_iters": cfg.optim.warmup_iters,
+            "photometric": cfg.augment.photometric,
+            "grid_mask": cfg.augment.grid_mask,
+        },
         "frame": EGO_FRAME,
     }
 
@@ -86,6 +103,20 @@ def _table(info: dict) -> str:
         ("feature_size [H, W]", info["feature_size"]),
         ("backbone", info["backbone"]),
         ("vertex_schedule", info["vertex_schedule"]),
+        (
+            "ablation (Table 3)",
+            ", ".join(f"{k} {'on' if v else 'off'}" for k, v in info["ablation"].items()),
+        ),
+        ("from scratch", "every stage and BatchNorm trains"),
+        (
+            "with --backbone-weights",
+            f"frozen: {', '.join(info['backbone_init']['with_backbone_weights']['frozen']) or 'nothing'}; "
+            f"{info['backbone_init']['with_backbone_weights']['trainable_parameters']:,} trainable",
+        ),
+        (
+            "recipe",
+            ", ".join(f"{k} {v}" for k, v in info["recipe"].items()),
+        ),
         ("num_instances", info["num_instances"]),
         ("classes", ", ".join(info["classes"])),
         ("frame", "ego: x forward, y left, z up, metres, origin rear axle on the ground"),

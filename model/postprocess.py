@@ -1,13 +1,13 @@
 """Post-processing: final-layer logits and points -> scored map elements in ego metres (OD-26, OD-27).
 
 Top-k over the N x C flattened sigmoid scores (one query may appear with two labels, OD-26, kept; the
-`query_id` lets a caller de-duplicate), a score threshold, de-normalisation to metres. Closed elements get an
-explicitly closed ring (last point == first point).
+`query_id` lets a caller de-duplicate), a score threshold, de-normalisation to metres. Elements of the closed
+categories (pedestrian crossings) get an explicitly closed ring (last point == first point); open polylines
+(dividers, boundaries) keep every point as decoded, even when their ends lie close together (OD-37).
 """
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -29,17 +29,16 @@ class PostProcess(nn.Module):
     """PostProcess(cfg)(outputs, score_threshold=None, max_elements=None, decay=False) -> per sample list of
     {"category", "score", "points" (P, 2) float64 metres, "closed", "query_id"}, sorted by score descending.
 
-    closed: always for classes in `closed_classes` (ped crossings); for the others when the first and last
-    predicted points lie within `close_tol` metres.
+    closed: True exactly for the classes in `closed_classes` (ped crossings), whose last point is set to the
+    first; every other element is an open polyline with its points as decoded.
     """
 
-    def __init__(self, cfg, close_tol: float = 1.0, closed_classes: tuple[str, ...] = ("ped_crossing",)):
+    def __init__(self, cfg, closed_classes: tuple[str, ...] = ("ped_crossing",)):
         super().__init__()
         self.classes = tuple(cfg.classes)
         self.x_range, self.y_range = cfg.x_range, cfg.y_range
         self.score_threshold = cfg.score_threshold
         self.max_dets = cfg.max_dets
-        self.close_tol = close_tol
         self.closed_classes = set(closed_classes)
 
     @torch.no_grad()
@@ -74,7 +73,7 @@ class PostProcess(nn.Module):
                 seen.add(q)
                 p = pts_m[b, q].copy()  # (P, 2)
                 category = self.classes[c]
-                closed = category in self.closed_classes or float(np.linalg.norm(p[0] - p[-1])) <= self.close_tol
+                closed = category in self.closed_classes
                 if closed:
                     p[-1] = p[0]
                 elems.append(

@@ -333,7 +333,9 @@ def test_preset_paper_forward_backward(name):
     cfg = get_preset(name)
     model = _forward_backward(cfg, B=1)
     assert 180e6 < sum(p.numel() for p in model.parameters()) < 200e6
-    assert model.backbone.layer1[0].conv1.weight.grad is None  # frozen stage 1
+    # from scratch nothing is frozen (OD-35); the preset's frozen_stages / freeze_bn apply with ImageNet weights
+    assert model.backbone.layer1[0].conv1.weight.grad is not None
+    assert cfg.frozen_stages == 1 and cfg.freeze_bn
 
 
 def test_autocast_keeps_points_fp32_and_two_encoder_layers():

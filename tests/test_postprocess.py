@@ -1,4 +1,5 @@
-"""PostProcess: top-k over instances x classes, thresholds, decay, de-normalisation, closed rings."""
+"""PostProcess: top-k over instances x classes, thresholds, decay, de-normalisation, closed rings only for the
+closed categories (open polylines keep their decoded points)."""
 
 import math
 
@@ -21,7 +22,7 @@ def _outputs():
     logits = torch.full((B, N, C), _logit(0.01))
     logits[0, 0, 0] = _logit(0.9)  # divider
     logits[0, 1, 1] = _logit(0.6)  # ped crossing
-    logits[0, 2, 2] = _logit(0.3)  # boundary, closed by geometry
+    logits[0, 2, 2] = _logit(0.3)  # boundary whose ends lie within 1 m: still an open polyline
     logits[0, 2, 0] = _logit(0.2)  # the same query again with another label (OD-26)
     logits[0, 3, 2] = _logit(0.05)  # below the default threshold
     points = torch.zeros(B, N, P, 2)
@@ -63,8 +64,25 @@ def test_denormalisation_and_closed_rings():
     ped = r0[1]
     assert ped["closed"] is True and np.array_equal(ped["points"][0], ped["points"][-1])  # class rule
     ring = r0[2]
-    assert ring["closed"] is True and np.array_equal(ring["points"][-1], ring["points"][0])  # within 1 m
     np.testing.assert_allclose(ring["points"][2], [0.02 * 120 + 0.0, 0.1 * 30 + 0.0], atol=1e-4)
+
+
+def test_open_polylines_keep_their_decoded_points():
+    """A boundary (and a divider) whose first and last points lie within 1 m stays open with its last point as
+    decoded; only the ped crossing (a closed category) has its ring closed."""
+    out = _outputs()
+    out["pred_logits"][0, 2, 0] = _logit(0.25)  # the near-ring query as a divider too
+    res = PostProcess(CFG)(out)[0]
+    expected_last = np.array([0.502 * 120 - 60, 0.505 * 30 - 15])
+    for e in res:
+        if e["query_id"] != 2:
+            continue
+        assert e["category"] in ("boundary", "divider")
+        assert e["closed"] is False
+        np.testing.assert_allclose(e["points"][-1], expected_last, atol=1e-4)  # not snapped to the first point
+        assert not np.array_equal(e["points"][-1], e["points"][0])
+    assert {e["category"] for e in res if e["query_id"] == 2} == {"boundary", "divider"}
+    assert [e["closed"] for e in res] == [e["category"] == "ped_crossing" for e in res]
 
 
 def test_threshold_decay_official():

@@ -1,29 +1,65 @@
-"""`scalablemap train`: train a preset on a manifest dataset (see scalablemap.training.loop)."""
+"""`scalablemap train`: train a preset on a manifest dataset (see scalablemap.training.loop).
+
+    scalablemap train --preset nano --data DIR --out RUN --steps 2000 [--set KEY=VALUE ...] [--ablation ROW]
+    scalablemap train --preset paper-r50-long --data DIR --out RUN --backbone-weights resnet50.pth
+    torchrun --nproc-per-node 2 -m scalablemap.cli train --preset nano ...      (data parallel, gloo on CPU)
+
+The config is the preset, then `--ablation` (a row of the paper's Table 3), then every `--set` in order, then
+the older shortcuts `--lr` / `--warmup`. Errors in them exit with status 2 and name the key.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from scalablemap.model.config import ABLATION_ROWS
+
     p.add_argument("--preset", required=True, help="preset name (nano, paper-r50-long, paper-r50-regular)")
     p.add_argument("--data", required=True, help="dataset folder with manifest.jsonl")
     p.add_argument("--out", required=True, help="output folder (checkpoints, metrics.jsonl, loss_curve.png)")
-    g = p.add_mutually_exclusive_group(required=True)
+    g = p.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="optimisation steps")
-    g.add_argument("--epochs", type=float, help="epochs over the dataset")
-    p.add_argument("--batch-size", type=int, default=2)
+    g.add_argument("--epochs", type=float, help="epochs over the dataset (default: the config's optim.epochs)")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        help="samples per process and step (default: the config's global optim.batch_size / processes)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, repeatable: use_sgff=false, optim.lr=2e-4, augment.grid_mask=false, "
+        "bev_size=100,50 (checked against the config's types; unknown keys are errors)",
+    )
+    p.add_argument(
+        "--ablation",
+        choices=list(ABLATION_ROWS),
+        help="a row of the paper's Table 3: baseline (no HSMR, SQG&DQI, SGFF), hsmr, hsmr-sqg, full",
+    )
+    p.add_argument(
+        "--backbone-weights",
+        metavar="FILE",
+        help="torchvision-format ImageNet ResNet weights (.pth via torch.load(weights_only=True), or "
+        ".safetensors), checked key by key and shape by shape; with them the config's frozen_stages / freeze_bn "
+        "apply, without them every stage and BatchNorm trains",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.safetensors")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (under torchrun: cuda = cuda:LOCAL_RANK)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, help="data-loader worker processes")
     p.add_argument("--ckpt-every", type=int, default=200, help="checkpoint period in steps")
     p.add_argument("--log-every", type=int, default=10)
-    p.add_argument("--lr", type=float, help="override the preset's base learning rate")
-    p.add_argument("--warmup", type=int, help="override the warm-up iterations")
+    p.add_argument("--lr", type=float, help="override the preset's base learning rate (= --set optim.lr=...)")
+    p.add_argument("--warmup", type=int, help="override the warm-up iterations (= --set optim.warmup_iters=...)")
     p.add_argument("--init", help="warm-start weights from this checkpoint")
-    p.add_argument("--no-augment", action="store_true", help="disable photometric augmentation")
+    p.add_argument("--no-augment", action="store_true", help="disable photometric jitter and GridMask")
     p.add_argument(
         "--save-dtype",
         choices=["float32", "float16"],
@@ -32,10 +68,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--precision",
-        choices=["auto", "fp32", "bf16"],
+        choices=["auto", "fp32", "bf16", "fp64"],
         default="auto",
         help="forward-pass precision: auto = bf16 autocast on CUDA, fp32 on CPU; bf16 on CPU uses AMX / "
-        "AVX-512-BF16 where present (faster, not bit-identical to fp32)",
+        "AVX-512-BF16 where present (faster, not bit-identical to fp32); fp64 = double-precision weights and "
+        "inputs (slow; for checking that two runs, e.g. 1 and 2 processes, follow the same trajectory)",
     )
     p.add_argument(
         "--ema",
@@ -47,23 +84,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def main(args) -> int:
-    import dataclasses
+def resolve_config(args):
+    """The training config from the preset, --ablation, --set and --lr / --warmup (ValueError on a bad one)."""
+    from scalablemap.model.config import ablation_row, apply_overrides, get_preset
 
+    cfg = get_preset(args.preset)
+    if args.ablation:
+        cfg = ablation_row(cfg, args.ablation)
+    cfg = apply_overrides(cfg, args.overrides)
+    extra = []
+    if args.lr is not None:
+        extra.append(f"optim.lr={args.lr!r}")
+    if args.warmup is not None:
+        extra.append(f"optim.warmup_iters={args.warmup}")
+    return apply_overrides(cfg, extra)
+
+
+def main(args) -> int:
     import torch
 
-    from scalablemap.model.config import get_preset
+    from scalablemap.model.backbone import BackboneWeightsError
     from scalablemap.training.loop import TrainOptions, train
 
+    try:
+        cfg = resolve_config(args)
+    except ValueError as e:
+        print(f"scalablemap train: {e}", file=sys.stderr)
+        return 2
     if args.device == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
-    cfg = get_preset(args.preset)
-    optim = cfg.optim
-    if args.lr is not None:
-        optim = dataclasses.replace(optim, lr=args.lr)
-    if args.warmup is not None:
-        optim = dataclasses.replace(optim, warmup_iters=args.warmup)
-    cfg = cfg.replace(optim=optim)
     opts = TrainOptions(
         data=args.data,
         out=args.out,
@@ -82,7 +131,19 @@ def main(args) -> int:
         save_dtype=args.save_dtype,
         precision=args.precision,
         ema_decay=args.ema,
+        backbone_weights=args.backbone_weights,
     )
-    result = train(cfg, opts)
-    print(json.dumps(result))
+    try:
+        result = train(cfg, opts)
+    except BackboneWeightsError as e:
+        print(f"scalablemap train: --backbone-weights {e}", file=sys.stderr)
+        return 2
+    if result.get("processes", 1) == 1 or _rank() == 0:
+        print(json.dumps(result))
     return 0
+
+
+def _rank() -> int:
+    import os
+
+    return int(os.environ.get("RANK", "0"))

@@ -1,11 +1,14 @@
 """The training loop: AdamW with a backbone learning-rate multiplier, warm-up + cosine decay, gradient clipping,
-bf16 autocast (on CUDA by default, on CPU with --precision bf16), photometric augmentation, an optional
-exponential moving average of the weights, periodic safetensors checkpoints with exact resume, a JSONL
-metrics log and a loss-curve PNG.
+bf16 autocast (on CUDA by default, on CPU with --precision bf16), photometric jitter and GridMask
+(`scalablemap.training.augment`), optional ImageNet backbone weights (then `frozen_stages` / `freeze_bn` apply),
+an optional exponential moving average of the weights, data parallelism under torchrun
+(`scalablemap.training.distributed`), periodic safetensors checkpoints with exact resume, a JSONL metrics log
+and a loss-curve PNG.
 
 Determinism: on CPU, a run with a given seed is reproducible, and a run resumed from a checkpoint reaches the same
 weights as an uninterrupted one. The data order of epoch e is a permutation drawn from (seed, e); augmentation is
-a function of (seed, epoch, sample index); the dropout RNG is saved in the training state.
+a function of (seed, epoch, sample index) and so differs from epoch to epoch; the dropout RNG is saved in the
+training state. Under torchrun only rank 0 writes checkpoints, the training state, metrics and the loss curve.
 
 Output folder layout:
     model_last.safetensors (+ .json)    the latest weights, loadable by `scalablemap serve --checkpoint`
@@ -76,8 +79,8 @@ class TrainOptions:
     data: str
     out: str
     steps: int | None = None
-    epochs: float | None = None
-    batch_size: int = 2
+    epochs: float | None = None  # neither steps nor epochs: cfg.optim.epochs
+    batch_size: int | None = None  # per process; None = cfg.optim.batch_size / number of processes
     resume: bool = False
     device: str = "cpu"
     seed: int = 0
@@ -88,11 +91,12 @@ class TrainOptions:
     augment: bool = True
     progress: bool = True
     save_dtype: str = "float32"
-    precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), fp32, bf16
+    precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), fp32, bf16, fp64 (equivalence checks)
     ema_decay: float | None = None  # keep an exponential moving average of the weights (e.g. 0.999)
+    backbone_weights: str | None = None  # torchvision-format ImageNet ResNet weights (.pth / .safetensors)
 
 
-PRECISIONS = ("auto", "fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp64")
 
 
 def use_bf16_autocast(precision: str, device: torch.device) -> bool:
@@ -104,6 +108,12 @@ def use_bf16_autocast(precision: str, device: torch.device) -> bool:
     if precision == "auto":
         return device.type == "cuda"
     return precision == "bf16"
+
+
+def compute_dtype(precision: str) -> torch.dtype:
+    """The weights' and inputs' dtype: float64 for "fp64" (slow; for checking that two runs follow the same
+    trajectory, where float32 rounding would flip near-tied Hungarian matches of a fresh model), else float32."""
+    return torch.float64 if precision == "fp64" else torch.float32
 
 
 class _Collate:
@@ -242,35 +252,97 @@ def plot_loss_curve(metrics_path: Path, out_png: Path) -> None:
 # ------------------------------------------------------------------ main loop
 
 
+def _state_meta(path: Path) -> dict:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return f.metadata() or {}
+
+
+def _init_backbone(model, cfg: ModelConfig, opts: TrainOptions, out: Path, init_meta: dict | None) -> str | None:
+    """Load --backbone-weights and freeze as the config says; returns the weights' tag (None = from scratch).
+
+    Freezing applies when ImageNet weights are in the backbone: loaded now, carried by the --init checkpoint, or
+    by the run being resumed. A from-scratch run trains every parameter and every BatchNorm (OD-35)."""
+    from scalablemap.model.backbone import load_torchvision_weights, read_backbone_weights
+    from scalablemap.model.checkpoint import file_sha256
+
+    tag = None
+    state_path = out / STATE_FILE
+    if opts.resume and state_path.exists():
+        extra = json.loads(_state_meta(state_path).get("extra", "{}"))
+        tag = extra.get("backbone_weights")
+        if opts.backbone_weights and tag is None:
+            raise ValueError(
+                f"--backbone-weights: the run in {out} started without backbone weights; resume it without them"
+            )
+    elif opts.backbone_weights:
+        sd = read_backbone_weights(opts.backbone_weights)
+        load_torchvision_weights(model.backbone, sd, source=str(opts.backbone_weights))
+        tag = f"{Path(opts.backbone_weights).name}:{file_sha256(opts.backbone_weights)[:16]}"
+    elif init_meta and init_meta.get("backbone_weights"):
+        tag = init_meta["backbone_weights"]
+    if tag is not None:
+        model.backbone.set_freeze(cfg.frozen_stages, cfg.freeze_bn)
+    return tag
+
+
 def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
-    from scalablemap.data.dataset import MapDataset
+    from scalablemap.training.distributed import init_from_env
+
+    ctx, device = init_from_env(opts.device)
+    try:
+        return _train(cfg, opts, ctx, device)
+    finally:
+        ctx.close()
+
+
+def _train(cfg: ModelConfig, opts: TrainOptions, ctx, device: torch.device) -> dict:
     from scalablemap.model.checkpoint import load_checkpoint, save_checkpoint
     from scalablemap.model.network import build_model
+    from scalablemap.training.augment import TrainDataset
+    from scalablemap.training.distributed import convert_batchnorm, global_count, shard_indices
 
-    device = torch.device(opts.device)
     out = Path(opts.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    ctx.barrier()
     torch.manual_seed(opts.seed)
 
     model, criterion, _ = build_model(cfg)
+    init_meta = None
     if opts.init:
-        init_model, _, _ = load_checkpoint(opts.init, cfg=cfg)
+        init_model, _, init_meta = load_checkpoint(opts.init, cfg=cfg)
         model.load_state_dict(init_model.state_dict())
-    model.to(device)
+    backbone_tag = _init_backbone(model, cfg, opts, out, init_meta)
+    dtype = compute_dtype(opts.precision)
+    model.to(device=device, dtype=dtype)
+    if ctx.enabled:  # before the optimiser is built: the replacement BatchNorms bring their own parameters
+        convert_batchnorm(model)
+        criterion.count_fn = global_count(ctx)
     criterion.to(device) if isinstance(criterion, torch.nn.Module) else None
 
-    dataset = MapDataset(opts.data, cfg, augment=opts.augment, seed=opts.seed)
+    dataset = TrainDataset(opts.data, cfg, augment=opts.augment, seed=opts.seed)
     n = len(dataset)
     if n == 0:
         raise ValueError(f"{opts.data}: the dataset has no samples")
-    bs = min(opts.batch_size, n)
-    steps_per_epoch = max(n // bs, 1)
+    W = ctx.world_size
+    if opts.batch_size is None:
+        if cfg.optim.batch_size % W:
+            raise ValueError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by the {W} processes")
+        bs = min(max(cfg.optim.batch_size // W, 1), max(n // W, 1))
+    else:
+        if opts.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {opts.batch_size}")
+        bs = min(opts.batch_size, max(n // W, 1))
+    if bs * W > n:
+        raise ValueError(f"{opts.data}: {n} samples cannot fill one global batch of {bs} x {W} processes")
+    steps_per_epoch = max(n // (bs * W), 1)
     if opts.steps is not None:
         total_steps = int(opts.steps)
-    elif opts.epochs is not None:
-        total_steps = int(math.ceil(opts.epochs * steps_per_epoch))
     else:
-        raise ValueError("give --steps or --epochs")
+        epochs = cfg.optim.epochs if opts.epochs is None else opts.epochs
+        total_steps = int(math.ceil(epochs * steps_per_epoch))
 
     optimizer = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     step, saved_ema = 0, None
@@ -279,8 +351,9 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
         resumed = load_checkpoint(out / LAST_MODEL, cfg=cfg)[0]
         model.load_state_dict(resumed.state_dict())
         step, _extra, saved_ema = load_train_state(state_path, optimizer)
-        print(f"resumed from {out / LAST_MODEL} at step {step}", file=sys.stderr)
-    elif opts.resume:
+        if ctx.is_main:
+            print(f"resumed from {out / LAST_MODEL} at step {step}", file=sys.stderr)
+    elif opts.resume and ctx.is_main:
         print(f"--resume: no training state in {out}, starting from scratch", file=sys.stderr)
     ema = WeightEMA(model, opts.ema_decay) if opts.ema_decay is not None else None
     if ema is not None and step > 0:
@@ -288,15 +361,23 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
             raise ValueError(f"{state_path}: --ema was given but the run being resumed kept no weight EMA")
         ema.load_state_dict(saved_ema)
 
-    (out / "config.json").write_text(cfg.to_json())
-    metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w")
+    net = model  # the module that is saved; `model` below may be its DistributedDataParallel wrapper
+    if ctx.enabled:
+        model = torch.nn.parallel.DistributedDataParallel(
+            net, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    ckpt_meta = {"backbone_weights": backbone_tag} if backbone_tag else {}
+
+    if ctx.is_main:
+        (out / "config.json").write_text(cfg.to_json())
+    metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w") if ctx.is_main else None
     try:
         collate = _Collate(cfg)
         use_amp = use_bf16_autocast(opts.precision, device)
         o = cfg.optim
 
         pbar = None
-        if opts.progress:
+        if opts.progress and ctx.is_main:
             from tqdm import tqdm
 
             pbar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, file=sys.stderr)
@@ -306,11 +387,8 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
         model.train()
         while step < total_steps:
             epoch, within = divmod(step, steps_per_epoch)
-            if hasattr(dataset, "set_epoch"):
-                dataset.set_epoch(epoch)
-            g = torch.Generator().manual_seed(opts.seed * 1_000_003 + epoch)
-            perm = torch.randperm(n, generator=g)[: steps_per_epoch * bs]
-            indices = perm[within * bs :].tolist()
+            dataset.set_epoch(epoch)
+            indices = shard_indices(n, bs, W, ctx.rank, opts.seed, epoch, within)
             loader = torch.utils.data.DataLoader(
                 torch.utils.data.Subset(dataset, indices),
                 batch_size=bs,
@@ -325,24 +403,28 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
                 factor = lr_factor(step, total_steps, o.warmup_iters, o.warmup_ratio, o.min_lr_ratio)
                 for grp in optimizer.param_groups:
                     grp["lr"] = grp["base_lr"] * factor
-                images, ego2img = images.to(device, non_blocking=True), ego2img.to(device)
+                images = images.to(device, dtype, non_blocking=True)
+                ego2img = ego2img.to(device, dtype)
                 targets = _move_targets(targets, device)
                 drivable = drivable.to(device) if drivable is not None else None
                 with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
                     outputs = model(images, ego2img)
-                outputs = as_float32(outputs)
+                if dtype == torch.float32:
+                    outputs = as_float32(outputs)
                 loss, terms = criterion(outputs, targets, drivable)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
+                grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), o.grad_clip)
                 optimizer.step()
                 if ema is not None:
-                    ema.update(model)
+                    ema.update(net)
                 step += 1
-                n_window += images.shape[0]
-                last_loss = float(loss.detach())
+                n_window += images.shape[0] * W
 
                 if step % opts.log_every == 0 or step == total_steps or step == 1:
+                    names = sorted(terms)
+                    vals = ctx.mean(torch.stack([loss.detach().float()] + [terms[k].float() for k in names]))
+                    last_loss = float(vals[0])
                     dt = time.perf_counter() - t_window
                     sps = n_window / dt if dt > 0 else 0.0
                     t_window, n_window = time.perf_counter(), 0
@@ -352,28 +434,34 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
                         "loss": last_loss,
                         "lr": optimizer.param_groups[-1]["lr"],
                         "grad_norm": float(grad_norm),
-                        "samples_per_s": round(sps, 3),
-                        "terms": {k: round(float(v), 6) for k, v in terms.items()},
+                        "samples_per_s": float(f"{sps:.4g}"),
+                        "terms": {k: round(float(v), 6) for k, v in zip(names, vals[1:])},
                     }
-                    metrics_f.write(json.dumps(rec) + "\n")
-                    metrics_f.flush()
+                    if W > 1:
+                        rec["processes"] = W
+                    if metrics_f is not None:
+                        metrics_f.write(json.dumps(rec) + "\n")
+                        metrics_f.flush()
                     if pbar is not None:
                         pbar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{rec['lr']:.2e}", sps=f"{sps:.2f}")
                 if pbar is not None:
                     pbar.update(1)
-                if step % opts.ckpt_every == 0 or step == total_steps:
-                    save_checkpoint(out / LAST_MODEL, model, cfg, meta={"step": str(step)})
+                if (step % opts.ckpt_every == 0 or step == total_steps) and ctx.is_main:
+                    save_checkpoint(out / LAST_MODEL, net, cfg, meta={"step": str(step), **ckpt_meta})
                     if ema is not None:
                         save_checkpoint(
-                            out / EMA_LAST_MODEL, ema.module, cfg, meta={"step": str(step), "ema": str(ema.decay)}
+                            out / EMA_LAST_MODEL,
+                            ema.module,
+                            cfg,
+                            meta={"step": str(step), "ema": str(ema.decay), **ckpt_meta},
                         )
                     save_train_state(
                         state_path,
-                        model,
+                        net,
                         optimizer,
                         step,
                         opts.seed,
-                        {"total_steps": total_steps},
+                        {"total_steps": total_steps, "backbone_weights": backbone_tag, "processes": W},
                         ema=ema.state_dict() if ema is not None else None,
                     )
                     plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
@@ -382,16 +470,16 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
         if pbar is not None:
             pbar.close()
     finally:
-        metrics_f.close()
-    dtype = torch.float16 if opts.save_dtype == "float16" else torch.float32
-    save_checkpoint(out / FINAL_MODEL, model, cfg, meta={"step": str(step), "seed": str(opts.seed)}, dtype=dtype)
-    if ema is not None:
-        save_checkpoint(
-            out / EMA_FINAL_MODEL,
-            ema.module,
-            cfg,
-            meta={"step": str(step), "seed": str(opts.seed), "ema": str(ema.decay)},
-            dtype=dtype,
-        )
-    plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
-    return {"steps": step, "final_loss": last_loss, "out": str(out)}
+        if metrics_f is not None:
+            metrics_f.close()
+    if ctx.is_main:
+        save_dtype = torch.float16 if opts.save_dtype == "float16" else torch.float32
+        meta = {"step": str(step), "seed": str(opts.seed), **ckpt_meta}
+        save_checkpoint(out / FINAL_MODEL, net, cfg, meta=meta, dtype=save_dtype)
+        if ema is not None:
+            save_checkpoint(
+                out / EMA_FINAL_MODEL, ema.module, cfg, meta={**meta, "ema": str(ema.decay)}, dtype=save_dtype
+            )
+        plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+    ctx.barrier()
+    return {"steps": step, "final_loss": last_loss, "out": str(out), "processes": W, "batch_per_process": bs}
