@@ -11,6 +11,7 @@ import httpx
 
 from scalablemap.client import _constants as C
 from scalablemap.client._base import NOT_GIVEN, BaseMapClient, PreparedRequest, TimeoutTypes, _Server
+from scalablemap.client._errors import MapClientError
 from scalablemap.client._retry import RAISE, RETURN
 from scalablemap.client._types import MapPrediction, ModelInfo
 
@@ -30,6 +31,10 @@ class AsyncMapClient(BaseMapClient):
         timeout: per-try timeout in seconds (or an httpx.Timeout; None = no timeout).
         max_retries: retries after the first try on connection errors, timeouts, 429 and 503.
         transport: an httpx async transport (e.g. httpx.MockTransport in tests).
+        light_uploads: downscale each image to the served model's input size (`input_size` of GET /v1/model, asked
+            once) before uploading, and scale the intrinsics sent to match (docs/geo-and-uploads.md).
+        upload_size: (height, width) to downscale to instead of asking the server (implies light_uploads).
+        light_image_format, light_jpeg_quality: how light uploads are re-encoded (default JPEG quality 90).
         http_client: an httpx.AsyncClient to use instead of the client's own (not closed by `close()`).
     """
 
@@ -43,6 +48,10 @@ class AsyncMapClient(BaseMapClient):
         image_format: str = C.DEFAULT_IMAGE_FORMAT,
         jpeg_quality: int = C.JPEG_QUALITY,
         headers: Mapping[str, str] | None = None,
+        light_uploads: bool = False,
+        upload_size: tuple[int, int] | None = None,
+        light_image_format: str = C.LIGHT_IMAGE_FORMAT,
+        light_jpeg_quality: int = C.LIGHT_JPEG_QUALITY,
         transport: httpx.AsyncBaseTransport | None = None,
         http_client: httpx.AsyncClient | None = None,
     ):
@@ -54,7 +63,12 @@ class AsyncMapClient(BaseMapClient):
             image_format=image_format,
             jpeg_quality=jpeg_quality,
             headers=headers,
+            light_uploads=light_uploads,
+            upload_size=upload_size,
+            light_image_format=light_image_format,
+            light_jpeg_quality=light_jpeg_quality,
         )
+        self._upload_size_lock: asyncio.Lock | None = None
         self._owns_http = http_client is None
         self._http = http_client or httpx.AsyncClient(
             transport=transport, limits=self._limits(), timeout=self._httpx_timeout(NOT_GIVEN)
@@ -128,6 +142,7 @@ class AsyncMapClient(BaseMapClient):
             sample_id: echoed back in the prediction (overrides calibration.sample_id).
         """
         # Reading and encoding images is CPU/disk work: keep it off the event loop.
+        upload_size = await self._resolve_upload_size(timeout)
         prepared = await asyncio.to_thread(
             self._prepare_predict,
             images,
@@ -136,9 +151,26 @@ class AsyncMapClient(BaseMapClient):
             max_elements=max_elements,
             timeout=timeout,
             sample_id=sample_id,
+            upload_size=upload_size,
         )
         resp, srv, rid, ms = await self._send(prepared, max_retries=max_retries)
         return self._parse_prediction(resp, prepared, srv, rid, ms)
+
+    async def _resolve_upload_size(self, timeout: TimeoutTypes) -> tuple[int, int] | None:
+        """(H, W) for a light upload, asking GET /v1/model once for all concurrent calls (one try; a failed
+        lookup means full resolution for now, asked again later)."""
+        if self._upload_size_needed():
+            if self._upload_size_lock is None:
+                self._upload_size_lock = asyncio.Lock()
+            async with self._upload_size_lock:
+                if self._upload_size_needed():  # another call may have asked meanwhile
+                    try:
+                        resp, _, _, _ = await self._send(self._prepare_get("/v1/model", timeout), max_retries=0)
+                        info = self._parse_model_info(resp)
+                    except MapClientError:
+                        info = None
+                    self._set_upload_size(info)
+        return self.upload_size
 
     async def health(self, *, timeout: TimeoutTypes = NOT_GIVEN) -> dict:
         """`GET /healthz` of the next server (failover on connection errors); raises APIStatusError if not live."""

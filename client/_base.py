@@ -175,6 +175,173 @@ def encode_image(
         raise InvalidInputError(f"{what}: not a decodable image") from e
 
 
+# --- light uploads ------------------------------------------------------------------------------------------------
+MAX_REDUCTION = 8  # the largest integer pre-reduction, as the JPEG DCT offers (1/2, 1/4, 1/8)
+
+
+@dataclass(frozen=True)
+class LightImage:
+    """One camera image prepared for a light upload: the encoded bytes, their content type, the (W, H) sent and
+    the per-axis factors (sx, sy) from the pixel grid of the caller's intrinsics to the grid of the image sent
+    (1.0 when the image was sent as it was)."""
+
+    data: bytes
+    content_type: str
+    size: tuple[int, int]
+    scale: tuple[float, float]
+
+
+def _open_pil(image: Any, name: str):
+    """An opened (not yet loaded) PIL image of any `ImageInput`, and the encoded bytes when it came encoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    if isinstance(image, (str, os.PathLike)):
+        data = read_image_file(Path(image), name=name)
+    elif isinstance(image, (bytes, bytearray, memoryview)):
+        data = bytes(image)
+    elif isinstance(image, np.ndarray):
+        if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (3, 4))):
+            raise InvalidInputError(f"{name}: array must be uint8 (H, W, 3) RGB, (H, W, 4) or (H, W)")
+        if image.shape[0] < 1 or image.shape[1] < 1:
+            raise InvalidInputError(f"{name}: empty image {image.shape}")
+        arr = image[..., :3] if image.ndim == 3 else image
+        return Image.fromarray(np.ascontiguousarray(arr)), None
+    elif isinstance(image, Image.Image):
+        return image, None
+    else:
+        raise InvalidInputError(
+            f"{name}: unsupported image type {type(image).__name__} (path, bytes, PIL image or uint8 array)"
+        )
+    if not data:
+        raise InvalidInputError(f"{name}: empty image")
+    try:
+        return Image.open(io.BytesIO(data)), data
+    except (UnidentifiedImageError, OSError) as e:
+        raise InvalidInputError(f"{name}: not a decodable image") from e
+
+
+def _bilinear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source taps of a bilinear resize from n_in to n_out pixels with pixel centres at i + 0.5 (no antialias):
+    output pixel i samples src = (i + 0.5) n_in / n_out - 0.5 (clamped to [0, n_in - 1]) between its two
+    neighbours. The service resizes with these taps (its preprocessing), so an image resized here and sent at the
+    model's input size reaches the network as the service's own resize of the full-size image would."""
+    f32 = np.float32  # in float32, as PyTorch computes them
+    src = np.maximum((np.arange(n_out, dtype=f32) + f32(0.5)) * (f32(n_in) / f32(n_out)) - f32(0.5), f32(0.0))
+    i0 = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    return i0, i1, (src - i0.astype(f32)).astype(f32)
+
+
+def bilinear_resize(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """(H, W[, C]) uint8 -> (h, w[, C]) uint8, bilinear with the service's taps (`_bilinear_taps`), rounded."""
+    a = np.asarray(image, dtype=np.float32)
+    h, w = int(size_hw[0]), int(size_hw[1])
+    r0, r1, wr = _bilinear_taps(a.shape[0], h)
+    c0, c1, wc = _bilinear_taps(a.shape[1], w)
+    shape = (-1, 1) + (1,) * (a.ndim - 2)
+    rows = a[r0] * (1 - wr).reshape(shape) + a[r1] * wr.reshape(shape)
+    shape = (1, -1) + (1,) * (a.ndim - 2)
+    out = rows[:, c0] * (1 - wc).reshape(shape) + rows[:, c1] * wc.reshape(shape)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def _encode_light(arr: np.ndarray, fmt: str, quality: int) -> tuple[bytes, str]:
+    """A light upload's encoding: PNG, or JPEG at `quality` without chroma subsampling (4:4:4; at the model's
+    input size 4:2:0 would halve the colour resolution the network sees)."""
+    from PIL import Image
+
+    img = Image.fromarray(arr)
+    buf = io.BytesIO()
+    if fmt == "png":
+        img.save(buf, format="PNG", compress_level=1)
+        return buf.getvalue(), "image/png"
+    img.convert("RGB").save(buf, format="JPEG", quality=quality, subsampling=0)
+    return buf.getvalue(), "image/jpeg"
+
+
+def downscale_image(
+    image: Any,
+    target_hw: tuple[int, int],
+    *,
+    image_format: str = C.LIGHT_IMAGE_FORMAT,
+    quality: int = C.LIGHT_JPEG_QUALITY,
+    name: str = "image",
+) -> LightImage:
+    """One camera image at the served model's input size `target_hw` (H, W), for a light upload.
+
+    An image no larger than the target in both directions is sent as `encode_image` would send it (scale 1).
+    A larger one is first reduced by an integer factor s (the largest s <= min(W // w, H // h), at most 8: a JPEG
+    in the DCT with `scalablemap.imaging.draft_reduced`, exactly as the service decodes a full-size upload; other
+    images by a box filter, `Image.reduce`), then resized to exactly the target with the service's bilinear taps
+    (`bilinear_resize`), and encoded as JPEG at `quality` (4:4:4) or PNG. Pixel i of the reduced image covers
+    source pixels [i s, (i + 1) s), so the grid the intrinsics refer to is ceil(W / s) s x ceil(H / s) s
+    (`scalablemap.imaging.reduced_source_size`), and the factors are sx = w / (ceil(W / s) s),
+    sy = h / (ceil(H / s) s): with pixel centres at i + 0.5 (the service's and PIL's convention), a point at (u, v)
+    in the original lands at (sx u, sy v) in the image sent."""
+    from scalablemap.imaging import draft_reduced, reduced_source_size
+
+    th, tw = int(target_hw[0]), int(target_hw[1])
+    im, data = _open_pil(image, name)
+    try:
+        W, H = im.size
+        if W <= tw and H <= th:
+            sent, ctype = encode_image(
+                data if data is not None else im, image_format=image_format, quality=quality, name=name
+            )
+            return LightImage(sent, ctype, (W, H), (1.0, 1.0))
+        try:
+            if data is not None and im.format == "JPEG":
+                src = draft_reduced(im, (th, tw))
+                im.load()
+                work = im
+            else:
+                s = max(1, min(MAX_REDUCTION, W // tw, H // th))
+                work = im.reduce(s) if s > 1 else im
+                src = reduced_source_size(work.size, s) if s > 1 else (W, H)
+            if work.mode not in ("RGB", "L"):
+                work = work.convert("RGB")
+            small = bilinear_resize(np.asarray(work), (th, tw))
+        except (OSError, ValueError) as e:
+            raise InvalidInputError(f"{name}: could not be decoded for a light upload: {e}") from e
+    finally:
+        if data is not None:  # opened here (a caller's PIL image stays open)
+            im.close()
+    sent, ctype = _encode_light(small, image_format, quality)
+    return LightImage(sent, ctype, (tw, th), (tw / float(src[0]), th / float(src[1])))
+
+
+def scale_intrinsics(intrinsics, sx: float, sy: float) -> tuple:
+    """The 3x3 pinhole matrix of the same camera for an image resized by (sx, sy) along (u, v): the first row
+    (fx, skew, cx) times sx, the second (0, fy, cy) times sy, the last [0, 0, 1] kept. Exact for the pixel-corner
+    origin (pixel centres at i + 0.5) that the service and PIL use: K' = diag(sx, sy, 1) K."""
+    K = np.asarray(intrinsics, dtype=np.float64)
+    S = np.diag([float(sx), float(sy), 1.0])
+    return tuple(tuple(float(v) for v in row) for row in S @ K)
+
+
+def scaled_calibration(calibration: Calibration, scales: Mapping[str, tuple[float, float]]) -> Calibration:
+    """`calibration` with each camera's intrinsics scaled by `scales[camera]` (cameras not named, or (1, 1), are
+    kept as they are)."""
+    cams = {}
+    for cam, cc in calibration.cameras.items():
+        sx, sy = scales.get(cam, (1.0, 1.0))
+        if (sx, sy) == (1.0, 1.0):
+            cams[cam] = cc
+        else:
+            cams[cam] = cc.model_copy(update={"intrinsics": scale_intrinsics(cc.intrinsics, sx, sy)})
+    return calibration.model_copy(update={"cameras": cams})
+
+
+def upload_size_from_info(info: ModelInfo | None) -> tuple[int, int] | None:
+    """(H, W) of the served model's input (`input_size` of GET /v1/model), or None if the server does not say."""
+    size = getattr(info, "input_size", None) if info is not None else None
+    if not isinstance(size, Mapping):
+        return None
+    h, w = size.get("height"), size.get("width")
+    ok = all(isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 20000 for v in (h, w))
+    return (h, w) if ok else None
+
+
 def coerce_calibration(calibration: Any, sample_id: str | None) -> Calibration:
     if isinstance(calibration, ManifestSample):
         calibration = calibration.calibration()
@@ -236,6 +403,10 @@ class BaseMapClient:
         image_format: str = C.DEFAULT_IMAGE_FORMAT,
         jpeg_quality: int = C.JPEG_QUALITY,
         headers: Mapping[str, str] | None = None,
+        light_uploads: bool = False,
+        upload_size: tuple[int, int] | None = None,
+        light_image_format: str = C.LIGHT_IMAGE_FORMAT,
+        light_jpeg_quality: int = C.LIGHT_JPEG_QUALITY,
     ):
         urls = [base_url] if isinstance(base_url, str) else list(base_url)
         if not urls:
@@ -247,6 +418,21 @@ class BaseMapClient:
             raise InvalidInputError(f"image_format must be 'jpeg' or 'png', got {image_format!r}")
         if not 1 <= int(jpeg_quality) <= 100:
             raise InvalidInputError("jpeg_quality must be in 1..100")
+        if light_image_format not in ("jpeg", "png"):
+            raise InvalidInputError(f"light_image_format must be 'jpeg' or 'png', got {light_image_format!r}")
+        if not 1 <= int(light_jpeg_quality) <= 100:
+            raise InvalidInputError("light_jpeg_quality must be in 1..100")
+        if upload_size is not None:
+            ok = isinstance(upload_size, (tuple, list)) and len(upload_size) == 2
+            if not ok or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 2 for v in upload_size):
+                raise InvalidInputError(f"upload_size must be (height, width) in pixels, got {upload_size!r}")
+            upload_size = (int(upload_size[0]), int(upload_size[1]))
+        self.light_uploads = bool(light_uploads or upload_size is not None)
+        self.light_image_format = light_image_format
+        self.light_jpeg_quality = int(light_jpeg_quality)
+        self._upload_size = upload_size  # (H, W); None until GET /v1/model says (light_uploads without a size)
+        self._upload_size_checked = upload_size is not None
+        self._upload_size_retry_at = 0.0
         self.api_key = api_key
         self.timeout = timeout
         self.max_retries = max_retries
@@ -384,7 +570,10 @@ class BaseMapClient:
         max_elements,
         timeout: TimeoutTypes,
         sample_id: str | None,
+        upload_size: tuple[int, int] | None = None,
     ) -> PreparedRequest:
+        """The request of one predict call; with `upload_size` (H, W) a light upload: each image larger than it is
+        downscaled to it (`downscale_image`) and its intrinsics scaled to match (`scaled_calibration`)."""
         if not isinstance(images, Mapping):
             raise InvalidInputError("images must map camera names to images")
         unknown = sorted(set(images) - set(CAMERA_ORDER))
@@ -404,10 +593,25 @@ class BaseMapClient:
                 raise InvalidInputError(f"max_elements must be an integer >= 0, got {max_elements!r}")
             params["max_elements"] = str(max_elements)
         files = []
+        scales: dict[str, tuple[float, float]] = {}
         for cam in CAMERA_ORDER:
-            data, ctype = encode_image(images[cam], image_format=self.image_format, quality=self.jpeg_quality, name=cam)
+            if upload_size is not None:
+                light = downscale_image(
+                    images[cam],
+                    upload_size,
+                    image_format=self.light_image_format,
+                    quality=self.light_jpeg_quality,
+                    name=cam,
+                )
+                data, ctype, scales[cam] = light.data, light.content_type, light.scale
+            else:
+                data, ctype = encode_image(
+                    images[cam], image_format=self.image_format, quality=self.jpeg_quality, name=cam
+                )
             ext = "png" if ctype == "image/png" else "jpg"
             files.append((cam, (f"{cam}.{ext}", data, ctype)))
+        if scales:
+            calib = scaled_calibration(calib, scales)
         httpx_timeout = self._httpx_timeout(timeout)
         headers = {}
         if httpx_timeout.read is not None and 0 < httpx_timeout.read * 1000 <= C.MAX_REQUEST_TIMEOUT_MS:
@@ -422,6 +626,27 @@ class BaseMapClient:
             timeout=httpx_timeout,
             sample_id=calib.sample_id,
         )
+
+    # --- light uploads: the served model's input size --------------------------------------------------------
+    def _upload_size_needed(self, now: float | None = None) -> bool:
+        """Whether a predict call should first ask GET /v1/model for the input size (light uploads, not known yet,
+        and no failed lookup in the last UPLOAD_SIZE_RETRY seconds)."""
+        now = time.monotonic() if now is None else now
+        return self.light_uploads and not self._upload_size_checked and now >= self._upload_size_retry_at
+
+    def _set_upload_size(self, info: ModelInfo | None, now: float | None = None) -> None:
+        """Record the lookup's result: the size, or (server silent: full-resolution uploads from now on; lookup
+        failed, info None: full resolution, ask again after UPLOAD_SIZE_RETRY seconds)."""
+        if info is None:
+            self._upload_size_retry_at = (time.monotonic() if now is None else now) + C.UPLOAD_SIZE_RETRY
+            return
+        self._upload_size = upload_size_from_info(info)
+        self._upload_size_checked = True
+
+    @property
+    def upload_size(self) -> tuple[int, int] | None:
+        """(H, W) images are downscaled to before upload (light uploads), or None (sent as given)."""
+        return self._upload_size if self.light_uploads else None
 
     def _prepare_get(self, path: str, timeout: TimeoutTypes) -> PreparedRequest:
         return PreparedRequest(method="GET", path=path, timeout=self._httpx_timeout(timeout))
@@ -489,4 +714,16 @@ class BaseMapClient:
         return doc
 
 
-__all__ = ["BaseMapClient", "NOT_GIVEN", "NotGiven", "encode_image", "sniff_image_type", "MapClientError"]
+__all__ = [
+    "BaseMapClient",
+    "LightImage",
+    "MapClientError",
+    "NOT_GIVEN",
+    "NotGiven",
+    "downscale_image",
+    "encode_image",
+    "scale_intrinsics",
+    "scaled_calibration",
+    "sniff_image_type",
+    "upload_size_from_info",
+]

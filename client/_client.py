@@ -10,6 +10,7 @@ import httpx
 
 from scalablemap.client import _constants as C
 from scalablemap.client._base import NOT_GIVEN, BaseMapClient, PreparedRequest, TimeoutTypes, _Server
+from scalablemap.client._errors import MapClientError
 from scalablemap.client._retry import RAISE, RETURN
 from scalablemap.client._types import MapPrediction, ModelInfo
 
@@ -29,6 +30,10 @@ class MapClient(BaseMapClient):
         timeout: per-try timeout in seconds (or an httpx.Timeout; None = no timeout).
         max_retries: retries after the first try on connection errors, timeouts, 429 and 503.
         transport: an httpx transport (e.g. httpx.MockTransport in tests).
+        light_uploads: downscale each image to the served model's input size (`input_size` of GET /v1/model, asked
+            once) before uploading, and scale the intrinsics sent to match (docs/geo-and-uploads.md).
+        upload_size: (height, width) to downscale to instead of asking the server (implies light_uploads).
+        light_image_format, light_jpeg_quality: how light uploads are re-encoded (default JPEG quality 90).
         http_client: an httpx.Client to use instead of the client's own (not closed by `close()`).
     """
 
@@ -42,6 +47,10 @@ class MapClient(BaseMapClient):
         image_format: str = C.DEFAULT_IMAGE_FORMAT,
         jpeg_quality: int = C.JPEG_QUALITY,
         headers: Mapping[str, str] | None = None,
+        light_uploads: bool = False,
+        upload_size: tuple[int, int] | None = None,
+        light_image_format: str = C.LIGHT_IMAGE_FORMAT,
+        light_jpeg_quality: int = C.LIGHT_JPEG_QUALITY,
         transport: httpx.BaseTransport | None = None,
         http_client: httpx.Client | None = None,
     ):
@@ -53,6 +62,10 @@ class MapClient(BaseMapClient):
             image_format=image_format,
             jpeg_quality=jpeg_quality,
             headers=headers,
+            light_uploads=light_uploads,
+            upload_size=upload_size,
+            light_image_format=light_image_format,
+            light_jpeg_quality=light_jpeg_quality,
         )
         self._owns_http = http_client is None
         self._http = http_client or httpx.Client(
@@ -133,9 +146,22 @@ class MapClient(BaseMapClient):
             max_elements=max_elements,
             timeout=timeout,
             sample_id=sample_id,
+            upload_size=self._resolve_upload_size(timeout),
         )
         resp, srv, rid, ms = self._send(prepared, max_retries=max_retries)
         return self._parse_prediction(resp, prepared, srv, rid, ms)
+
+    def _resolve_upload_size(self, timeout: TimeoutTypes) -> tuple[int, int] | None:
+        """(H, W) for a light upload, asking GET /v1/model once (one try; a failed lookup means full resolution
+        for now, asked again later)."""
+        if self._upload_size_needed():
+            try:
+                resp, _, _, _ = self._send(self._prepare_get("/v1/model", timeout), max_retries=0)
+                info = self._parse_model_info(resp)
+            except MapClientError:
+                info = None
+            self._set_upload_size(info)
+        return self.upload_size
 
     def health(self, *, timeout: TimeoutTypes = NOT_GIVEN) -> dict:
         """`GET /healthz` of the next server (failover on connection errors); raises APIStatusError if not live."""

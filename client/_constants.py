@@ -38,6 +38,11 @@ KEEPALIVE_EXPIRY: float = 4.0
 # Encoding of in-memory images (numpy arrays, PIL images).
 DEFAULT_IMAGE_FORMAT: str = "jpeg"
 JPEG_QUALITY: int = 95
+# Light uploads (images downscaled to the served model's input size before upload, docs/geo-and-uploads.md):
+# how they are re-encoded, and how long after a failed GET /v1/model (the input size) the client asks again.
+LIGHT_IMAGE_FORMAT: str = "jpeg"
+LIGHT_JPEG_QUALITY: int = 95  # 4:4:4; docs/geo-and-uploads.md has the measurement behind the choice
+UPLOAD_SIZE_RETRY: float = 30.0
 
 # Header names.
 REQUEST_ID_HEADER: str = "X-Request-Id"

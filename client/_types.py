@@ -52,6 +52,7 @@ class ModelInfo(BaseModel):
     frame: dict[str, Any] | None = None
     x_range: tuple[float, float] | None = None
     y_range: tuple[float, float] | None = None
+    input_size: Any = None  # {"height", "width"}: what every camera is resized to (light uploads)
 
 
 class MapPrediction(BaseModel):

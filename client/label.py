@@ -1,12 +1,23 @@
 """`scalablemap label`: label a dataset manifest through one or more servers, resumably, exactly once per sample.
 
     scalablemap label --manifest data/manifest.jsonl --server http://gpu-a:8000 --server http://gpu-b:8000 \\
-        --out labels/ [--concurrency 8] [--api-key K] [--retries 5] [--timeout 60] \\
-        [--max-image-bytes 16777216] [--allow-outside-paths]
+        --out labels/ [--concurrency 8] [--api-key-file FILE] [--retries 5] [--timeout 60] \\
+        [--max-image-bytes 16777216] [--allow-outside-paths] [--full-resolution] \\
+        [--crs wgs84 (--location boston-seaport | --origin LAT,LON)]
 
-Output folder (every coordinate in the nuScenes ego frame: x forward, y left, z up, metres, origin rear axle):
+Output folder (every coordinate in the nuScenes ego frame: x forward, y left, z up, metres, origin rear axle;
+with `--crs wgs84`, WGS 84 longitude/latitude instead):
 - `<name>.geojson`: one FeatureCollection per sample (the service's GeoJSON profile, with `frame` and
   `sample_id`), written atomically (temp file in the folder, fsync, os.replace). `<name>` is `safe_name(sample_id)`.
+  With `--crs wgs84` it is RFC 7946 GeoJSON in [lon, lat] degrees (`scalablemap.geo.to_wgs84`, the `[geo]` extra),
+  converted with the sample's `ego_pose` and the map origin (`--location`, a nuScenes map, or `--origin`); a
+  sample without an `ego_pose` is then a failure (field `ego_pose`). Don't mix frames in one folder: resuming
+  skips finished samples whatever their frame (the index line says `crs`).
+
+Uploads are light by default: each image is downscaled by the client to the served model's input size (asked once
+from GET /v1/model) and its intrinsics scaled to match (docs/geo-and-uploads.md); `--full-resolution` sends the
+files as they are. The API key comes from $SCALABLEMAP_API_KEY or `--api-key-file`; `--api-key K` is refused (a
+key on the command line is visible in the process list).
 - `index.jsonl`: one line per finished sample: sample_id, file, status ("ok"), server, ms, request_id, elements.
   Appended and flushed per line; a line cut short by a crash is dropped at the next start.
 - `failures.jsonl`: the lines and samples that failed in the latest run (sample_id, line, error, reason, field,
@@ -53,6 +64,23 @@ from scalablemap.client._async import AsyncMapClient
 from scalablemap.client._base import read_image_file
 from scalablemap.client._errors import APIStatusError, InvalidInputError, MapClientError
 from scalablemap.formats.manifest import ManifestError, count_manifest_lines, iter_manifest_lines
+from scalablemap.geo import NUSCENES_ORIGINS
+
+API_KEY_ENV = "SCALABLEMAP_API_KEY"
+# A key on the command line is visible to every local user in the process list: `--api-key` only refuses (as
+# `scalablemap serve` does for its key flags); the key comes from the environment or a file.
+_REFUSED_KEY_MESSAGE = (
+    "{flag} is not accepted: a key on the command line is visible in the process list; "
+    f"set {API_KEY_ENV} in the environment or pass --api-key-file FILE"
+)
+
+
+class _RefuseKey(argparse.Action):
+    """Records which refused flag was given and drops its value (the key is kept nowhere)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, option_string)
+
 
 INDEX_NAME = "index.jsonl"
 FAILURES_NAME = "failures.jsonl"
@@ -349,6 +377,7 @@ class LabelSummary:
     interrupted: bool = False
     seconds: float = 0.0
     by_server: Counter = field(default_factory=Counter)
+    crs: str = "ego"
 
     @property
     def success(self) -> bool:
@@ -365,7 +394,8 @@ class LabelSummary:
             lines.append("by server: " + ", ".join(f"{s} {n}" for s, n in sorted(self.by_server.items())))
         if self.recovered or self.temp_removed:
             lines.append(f"resume: {self.recovered} index lines recovered, {self.temp_removed} temp files removed")
-        lines.append(f"output: {out_dir} (ego frame: x forward, y left, metres); index {out_dir / INDEX_NAME}")
+        frame = "WGS 84 [lon, lat] degrees" if self.crs == "wgs84" else "ego frame: x forward, y left, metres"
+        lines.append(f"output: {out_dir} ({frame}); index {out_dir / INDEX_NAME}")
         if self.failed:
             lines.append(f"failures: {out_dir / FAILURES_NAME}")
         return "\n".join(lines)
@@ -378,6 +408,33 @@ class _Job:
     path: Path
     images: dict
     calibration: object
+    georef: object = None  # a scalablemap.geo.GeoReference with --crs wgs84
+
+
+def _geo_origin(crs: str, location: str | None, origin: tuple[float, float] | None):
+    """The map origin (`scalablemap.geo.MapOrigin`) for `crs` "wgs84", None for "ego"; LabelUsageError when the
+    options do not fit or pyproj (the [geo] extra) is missing."""
+    if crs not in ("ego", "wgs84"):
+        raise LabelUsageError(f"--crs must be 'ego' or 'wgs84', got {crs!r}")
+    if crs == "ego":
+        if location is not None or origin is not None:
+            raise LabelUsageError("--location and --origin need --crs wgs84")
+        return None
+    from scalablemap._extras import MissingDependency
+    from scalablemap.geo import GeoError, MapOrigin, _require_pyproj
+
+    try:
+        _require_pyproj()
+    except MissingDependency as e:
+        raise LabelUsageError(str(e)) from None
+    if (location is None) == (origin is None):
+        raise LabelUsageError("--crs wgs84 needs exactly one of --location NAME (a nuScenes map) or --origin LAT,LON")
+    try:
+        if location is not None:
+            return MapOrigin.nuscenes(location)
+        return MapOrigin(float(origin[0]), float(origin[1]))
+    except GeoError as e:
+        raise LabelUsageError(f"--{'location' if location is not None else 'origin'}: {e.message}") from None
 
 
 def _now() -> str:
@@ -470,12 +527,19 @@ async def label_manifest(
     stop: asyncio.Event | None = None,
     max_image_bytes: int | None = DEFAULT_MAX_IMAGE_BYTES,
     allow_outside_paths: bool = False,
+    light_uploads: bool = True,
+    crs: str = "ego",
+    location: str | None = None,
+    origin: tuple[float, float] | None = None,
 ) -> LabelSummary:
     """Label every sample of `manifest` into `out_dir` (see the module docstring). `client` overrides the one
     built from `servers` (tests pass a transport this way); setting `stop` ends the run after the in-flight
     samples. `max_image_bytes` caps each image file (None: no cap); `allow_outside_paths` lets image paths be
-    absolute or lead outside the manifest's folder."""
+    absolute or lead outside the manifest's folder. `light_uploads`: downscale images to the served model's input
+    size before upload (the client built here; a given `client` keeps its own setting). `crs` "wgs84" writes WGS 84
+    GeoJSON with the map origin of a nuScenes `location` or `origin` (lat, lon) degrees."""
     manifest, out_dir = Path(manifest), Path(out_dir)
+    geo_origin = _geo_origin(crs, location, origin)
     if concurrency < 1:
         raise LabelUsageError("--concurrency must be >= 1")
     if max_image_bytes is not None and max_image_bytes < 1:
@@ -488,7 +552,7 @@ async def label_manifest(
     out_dir = out_dir.resolve()
     root = manifest.resolve().parent
     stop = stop or asyncio.Event()
-    summary = LabelSummary()
+    summary = LabelSummary(crs=crs)
     t0 = time.monotonic()
     with _folder_lock(out_dir):
         summary.temp_removed = remove_temp_files(out_dir)
@@ -498,7 +562,9 @@ async def label_manifest(
             progress.total = summary.total
         own_client = client is None
         if client is None:  # before the output files: a bad --server raises here and leaves nothing open
-            client = AsyncMapClient(list(servers), api_key=api_key, timeout=timeout, max_retries=retries)
+            client = AsyncMapClient(
+                list(servers), api_key=api_key, timeout=timeout, max_retries=retries, light_uploads=light_uploads
+            )
         index = _JsonlAppender(out_dir / INDEX_NAME, "a")
         failures = _JsonlAppender(out_dir / FAILURES_NAME, "w", strict=False)
         queue: asyncio.Queue = asyncio.Queue(maxsize=2 * concurrency)
@@ -565,10 +631,19 @@ async def label_manifest(
                     summary.recovered += 1
                 count("skipped")
                 return None
+            georef = None
+            if geo_origin is not None:  # before the request: a sample that cannot be converted costs no inference
+                if sample.ego_pose is None:
+                    raise ManifestError(
+                        manifest, ml.line_no, "ego_pose", "--crs wgs84 needs the sample's ego_pose (ego -> global)", sid
+                    )
+                from scalablemap.geo import GeoReference
+
+                georef = GeoReference(sample.ego_pose, geo_origin)
             images = resolve_sample_images(
                 sample.images, root, allow_outside=allow_outside_paths, manifest=manifest, line_no=ml.line_no
             )
-            return _Job(ml.line_no, sid, path, images, sample.calibration())
+            return _Job(ml.line_no, sid, path, images, sample.calibration(), georef)
 
         async def work() -> None:
             while True:
@@ -596,7 +671,12 @@ async def label_manifest(
                     score_threshold=score_threshold,
                     max_elements=max_elements,
                 )
-                data = json.dumps(pred.to_geojson(), ensure_ascii=False, allow_nan=False).encode("utf-8")
+                doc = pred.to_geojson()
+                if job.georef is not None:
+                    from scalablemap.geo import to_wgs84
+
+                    doc = to_wgs84(doc, job.georef)
+                data = json.dumps(doc, ensure_ascii=False, allow_nan=False).encode("utf-8")
                 await asyncio.to_thread(write_atomic, job.path, data)
             except Exception as e:
                 fail(job.line_no, job.sample_id, e)
@@ -611,6 +691,7 @@ async def label_manifest(
                     "ms": ms,
                     "request_id": pred.request_id,
                     "elements": len(pred.elements),
+                    "crs": crs,
                     "line": job.line_no,
                     "time": _now(),
                 }
@@ -659,10 +740,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     parser.add_argument("--concurrency", type=int, default=8, help="requests in flight (default 8)")
     parser.add_argument(
-        "--api-key",
-        default=os.environ.get("SCALABLEMAP_API_KEY"),
-        help="sent as 'Authorization: Bearer K' (default $SCALABLEMAP_API_KEY)",
+        "--api-key-file",
+        type=Path,
+        metavar="FILE",
+        default=None,
+        help="file holding the bearer key (its first line that is not empty or a '#' comment); default: "
+        f"${API_KEY_ENV}",
     )
+    parser.add_argument("--api-key", dest="refused_key_flag", nargs="?", action=_RefuseKey, help=argparse.SUPPRESS)
     parser.add_argument("--retries", type=int, default=5, help="retries per sample after the first try (default 5)")
     parser.add_argument(
         "--timeout",
@@ -686,10 +771,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="accept absolute image paths and paths that lead ('..', symlinks) outside the manifest's folder"
         " (refused by default: such a line is a failure)",
     )
+    parser.add_argument(
+        "--full-resolution",
+        action="store_true",
+        help="upload the image files as they are (default: light uploads, each image downscaled to the served "
+        "model's input size with its intrinsics scaled to match)",
+    )
+    parser.add_argument(
+        "--crs",
+        choices=["ego", "wgs84"],
+        default="ego",
+        help="output frame: ego (default; x forward, y left, metres) or wgs84 (RFC 7946 [lon, lat] degrees, from "
+        "each sample's ego_pose and --location / --origin; needs the [geo] extra)",
+    )
+    parser.add_argument(
+        "--location",
+        choices=sorted(NUSCENES_ORIGINS),
+        default=None,
+        help="with --crs wgs84: the nuScenes map whose devkit reference origin the global frame starts at",
+    )
+    parser.add_argument(
+        "--origin",
+        default=None,
+        metavar="LAT,LON",
+        help="with --crs wgs84: the WGS 84 latitude,longitude (degrees) of the global frame's origin",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
 
 
+def read_api_key_file(path: Path) -> str:
+    """The key in `path`: its first line that is not empty or a '#' comment, stripped. LabelUsageError naming the
+    file (never the key) when it cannot be read, holds no key, or the key has whitespace or control characters."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read(1 << 16)
+    except (OSError, UnicodeDecodeError) as e:
+        raise LabelUsageError(f"--api-key-file {path}: cannot read it: {getattr(e, 'strerror', None) or e}") from None
+    for n, line in enumerate(text.splitlines(), 1):
+        key = line.strip()
+        if not key or key.startswith("#"):
+            continue
+        if any(c.isspace() or not c.isprintable() for c in key):
+            raise LabelUsageError(f"--api-key-file {path} line {n}: the key has whitespace or control characters")
+        return key
+    raise LabelUsageError(f"--api-key-file {path}: no key in it (only empty or '#' lines)")
+
+
+def resolve_api_key(args: argparse.Namespace, environ=os.environ) -> str | None:
+    """--api-key-file, else $SCALABLEMAP_API_KEY, else None; LabelUsageError for --api-key (refused)."""
+    refused = getattr(args, "refused_key_flag", None)
+    if refused:
+        raise LabelUsageError(_REFUSED_KEY_MESSAGE.format(flag=refused))
+    if getattr(args, "api_key_file", None) is not None:
+        return read_api_key_file(args.api_key_file)
+    return environ.get(API_KEY_ENV) or None
+
+
 def main(args: argparse.Namespace) -> int:
+    try:
+        api_key = resolve_api_key(args)
+        origin = None if args.origin is None else _parse_origin(args.origin)
+    except LabelUsageError as e:
+        print(f"scalablemap label: {e}", file=sys.stderr)
+        return 2
     if args.retries < 0:
         print("scalablemap label: --retries must be >= 0", file=sys.stderr)
         return 2
@@ -712,7 +856,7 @@ def main(args: argparse.Namespace) -> int:
             args.server,
             args.out,
             concurrency=args.concurrency,
-            api_key=args.api_key,
+            api_key=api_key,
             retries=args.retries,
             timeout=args.timeout,
             score_threshold=args.score_threshold,
@@ -721,6 +865,10 @@ def main(args: argparse.Namespace) -> int:
             stop=stop,
             max_image_bytes=args.max_image_bytes,
             allow_outside_paths=args.allow_outside_paths,
+            light_uploads=not args.full_resolution,
+            crs=args.crs,
+            location=args.location,
+            origin=origin,
         )
 
     try:
@@ -730,6 +878,16 @@ def main(args: argparse.Namespace) -> int:
         return 2
     print(summary.text(Path(args.out).resolve()), file=sys.stderr)
     return 0 if summary.success else 1
+
+
+def _parse_origin(text: str) -> tuple[float, float]:
+    """--origin LAT,LON -> (lat, lon) degrees (range-checked by scalablemap.geo; no pyproj needed)."""
+    from scalablemap.geo import GeoError, parse_origin
+
+    try:
+        return parse_origin(text)
+    except GeoError as e:
+        raise LabelUsageError(f"--origin: {e.message}") from None
 
 
 def _on_signal(stop: asyncio.Event, loop: asyncio.AbstractEventLoop, sig: int) -> None:

@@ -329,11 +329,18 @@ class StandInServer:
 
 
 def write_synthetic_manifest(
-    folder, n: int, *, image_size: tuple[int, int] = (64, 36), ids=None, with_vectors: bool = True
+    folder,
+    n: int,
+    *,
+    image_size: tuple[int, int] = (64, 36),
+    ids=None,
+    with_vectors: bool = True,
+    ego_pose: dict | None = None,
 ) -> Path:
     """A small dataset folder for tests: `manifest.jsonl` with `n` samples (ids `ids` or sample-0000, ...) that
-    share six tiny JPEGs under `images/`, the nuScenes n015 rig rescaled to `image_size`, and (optionally) GT
-    vectors near the stand-in's answer. Returns the manifest path."""
+    share six tiny JPEGs under `images/`, the nuScenes n015 rig rescaled to `image_size`, (optionally) GT
+    vectors near the stand-in's answer and the same `ego_pose` ({"translation", "rotation"}, ego -> global).
+    Returns the manifest path."""
     import numpy as np
     from PIL import Image
 
@@ -360,6 +367,8 @@ def write_synthetic_manifest(
     def lines():
         for sid in ids[:n]:
             line = {"sample_id": sid, "images": images, "cameras": cams}
+            if ego_pose is not None:
+                line["ego_pose"] = ego_pose
             if with_vectors:
                 line["vectors"] = [
                     {

@@ -273,6 +273,54 @@ def test_cli_usage_errors(tmp_path, capsys):
     assert cli_main(["label", "--manifest", str(m), "--server", "ftp://x", "--out", str(tmp_path / "o")]) == 2
 
 
+KEY = "k1-secret-key-123"
+
+
+def _cli(m, url, out, *extra):
+    return cli_main(["label", "--manifest", str(m), "--server", url, "--out", str(out), "--quiet", *extra])
+
+
+def test_cli_refuses_a_key_on_argv(tmp_path, capsys, monkeypatch):
+    """A key on the command line is visible in the process list: refused (exit 2) without touching the server,
+    and the message names the two ways that are accepted (and never echoes the key)."""
+    monkeypatch.delenv("SCALABLEMAP_API_KEY", raising=False)
+    m = write_synthetic_manifest(tmp_path / "ds", 1)
+    with StandInServer(api_key=KEY) as srv:
+        assert _cli(m, srv.url, tmp_path / "o", "--api-key", KEY) == 2
+        assert not [r for r in srv.requests if r["method"] == "POST"]
+    err = capsys.readouterr().err
+    assert "--api-key is not accepted" in err and "SCALABLEMAP_API_KEY" in err and "--api-key-file" in err
+    assert KEY not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_key_from_file_or_environment(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("SCALABLEMAP_API_KEY", raising=False)
+    m = write_synthetic_manifest(tmp_path / "ds", 2)
+    key_file = tmp_path / "key"
+    key_file.write_text(f"# the labeling key\n\n  {KEY}  \n")
+    with StandInServer(api_key=KEY) as srv:
+        assert _cli(m, srv.url, tmp_path / "o1") == 1  # no key: 401 for every sample
+        assert _cli(m, srv.url, tmp_path / "o2", "--api-key-file", str(key_file)) == 0
+        monkeypatch.setenv("SCALABLEMAP_API_KEY", KEY)
+        assert _cli(m, srv.url, tmp_path / "o3") == 0
+        posts = [r for r in srv.requests if r["method"] == "POST"]
+    assert posts[-1]["headers"]["authorization"] == f"Bearer {KEY}"
+    failure = json.loads((tmp_path / "o1" / FAILURES_NAME).read_text().splitlines()[0])
+    assert failure["status"] == 401
+    capsys.readouterr()
+    empty = tmp_path / "empty"
+    empty.write_text("# nothing\n\n")
+    for path, needle in ((empty, "no key in it"), (tmp_path / "missing", "cannot read it")):
+        assert _cli(m, "http://127.0.0.1:9", tmp_path / "o4", "--api-key-file", str(path)) == 2
+        assert needle in capsys.readouterr().err
+    spaced = tmp_path / "spaced"
+    spaced.write_text("two words\n")
+    assert _cli(m, "http://127.0.0.1:9", tmp_path / "o4", "--api-key-file", str(spaced)) == 2
+    err = capsys.readouterr().err
+    assert "whitespace" in err and "two words" not in err
+
+
 def test_cli_label_and_exit_status(tmp_path, capsys):
     m = write_synthetic_manifest(tmp_path / "ds", 5)
     out = tmp_path / "out"

@@ -252,3 +252,30 @@ def test_rendering_does_not_need_matplotlib():
         "assert 'matplotlib' not in sys.modules and 'torch' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_render_cli_draws_a_wgs84_file_like_its_ego_original(tmp_path):
+    """`scalablemap render` takes a `--crs wgs84` label file: it is converted back to the ego frame with the
+    georeference the file records, so the picture is the ego file's (pixel for pixel)."""
+    pytest.importorskip("pyproj")
+    from scalablemap.geo import georeference, to_wgs84
+
+    ego = fake_prediction("sample-0001")
+    pose = {"translation": [420.0, 1337.0, 0.0], "rotation": [0.8, 0.0, 0.0, 0.6]}
+    wgs = to_wgs84(ego, georeference(pose, location="singapore-onenorth"))
+    assert wgs["features"][0]["geometry"]["coordinates"][0][0] > 100  # longitude, degrees east
+    (tmp_path / "ego.geojson").write_text(json.dumps(ego))
+    (tmp_path / "wgs.geojson").write_text(json.dumps(wgs))
+    for name in ("ego", "wgs"):
+        assert (
+            cli_main(
+                ["render", "--prediction", str(tmp_path / f"{name}.geojson"), "--out", str(tmp_path / f"{name}.png")]
+            )
+            == 0
+        )
+    with Image.open(tmp_path / "ego.png") as a, Image.open(tmp_path / "wgs.png") as b:
+        assert a.size == b.size
+        diff = np.abs(np.asarray(a, dtype=int) - np.asarray(b, dtype=int))
+    assert (
+        diff.max(axis=-1) > 0
+    ).mean() < 0.001  # a millimetre round trip moves no pixel (a few anti-aliased edges at most)

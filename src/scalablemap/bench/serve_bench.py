@@ -12,6 +12,13 @@ Requests are six 1600x900 JPEGs of a synthetic sample plus its calibration.
     overhead_ratio = median HTTP latency at concurrency 1 (max_batch_size 1) / median model forward at batch 1
                      (both medians over all interleaved rounds)
     batching_gain  = samples/s at concurrency 8 batched / samples/s at concurrency 8 with max_batch_size 1
+
+`--light` (`bench_light`) instead compares light uploads (each image downscaled by the client to the served
+model's input size, intrinsics scaled to match: `scalablemap.client.MapClient(light_uploads=True)`) with
+full-resolution uploads, in one run against one server (max_batch_size 1): upload bytes per sample, the server's
+decode time (its X-Timing `decode_ms`), the agreement of the two paths' predictions on held-out synthetic samples
+(mean chamfer distance between matched elements, the mAP of each path against the ground truth), and
+`overhead_ratio` of each path (interleaved with the bare model forward, as above).
 """
 
 from __future__ import annotations
@@ -313,3 +320,235 @@ def bench_serve(
         "batching_gain": (sps_b / sps_1) if sps_b and sps_1 else None,
         "batching_gain_concurrency": int(c_hi),
     }
+
+
+# --- light uploads ----------------------------------------------------------------------------------------------
+def make_dataset(out_dir: Path, samples: int, seed: int) -> Path:
+    """`samples` synthetic long-range samples (1600x900 JPEGs) of `seed`, written by `scalablemap synth`."""
+    if not (out_dir / "manifest.jsonl").exists():
+        subprocess.run(
+            [sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(out_dir), "--samples", str(samples),
+             "--seed", str(seed), "--workers", "1"],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )  # fmt: skip
+    return out_dir
+
+
+def write_light_sample(src: Path, out_dir: Path, upload_size, image_format: str, quality: int) -> Path:
+    """The first sample of `src` as the client's light upload would send it (images downscaled to `upload_size`
+    (H, W), intrinsics scaled), written as a one-sample dataset folder for the load generator."""
+    from scalablemap.client._base import downscale_image, scaled_calibration
+    from scalablemap.formats.manifest import read_manifest, write_manifest
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _, sample = next(read_manifest(src / "manifest.jsonl"))
+    images, scales = {}, {}
+    for cam, rel in sample.images.items():
+        light = downscale_image(src / rel, upload_size, image_format=image_format, quality=quality, name=cam)
+        name = f"{cam}.{'png' if light.content_type == 'image/png' else 'jpg'}"
+        (out_dir / name).write_bytes(light.data)
+        images[cam], scales[cam] = name, light.scale
+    calib = scaled_calibration(sample.calibration(), scales)
+    doc = sample.model_dump(mode="json")
+    doc.update(images=images, cameras=calib.model_dump(mode="json")["cameras"], vectors=None, drivable_mask=None)
+    write_manifest(out_dir / "manifest.jsonl", [doc])
+    return out_dir
+
+
+def _chamfer_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(Ka, n, 2), (Kb, n, 2) resampled polylines -> (Ka, Kb) symmetric chamfer distances, metres: the mean of the
+    two directed mean nearest-point distances (the evaluation's definition; the bench may not import it)."""
+    d = np.linalg.norm(A[:, None, :, None, :] - B[None, :, None, :, :], axis=-1)  # (Ka, Kb, n, n)
+    return 0.5 * (d.min(axis=3).mean(axis=2) + d.min(axis=2).mean(axis=2))
+
+
+MATCH_MAX_M = 1.5
+"""Two elements farther apart than this (chamfer, metres: the evaluation's loosest threshold) are not a match."""
+
+
+def _match_distance(a: list, b: list, max_m: float = MATCH_MAX_M) -> tuple[list[float], int]:
+    """Greedy one-to-one matching of two element lists, per class, by chamfer distance (metres, 100 points per
+    element, resampled by arc length as the evaluation does), pairs at most `max_m` apart: the matched distances
+    and the number of elements left unmatched (both sides)."""
+    from scalablemap.geometry import resample_polylines
+
+    dists: list[float] = []
+    unmatched = 0
+    for cat in {e.category for e in a} | {e.category for e in b}:
+        pa = [np.asarray(e.points, dtype=np.float64) for e in a if e.category == cat]
+        pb = [np.asarray(e.points, dtype=np.float64) for e in b if e.category == cat]
+        if not pa or not pb:
+            unmatched += len(pa) + len(pb)
+            continue
+        D = _chamfer_matrix(resample_polylines(pa, 100), resample_polylines(pb, 100))
+        used_a, used_b = set(), set()
+        for flat in np.argsort(D, axis=None):
+            i, j = np.unravel_index(flat, D.shape)
+            if D[i, j] > max_m:
+                break
+            if i in used_a or j in used_b:
+                continue
+            used_a.add(i)
+            used_b.add(j)
+            dists.append(float(D[i, j]))
+        unmatched += len(pa) + len(pb) - 2 * len(used_a)
+    return dists, unmatched
+
+
+def _evaluate(data: Path, preds: dict, path: Path) -> dict:
+    """The MapTR-protocol metrics of `preds` {sample_id: elements} on the dataset `data`, by `scalablemap eval
+    --predictions` in a subprocess (the evaluation is a layer the benchmarks do not import)."""
+    with path.open("w", encoding="utf-8") as f:
+        for sid, els in preds.items():
+            f.write(json.dumps({"sample_id": sid, "elements": [e.model_dump() for e in els]}) + "\n")
+    out = path.with_suffix(".metrics.json")
+    cmd = [sys.executable, "-m", "scalablemap.cli", "eval", "--data", str(data), "--predictions", str(path)]
+    subprocess.run([*cmd, "--json", str(out)], check=True, stdout=subprocess.DEVNULL)
+    return json.loads(out.read_text())
+
+
+def in_request_ratio(rounds: list[dict], name: str) -> float | None:
+    """Median over the rounds of HTTP p50 / the server's own inference_ms (X-Timing) of the same requests: the
+    overhead without the bare forward of another process, which a loaded machine slows by another amount."""
+    r = [
+        x[f"{name}_http_p50_ms"] / x[f"{name}_server_stages_ms"]["inference_ms"]
+        for x in rounds
+        if x.get(f"{name}_http_p50_ms") and x.get(f"{name}_server_stages_ms", {}).get("inference_ms")
+    ]
+    return float(np.median(r)) if r else None
+
+
+def bench_light(
+    preset: str | None = None,
+    checkpoint: str | None = None,
+    samples: int = 20,
+    seed: int = 515151,
+    image_format: str = "jpeg",
+    quality: int = 95,
+    model_repeats: int = 8,
+    rounds: int = 6,
+    workdir: str | None = None,
+    device: str = "cpu",
+    extra_server_args: tuple = (),
+    log=print,
+) -> dict:
+    """Light uploads against full-resolution ones, in one run (see the module docstring)."""
+    from scalablemap.bench.model_bench import ForwardTimer
+    from scalablemap.bench.stats import summarize_ms
+    from scalablemap.client import MapClient
+    from scalablemap.formats.manifest import read_manifest
+    from scalablemap.model.checkpoint import default_checkpoint_path
+
+    tmp = Path(workdir or tempfile.mkdtemp(prefix="smbench-light-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    data = make_dataset(tmp / f"heldout-{seed}-{samples}", samples, seed)
+    server_args: list[str] = ["--device", device, *extra_server_args, "--max-batch-size", "1"]
+    if preset:
+        server_args += ["--preset", preset]
+    if checkpoint:
+        server_args += ["--checkpoint", checkpoint]
+    ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
+    ckpt = str(ckpt) if ckpt else None
+    timer = ForwardTimer(preset or "nano", device, checkpoint=ckpt)
+    sizes: list[int] = []
+
+    def hook(request):
+        if request.url.path.endswith("/v1/predict"):
+            n = request.headers.get("content-length")
+            sizes.append(int(n) if n else len(request.read()))
+
+    paths = {"full": {}, "light": {}}
+    per_path: dict = {k: {"bytes": [], "decode_ms": [], "preds": {}} for k in paths}
+    with Server(server_args, log_path=tmp / "server-light.log") as srv:
+        srv.wait_ready()
+        with (
+            httpx.Client(event_hooks={"request": [hook]}, timeout=120.0) as http,
+            MapClient(srv.url, http_client=http) as full,
+            MapClient(srv.url, http_client=http, light_uploads=True, light_image_format=image_format,
+                      light_jpeg_quality=quality) as light,
+        ):  # fmt: skip
+            for _, sample in read_manifest(data / "manifest.jsonl"):
+                imgs = {cam: data / rel for cam, rel in sample.images.items()}
+                for name, client in (("full", full), ("light", light)):
+                    for _k in range(2 if not per_path[name]["preds"] else 1):  # a warm-up call first
+                        sizes.clear()
+                        pred = client.predict(imgs, sample.calibration())
+                    per_path[name]["bytes"].append(sizes[-1])
+                    per_path[name]["decode_ms"].append(pred.timings.get("decode_ms", float("nan")))
+                    per_path[name]["preds"][sample.sample_id] = pred.elements
+            upload_size = light.upload_size
+        if upload_size is None:
+            raise RuntimeError("the server's GET /v1/model has no input_size: light uploads cannot be measured")
+        log(f"light uploads at {upload_size[1]}x{upload_size[0]} ({image_format}, quality {quality})")
+        # overhead ratio of each path: the load generator on one sample of each, interleaved with the bare forward
+        light_dir = write_light_sample(data, tmp / "light-sample", upload_size, image_format, quality)
+        full_dir = make_sample(tmp / "sample")
+        fwd_s: list[float] = timer.measure(model_repeats) if rounds < 1 else []
+        http_s: dict = {"full": [], "light": []}
+        per_round = []
+        for k in range(rounds):
+            f = timer.measure(model_repeats)
+            fwd_s += f
+            row = {"forward_p50_ms": float(np.median(f) * 1e3)}
+            for name, d in (("full", full_dir), ("light", light_dir)):
+                r = drive(srv.url, d, "closed", concurrency=1, requests=model_repeats, warmup=2 if k == 0 else 1)
+                http_s[name] += r["latencies_s"]
+                row[f"{name}_http_p50_ms"] = r["latency_ms"].get("p50")
+                row[f"{name}_server_stages_ms"] = r.get("server_stages_ms", {})
+            per_round.append(row)
+            log(
+                f"round {k + 1}/{rounds}: forward p50 {row['forward_p50_ms']:.1f} ms, HTTP c1 p50 full "
+                f"{row['full_http_p50_ms']:.1f} ms, light {row['light_http_p50_ms']:.1f} ms"
+            )
+    fwd = summarize_ms(fwd_s)
+    out: dict = {
+        "preset": preset or "nano",
+        "checkpoint": ckpt,
+        "machine": machine_info(device),
+        "samples": samples,
+        "seed": seed,
+        "upload_size": {"height": upload_size[0], "width": upload_size[1]},
+        "image_format": image_format,
+        "jpeg_quality": quality if image_format == "jpeg" else None,
+        "model_forward_ms": fwd,
+        "rounds": per_round,
+    }
+    for name in paths:
+        d = per_path[name]
+        lat = summarize_ms(http_s[name]) if http_s[name] else {"p50": float("nan")}
+        ev = _evaluate(data, d["preds"], tmp / f"predictions-{name}.jsonl")
+        out[name] = {
+            "upload_bytes_per_sample": float(np.median(d["bytes"])),
+            "decode_ms_p50": float(np.nanmedian(d["decode_ms"])),
+            "http_c1_ms": lat,
+            "overhead_ratio": lat["p50"] / fwd["p50"],
+            "http_over_server_inference": in_request_ratio(per_round, name),
+            "mAP": ev["mAP"],
+            "AP": {c: v["mean"] for c, v in ev["AP"].items()},
+        }
+    for key, thr in (("agreement", 0.0), ("agreement_score_0.3", 0.3)):
+        dists, unmatched, total = [], 0, 0
+        for sid, full_els in per_path["full"]["preds"].items():
+            fe = [e for e in full_els if e.score >= thr]
+            le = [e for e in per_path["light"]["preds"][sid] if e.score >= thr]
+            dd, un = _match_distance(fe, le)
+            dists += dd
+            unmatched += un
+            total += len(fe) + len(le)
+        out[key] = {
+            "score_threshold": thr,
+            "matched_elements": len(dists),
+            "mean_chamfer_m": float(np.mean(dists)) if dists else None,
+            "median_chamfer_m": float(np.median(dists)) if dists else None,
+            "p90_chamfer_m": float(np.percentile(dists, 90)) if dists else None,
+            "unmatched_fraction": unmatched / total if total else None,
+        }
+    out["ratios"] = {
+        "upload_bytes_light_over_full": out["light"]["upload_bytes_per_sample"]
+        / out["full"]["upload_bytes_per_sample"],
+        "decode_ms_light_over_full": out["light"]["decode_ms_p50"] / out["full"]["decode_ms_p50"],
+        "http_c1_p50_light_over_full": out["light"]["http_c1_ms"]["p50"] / out["full"]["http_c1_ms"]["p50"],
+    }
+    out["overhead_ratio"] = out["light"]["overhead_ratio"]
+    return out

@@ -12,9 +12,15 @@ serialise to identical bytes.
 - `id` = rank (0 = best score);
 - foreign members: `profile`, `frame` (EGO_FRAME), `model`, `sample_id`; with an ego pose also `global_frame` and
   `global_features` (the same features in the request's global frame, [x, y, z] metres, via the ego pose; still
-  not WGS 84: the project has no geodetic encoding). The service appends `timing` last unless asked not to.
+  not WGS 84; for that see below). The service appends `timing` last unless asked not to.
 - every number is finite: an element with a non-finite score or position (in either frame, after rounding) is
   left out of both feature lists, and `dropped_non_finite` (after `features`, only when > 0) counts them.
+
+WGS 84 (the `[geo]` extra, `scalablemap.geo`): `feature_collection(..., georeference=G)` returns the same features
+as RFC 7946 GeoJSON in [lon, lat] degrees instead (profile `scalablemap-wgs84/1`, served as application/geo+json),
+with the CRS and the georeference in the FeatureCollection's `properties`; the ego frame stays the default.
+`decode_feature_collection` takes such a document too: it converts it back to ego metres with the georeference
+the document records (so render and eval read either).
 
 Decoding reads `features` only (ego metres); a Polygon contributes its exterior ring (holes are ignored), a z is
 dropped, a closed element's first point is repeated at its end. Every error is a `GeoJSONError` naming the field,
@@ -127,10 +133,19 @@ def feature_collection(
     ego_pose=None,
     decimals: int | None = 3,
     closed_property: bool = False,
+    georeference=None,
 ) -> dict:
     """The profile's FeatureCollection of post-processed elements ({"category", "score", "points" (P, 2) ego
     metres, "closed", "query_id"}, best first). `model_info` is copied into `model`; an `ego_pose` adds
-    `global_frame` and `global_features`."""
+    `global_frame` and `global_features`. With `georeference` (a `scalablemap.geo.GeoReference`) the answer is the
+    WGS 84 document instead (`scalablemap.geo.to_wgs84` of the ego one; `ego_pose` is then not needed)."""
+    if georeference is not None:
+        from scalablemap.geo import to_wgs84
+
+        ego = feature_collection(
+            elements, model_info=model_info, sample_id=sample_id, decimals=decimals, closed_property=closed_property
+        )
+        return to_wgs84(ego, georeference)
     to_global = None
     if ego_pose is not None:
         t, q = ego_pose.translation, ego_pose.rotation
@@ -295,13 +310,23 @@ def decode_feature(feat: Any, index: int) -> dict:
     }
 
 
+def _is_wgs84(doc: dict) -> bool:
+    frame = doc.get("frame")
+    return doc.get("profile") == "scalablemap-wgs84/1" or (isinstance(frame, dict) and frame.get("name") == "wgs84")
+
+
 def decode_feature_collection(doc: Any) -> DecodedCollection:
     """A profile FeatureCollection (a parsed JSON object) -> DecodedCollection. `type` may be left out; a `frame`
-    must be the ego frame. Raises GeoJSONError naming the field."""
+    must be the ego frame, or the document is `scalablemap.geo`'s WGS 84 output, converted back to ego metres.
+    Raises GeoJSONError naming the field."""
     if not isinstance(doc, dict):
         raise GeoJSONError("", f"expected a JSON object, got {type(doc).__name__}")
     if "type" in doc and doc["type"] != "FeatureCollection":
         raise GeoJSONError("type", f"expected a GeoJSON FeatureCollection, got {doc['type']!r}")
+    if _is_wgs84(doc):  # back to ego metres with the document's own georeference (needs the [geo] extra)
+        from scalablemap.geo import from_wgs84
+
+        doc = from_wgs84(doc)
     frame = doc.get("frame")
     if frame is not None:
         if not isinstance(frame, dict):
