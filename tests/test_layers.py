@@ -26,10 +26,11 @@ ALLOWED = {
     "data": {"core", "model", "data"},
     "evaluation": {"core", "model", "data", "evaluation"},
     "training": {"core", "model", "data", "training"},
-    "bench": {"core", "model", "service", "data", "bench"},
-    "cli": {"core", "model", "service", "client", "data", "evaluation", "training", "bench", "cli"},
+    "fleet": {"core", "client", "model", "fleet"},
+    "bench": {"core", "model", "service", "client", "data", "bench"},
+    "cli": {"core", "model", "service", "client", "data", "evaluation", "training", "fleet", "bench", "cli"},
 }
-SUBLAYERS = ("service", "client", "model", "training", "evaluation", "data", "bench", "cli")
+SUBLAYERS = ("service", "client", "model", "training", "evaluation", "data", "fleet", "bench", "cli")
 
 
 def layer_of(module: str) -> str | None:

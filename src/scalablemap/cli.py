@@ -68,12 +68,27 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
     module_name, help_text, extra = COMMANDS[name]
+    engine = argparse.ArgumentParser(prog=f"scalablemap {name}", add_help=False)
+    engine.add_argument("--engine", choices=("http", "ray"), default="http")
+    if name == "label" and engine.parse_known_args(rest)[0].engine == "ray":  # Ray Data: scalablemap.fleet
+        module_name, extra = "scalablemap.fleet.cli", "ray"
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:  # an optional extra is missing
         return _missing(name, e, extra)
     parser = argparse.ArgumentParser(prog=f"scalablemap {name}", description=help_text)
-    module.add_arguments(parser)
+    if name == "label":
+        parser.add_argument(
+            "--engine",
+            choices=("http", "ray"),
+            default="http",
+            help="http: concurrent requests to running services (default); ray: a Ray Data job, the model in "
+            "Ray actors or, with --server, actors calling services (the [ray] extra; see docs/fleet.md)",
+        )
+    try:
+        module.add_arguments(parser)  # may read the model's config (the ablation rows, for `train`)
+    except ModuleNotFoundError as e:
+        return _missing(name, e, extra)
     args = parser.parse_args(rest)
     try:
         rc = module.main(args)
