@@ -3,8 +3,10 @@
 Routes, one router per concern: POST /v1/predict (service/predict.py), GET /healthz (liveness) and GET /readyz
 (readiness) (service/routes/health.py), GET /metrics (Prometheus, service/routes/metrics.py), GET /v1/model and GET /
 (service/routes/info.py), GET /docs and /openapi.json (FastAPI). This module builds the app, its middleware and
-lifespan; it holds no route. With `api_keys` set, `AuthMiddleware` (service/deps.py) protects every route except
-/healthz and /readyz, and the OpenAPI document names the bearer scheme.
+lifespan; it holds no route. `UploadAdmissionMiddleware` (service/admission.py) admits prediction uploads
+when they arrive (503 when the upload budget is full) and times their bodies (408). With `api_keys` set,
+`AuthMiddleware` (service/deps.py) protects every route except /healthz and /readyz, and the OpenAPI document
+names the bearer scheme.
 
 The model loads in a background thread started by the lifespan, so the socket is bound (and /healthz
 answers) while weights load and warm up; /readyz is 503 until then. All outputs are in the nuScenes ego
@@ -24,7 +26,9 @@ from fastapi import FastAPI
 
 from scalablemap import __version__
 
+from .admission import UploadAdmissionMiddleware
 from .config import Settings
+from .contract import finish_openapi
 from .deps import BEARER_SCHEME, AuthMiddleware, secure_openapi
 from .errors import install_handlers
 from .logs import request_id_var
@@ -134,21 +138,27 @@ def create_app(
     app.state.limits = Limits.from_settings(settings)
 
     install_handlers(app)
+    # innermost: uploads are admitted (and their bodies timed) after the auth check, before any body byte is read
+    app.add_middleware(UploadAdmissionMiddleware, runtime=runtime)
     if settings.api_keys:  # every route but /healthz and /readyz needs a key (checked before the body is read)
         app.add_middleware(AuthMiddleware, keys=settings.api_keys, metrics=metrics)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
     for router in (predict_router, health.router, metrics_routes.router, info.router):
         app.include_router(router)
-    if settings.api_keys:  # the schema names the bearer scheme only when it is enforced (else byte-identical)
-        _base_openapi = app.openapi
+    _base_openapi = app.openapi
 
-        def _openapi_with_security() -> dict:
-            schema = _base_openapi()
-            if BEARER_SCHEME not in schema.get("components", {}).get("securitySchemes", {}):
-                secure_openapi(schema)
-            return schema
+    def _openapi() -> dict:
+        """FastAPI's document made the service's contract (service/contract.py), once; with keys, the bearer
+        scheme too (named only when it is enforced)."""
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = finish_openapi(_base_openapi(), app.state.limits, settings.max_request_timeout_ms)
+        if settings.api_keys and BEARER_SCHEME not in schema.get("components", {}).get("securitySchemes", {}):
+            secure_openapi(schema)
+        app.openapi_schema = schema
+        return schema
 
-        app.openapi = _openapi_with_security
+    app.openapi = _openapi
 
     return app
 

@@ -93,6 +93,27 @@ class Settings(BaseSettings):
     # multipart parts read per request: 6 cameras + calibration + a few extras (reported by name); beyond: 413
     max_parts: int = Field(default=16, ge=7, le=1024)
     max_request_timeout_ms: int = Field(default=600_000, ge=1)
+    # Full-size decodes (PNG, progressive JPEG: neither can be decoded at reduced scale) of at most this many
+    # pixels; None = auto: 64 x the model input (the largest image a baseline JPEG reaches the input from at
+    # 1/8 scale; nano 216x384 -> 5.3 Mpx, paper 450x800 -> 23 Mpx), capped by max_image_pixels. Beyond: 413.
+    max_decode_pixels: int | None = Field(default=None, ge=1)
+
+    # --- admission of uploads (before the body is read; service/admission.py) ---
+    # Prediction requests receiving their body or decoding at once; beyond: 503 + Retry-After at arrival.
+    max_uploads: int = Field(default=16, ge=1, le=4096)
+    # Body bytes reserved by those uploads together: the declared Content-Length at arrival, or, for a chunked
+    # body, the bytes as they arrive; beyond: 503 + Retry-After (at arrival, or mid-body for chunked). 256 MiB =
+    # four maximum-size bodies, or about 130 ordinary requests of six 1600x900 JPEGs.
+    max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024)
+    # A body with no byte for this long is answered 408 (connection closed). Behind a proxy that buffers bodies
+    # (nginx does by default) they arrive at LAN speed; 10 s of silence is a dead or hostile client.
+    body_stall_timeout_s: float = Field(default=10.0, gt=0, le=3600)
+    # After the first body_stall_timeout_s, a body must keep an average of at least this rate (bytes/s): 256 KiB/s
+    # (2 Mbit/s) lets an ordinary 2 MB request take 16 s, and a 64 MiB body about 4.5 min; slower: 408.
+    body_min_rate: int = Field(default=256 * 1024, ge=0)
+    # Give freed heap memory back to the OS (glibc malloc_trim) after requests with a body over 8 MiB, at most
+    # once a second (service/runtime.py MemoryTrimmer); off: RSS stays at its high-water mark.
+    malloc_trim: bool = True
 
     # --- auth ---
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)  # empty = no authentication
@@ -128,6 +149,15 @@ class Settings(BaseSettings):
             if problem:
                 raise ValueError(f"api_keys: key #{i + 1} {problem}")
         return v
+
+    @model_validator(mode="after")
+    def _upload_budget_fits_a_body(self):
+        if self.max_upload_bytes < self.max_body_bytes:
+            raise ValueError(
+                f"max_upload_bytes ({self.max_upload_bytes}) must be at least max_body_bytes ({self.max_body_bytes}):"
+                " a request of the maximum size could never be admitted"
+            )
+        return self
 
     @model_validator(mode="after")
     def _read_keys_file(self):

@@ -126,7 +126,7 @@ def secure_openapi(schema: dict) -> dict:
         "description": "an API key from SCALABLEMAP_API_KEYS or SCALABLEMAP_API_KEYS_FILE, sent as "
         "`Authorization: Bearer <key>` (exactly once); /healthz and /readyz need none",
     }
-    problem = {PROBLEM_MEDIA_TYPE: {"schema": {"type": "object"}}}
+    problem = {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
     for path, item in schema.get("paths", {}).items():
         if path in PUBLIC_PATHS:
             continue

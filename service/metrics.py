@@ -8,9 +8,11 @@ Names (the HPA uses `scalablemap_queue_depth`):
   serialise
 - scalablemap_batch_size (histogram), scalablemap_batch_exec_seconds (histogram)
 - scalablemap_queue_depth, scalablemap_inflight_requests, scalablemap_ready (gauges)
+- scalablemap_uploads_in_flight, scalablemap_upload_bytes_reserved (gauges: the upload budget's use,
+  service/admission.py), scalablemap_memory_bound_bytes (the documented worst-case RSS for these settings)
 - scalablemap_rejected_total{reason}: queue_full, deadline_unmeetable, deadline (expired in the queue),
   cancelled (skipped by the batcher), client_disconnected (every 499), not_ready, draining, unauthorized, invalid_input,
-  too_large, backend_error
+  too_large, backend_error, uploads_full (503 at arrival: max_uploads / max_upload_bytes), body_timeout (408)
 - scalablemap_model_info{preset, checkpoint_sha256, device, batch_mode} = 1
 """
 
@@ -32,6 +34,8 @@ REJECT_REASONS = (
     "invalid_input",
     "too_large",
     "backend_error",
+    "uploads_full",
+    "body_timeout",
 )
 _LAT_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
@@ -76,6 +80,17 @@ class Metrics:
         )
         self.inflight = Gauge(
             "scalablemap_inflight_requests", "Admitted prediction requests not yet answered", registry=r
+        )
+        self.uploads = Gauge(
+            "scalablemap_uploads_in_flight", "Prediction uploads admitted and still receiving or decoding", registry=r
+        )
+        self.upload_bytes = Gauge(
+            "scalablemap_upload_bytes_reserved", "Body bytes reserved by the uploads in flight", registry=r
+        )
+        self.memory_bound = Gauge(
+            "scalablemap_memory_bound_bytes",
+            "Documented worst-case resident memory for these settings (docs/security.md), 0 until the model is warm",
+            registry=r,
         )
         self.ready = Gauge("scalablemap_ready", "1 when loaded, warm and not draining", registry=r)
         self.rejected = Counter(

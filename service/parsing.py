@@ -13,6 +13,8 @@
   and checked against `max_image_pixels` / `max_image_side` BEFORE any pixel is decoded (decompression
   bombs). JPEGs larger than the network input are decoded at reduced scale with `Image.draft` (1/2, 1/4,
   1/8 in the DCT); the size the intrinsics refer to is returned alongside so the projection stays exact.
+  Images that can only be decoded at full size (PNG, progressive JPEG) must fit `Limits.decode_pixel_cap`
+  (by default 64 x the model input's pixels), else 413: the decode memory per image stays bounded.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from scalablemap.schema import Calibration, image_size_errors
 from .errors import ProblemError, field_error, pydantic_errors
 
 CALIBRATION_PART = "calibration"
+FULL_DECODE_FACTOR = 64  # default full-size decode cap: 64 x the model input's pixels (8x per side)
 _CAMERAS = frozenset(CAMERA_ORDER)
 
 
@@ -46,6 +49,7 @@ class Limits:
     max_image_pixels: int = 40_000_000
     max_image_side: int = 8192
     max_parts: int = 16  # the six cameras and the calibration, plus a few tolerated (and reported) extras
+    max_decode_pixels: int | None = None  # full-size decodes (PNG, progressive JPEG); None = 64 x the model input
 
     @classmethod
     def from_settings(cls, s) -> Limits:
@@ -56,7 +60,18 @@ class Limits:
             s.max_image_pixels,
             s.max_image_side,
             max_parts=s.max_parts,
+            max_decode_pixels=s.max_decode_pixels,
         )
+
+    def decode_pixel_cap(self, target_hw: tuple[int, int] | None) -> int:
+        """Most pixels one image may be decoded at full size (PNG, progressive JPEG) for a network input of
+        `target_hw` (H, W): `max_decode_pixels`, or by default 64 x the input (an image 8x the input per side,
+        what a baseline JPEG is reduced from at 1/8 scale), never above max_image_pixels."""
+        if self.max_decode_pixels is not None:
+            return min(self.max_decode_pixels, self.max_image_pixels)
+        if target_hw is None:
+            return self.max_image_pixels
+        return min(FULL_DECODE_FACTOR * int(target_hw[0]) * int(target_hw[1]), self.max_image_pixels)
 
 
 class ClientGone(Exception):
@@ -437,6 +452,20 @@ def decode_image(name: str, data: bytes, limits: Limits, target_size: tuple[int,
         if w < 2 or h < 2:
             raise ProblemError(
                 422, "invalid-image", f"{name} is {w}x{h}; too small", [field_error(name, "image smaller than 2x2")]
+            )
+        # Full-size decodes cost memory in proportion to the source: a PNG, and a progressive JPEG (libjpeg keeps
+        # the whole image's DCT coefficients, whatever the output scale), must fit the decode cap.
+        cap = limits.decode_pixel_cap(target_size)
+        full_size = im.format != "JPEG" or bool(im.info.get("progressive") or im.info.get("progression"))
+        if full_size and w * h > cap:
+            kind = "a progressive JPEG" if im.format == "JPEG" else f"a {im.format}"
+            raise ProblemError(
+                413,
+                "image-too-large",
+                f"{name} is {kind} of {w}x{h} = {w * h} pixels, decoded at full size; the limit for such images is "
+                f"{cap} pixels (max_decode_pixels, by default 64 x the model input); send a smaller image or a "
+                "baseline JPEG, which is decoded at reduced scale",
+                [field_error(name, f"{w}x{h} exceeds the full-size decode limit of {cap} pixels")],
             )
         try:
             # JPEGs at reduced scale; the size the intrinsics refer to is the reduced grid scaled by exactly s

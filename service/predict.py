@@ -8,9 +8,11 @@ part has arrived: reduced-scale JPEG decode, then resize/normalise straight into
 `decode_ms` counts from the end of the body to the last image done; decoding that overlaps the upload is
 hidden in `parse_ms`.
 
-The request path is three steps, each a function: `receive` (parse, decode, preprocess -> `Received`), `infer`
-(queue wait and inference on the batcher's worker -> `Inferred`, or None when the client left) and `respond`
-(serialise: JSON or PNG, the timing member and headers).
+The request arrives already admitted (service/admission.py: an upload slot and its body bytes reserved, the body
+timed); once `receive` is done the reservation goes back (`release_upload`), since the body and its decoded
+images are gone by then. The request path is three steps, each a function: `receive` (parse, decode,
+preprocess -> `Received`), `infer` (queue wait and inference on the batcher's worker -> `Inferred`, or None when
+the client left) and `respond` (serialise: JSON or PNG, the timing member and headers).
 
 A client that goes away is not a server error: mid-upload (`ClientGone` from the body stream) or while its
 request waits for inference, the request is answered with status 499 (which nobody reads; the access log and
@@ -33,10 +35,13 @@ from starlette.responses import Response
 from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.schema import Calibration
 
+from .admission import release_upload
 from .batcher import BatcherStopped, DeadlineExceeded, QueueFull
 from .deps import AuthDep, PredictorDep, RuntimeDep
 from .errors import ProblemError, field_error
 from .geojson import dumps, feature_collection
+from .georef import MEDIA_TYPE as GEO_MEDIA_TYPE
+from .georef import Crs, GeoRequest, Location, geo_request, to_wgs84
 from .parsing import ClientGone, Limits, decode_into, parse_calibration, read_multipart
 from .protocol import InputBuilder, Predictor
 from .routes.info import model_member
@@ -46,53 +51,6 @@ log = logging.getLogger("scalablemap.service")
 router = APIRouter()
 
 CLIENT_GONE_STATUS = 499  # nginx's "client closed request": never sent, recorded in the metrics and access log
-
-_OPENAPI_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": list(CAMERA_ORDER) + ["calibration"],
-                    "properties": {
-                        **{
-                            c: {"type": "string", "format": "binary", "description": f"{c} image, JPEG or PNG"}
-                            for c in CAMERA_ORDER
-                        },
-                        "calibration": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": 'JSON: {"cameras": {CAMERA: {"intrinsics": 3x3, "sensor2ego": '
-                            '{"translation": [x,y,z], "rotation": [w,x,y,z]}}}, "ego_pose": optional ego->global, '
-                            '"sample_id": optional}',
-                        },
-                    },
-                }
-            }
-        },
-    },
-    "responses": {
-        "200": {
-            "description": "FeatureCollection in the ego frame (metres), or a PNG with Accept: image/png. "
-            "Timings are in the `timing` member (the last one; omitted with timing=false, which makes the body "
-            "byte-identical for identical requests) and in the Server-Timing and X-Timing headers.",
-            "content": {"application/json": {}, "image/png": {}},
-        },
-        "401": {"description": "missing/invalid API key", "content": {"application/problem+json": {}}},
-        "413": {"description": "body, part or image too large", "content": {"application/problem+json": {}}},
-        "415": {"description": "not multipart/form-data", "content": {"application/problem+json": {}}},
-        "422": {"description": "invalid parts, images or calibration", "content": {"application/problem+json": {}}},
-        "503": {
-            "description": "queue full, not ready or draining (Retry-After)",
-            "content": {"application/problem+json": {}},
-        },
-        "504": {
-            "description": "X-Request-Timeout-Ms passed before execution",
-            "content": {"application/problem+json": {}},
-        },
-    },
-}
 
 
 def negotiate(accept: str | None) -> str | None:
@@ -157,7 +115,7 @@ def _merge_problems(problems: list[ProblemError]) -> ProblemError:
     )
 
 
-@router.post("/v1/predict", openapi_extra=_OPENAPI_BODY, summary="Predict the vectorized map of one sample")
+@router.post("/v1/predict", summary="Predict the vectorized map of one sample")  # contract: service/contract.py
 async def predict(
     request: Request,
     runtime: RuntimeDep,
@@ -168,8 +126,18 @@ async def predict(
     timing: bool = Query(
         True, description="include the `timing` member; false gives byte-identical bodies for identical requests"
     ),
+    crs: Crs = Query(
+        "ego",
+        description="coordinates of the answer: `ego` (nuScenes ego frame, metres; the default) or `wgs84` (RFC 7946 "
+        "longitude/latitude, application/geo+json; needs the calibration's `ego_pose` and `location` or "
+        "`origin_lat` + `origin_lon`)",
+    ),
+    location: Location | None = Query(None, description="crs=wgs84: the nuScenes map whose origin the pose is in"),
+    origin_lat: float | None = Query(None, ge=-90, le=90, description="crs=wgs84: map origin latitude, degrees"),
+    origin_lon: float | None = Query(None, ge=-180, le=180, description="crs=wgs84: map origin longitude, degrees"),
 ) -> Response:
     settings = runtime.settings
+    georequest = geo_request(crs, location, origin_lat, origin_lon)
     metrics = runtime.metrics
     media = negotiate(request.headers.get("accept"))
     if media is None:
@@ -190,7 +158,9 @@ async def predict(
         )
     runtime.admit()
     try:
-        return await _predict(request, runtime, predictor, media, deadline, score_threshold, max_elements, timing)
+        return await _predict(
+            request, runtime, predictor, media, deadline, score_threshold, max_elements, timing, georequest
+        )
     finally:
         runtime.release()
 
@@ -204,10 +174,12 @@ async def _predict(
     score_threshold: float | None,
     max_elements: int | None,
     with_timing: bool = True,
+    georequest: GeoRequest | None = None,
 ) -> Response:
     """One admitted request: receive (body, images, input), infer (queue and batch), respond (encode)."""
     try:
         received = await receive(request, runtime, predictor)
+        release_upload(request.scope)  # body read and decoded: its upload reservation goes back
     except ClientGone as e:  # the decodes it started are already cancelled or collected
         runtime.metrics.rejected.labels("client_disconnected").inc()
         log.info(
@@ -215,12 +187,14 @@ async def _predict(
             extra={"stage": "upload", "bytes_received": e.bytes_received},
         )
         return Response(status_code=CLIENT_GONE_STATUS)
+    # crs=wgs84: the pose must be there (and usable) before the model runs
+    reference = georequest.reference(received.calibration.ego_pose) if georequest is not None else None
     inferred = await infer(
         request, runtime, WorkItem(predictor, received.prepared, score_threshold, max_elements), deadline
     )
     if inferred is None:  # the client went away
         return Response(status_code=CLIENT_GONE_STATUS)
-    return await respond(request, runtime, predictor, media, received, inferred, with_timing)
+    return await respond(request, runtime, predictor, media, received, inferred, with_timing, reference)
 
 
 # --- receive: the multipart body, the six decoded images, the network input ------------------------------------------
@@ -259,20 +233,27 @@ async def _read_body(
     pending: dict[str, asyncio.Future] = {}
 
     def on_image(cam: str, data: bytes) -> None:
-        pending[cam] = loop.run_in_executor(runtime.decode_pool, decode_into, builder, cam, data, limits, target)
+        pending[cam] = loop.run_in_executor(runtime.decode_pool, _decode, builder, cam, data, limits, target)
 
     try:
         raw = await read_multipart(request.headers, request.stream(), limits, on_image=on_image)
         return pending, parse_calibration(raw.calibration)  # the encoded bytes go with `raw`
     except ProblemError as e:
         await _discard(pending)
-        runtime.metrics.rejected.labels("too_large" if e.status == 413 else "invalid_input").inc()
+        if e.status in (413, 400, 415, 422):  # 408 and 503 are counted where they are raised (admission)
+            runtime.metrics.rejected.labels("too_large" if e.status == 413 else "invalid_input").inc()
         if e.status == 413:
             e.headers.setdefault("Connection", "close")  # the rest of the body is not read
         raise
     except BaseException:
         await _discard(pending)
         raise
+
+
+def _decode(builder: InputBuilder, cam: str, data: bytes, limits: Limits, target: tuple[int, int]) -> None:
+    """One camera's decode into the builder (a decode thread); the decoded pixels are not kept (the future's
+    result is None), so a request holds at most its network input, not six decoded images."""
+    decode_into(builder, cam, data, limits, target)
 
 
 async def _await_decodes(runtime: Runtime, pending: dict[str, asyncio.Future]) -> None:
@@ -374,9 +355,11 @@ async def respond(
     received: Received,
     inferred: Inferred,
     with_timing: bool = True,
+    reference=None,
 ) -> Response:
     """Encode the elements as `media`; timings go into the body (last member, unless `with_timing` is False),
-    the Server-Timing and X-Timing headers and the stage histograms."""
+    the Server-Timing and X-Timing headers and the stage histograms. With a `reference` (crs=wgs84) the JSON
+    answer is the WGS 84 document, as application/geo+json; a PNG is always the ego-frame picture."""
     t_start = request.state.t_start
     doc = feature_collection(
         inferred.elements,
@@ -384,6 +367,9 @@ async def respond(
         sample_id=received.calibration.sample_id,
         ego_pose=received.calibration.ego_pose,
     )
+    if reference is not None and media != "image/png":
+        doc = to_wgs84(doc, reference)
+        media = GEO_MEDIA_TYPE
     if with_timing:  # last member: the bytes before it are identical for identical requests
         doc["timing"] = _timing_member(received, inferred, t_start)
     if media == "image/png":

@@ -2,7 +2,12 @@
 
 States: "loading" -> "warming" -> "ready"; "failed" on a load error. `draining` is orthogonal: set on
 SIGTERM (readiness 503 at once, still admitting for `drain_delay_s`), then `stop_admitting()` (new
-predictions get 503 + Retry-After) and `wait_idle()` until every admitted request has been answered.
+predictions get 503 + Retry-After; bodies still arriving must be complete by `upload_deadline`, half the drain
+timeout) and `wait_idle()` until every admitted request has been answered.
+
+Memory: the `UploadBudget` (service/admission.py) bounds the bodies being received; `memory_bound()` is the
+documented worst-case RSS for the settings (docs/security.md), computed once the model is warm; the
+`MemoryTrimmer` gives freed heap memory back to the OS after large requests.
 
 The predictor is a `scalablemap.service.protocol.Predictor` (the real one is
 `scalablemap.model.inference.Predictor`; tests pass a fake through `predictor_factory`); a factory that returns
@@ -19,6 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+from .admission import UploadBudget
 from .batcher import Batcher, BatchStats
 from .config import Settings
 from .metrics import Metrics
@@ -52,6 +58,84 @@ def default_predictor_factory(settings: Settings) -> Predictor:
         seed=settings.seed,
         dtype=settings.dtype,
     )
+
+
+SLACK_BYTES = 64 * 1024 * 1024  # Python objects, per-thread malloc arenas, fragmentation, the answer's encoding
+DECODE_BYTES_PER_PIXEL = 12  # a full-size decode: RGBA pixels (4), the RGB conversion (3), its array copy (3), temps
+
+
+def rss_bytes(field: str = "VmRSS", pid: int | str = "self") -> int | None:
+    """A memory figure of /proc/<pid>/status in bytes (VmRSS, VmHWM), or None where there is no /proc."""
+    try:
+        with open(f"/proc/{pid}/status", "rb") as f:
+            for line in f:
+                if line.startswith(field.encode() + b":"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def memory_bound(settings: Settings, baseline: int, input_shape: tuple[int, int], decode_cap: int) -> dict:
+    """The service's worst-case resident memory (bytes) as a function of its settings (docs/security.md):
+
+    baseline (VmHWM when warm: weights, the warm-up batch's activations, threads)
+    + bodies: max_upload_bytes, plus the one copy of the part being joined per upload
+      (min(max_upload_bytes, max_uploads x max_image_bytes))
+    + inputs: (max_uploads + max_queue + max_batch_size) x one sample's network input (6 x 3 x Hp x Wp float32)
+    + decodes: decode_threads x decode_cap x DECODE_BYTES_PER_PIXEL
+    + SLACK_BYTES.
+    """
+    hp, wp = input_shape
+    input_bytes = 6 * 3 * int(hp) * int(wp) * 4
+    parts = {
+        "baseline": int(baseline),
+        "bodies": settings.max_upload_bytes
+        + min(settings.max_upload_bytes, settings.max_uploads * settings.max_image_bytes),
+        "inputs": (settings.max_uploads + settings.max_queue + settings.max_batch_size) * input_bytes,
+        "decodes": settings.effective_decode_threads() * int(decode_cap) * DECODE_BYTES_PER_PIXEL,
+        "slack": SLACK_BYTES,
+    }
+    parts["total"] = sum(parts.values())
+    return parts
+
+
+class MemoryTrimmer:
+    """Gives free heap memory back to the OS (`scalablemap._malloc.trim`) after large requests: `request()`
+    (any thread) asks for a trim; a daemon thread runs it at most once per `min_interval_s`."""
+
+    def __init__(self, min_interval_s: float = 1.0, enabled: bool = True):
+        self.min_interval_s = min_interval_s
+        self.enabled = enabled
+        self.trims = 0
+        self._wanted = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="malloc-trim", daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        if self.enabled:
+            self._wanted.set()
+
+    def _run(self) -> None:
+        from scalablemap._malloc import trim
+
+        last = 0.0
+        while True:
+            self._wanted.wait()
+            if self._stop:
+                return
+            pause = last + self.min_interval_s - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            self._wanted.clear()
+            trim()
+            self.trims += 1
+            last = time.monotonic()
+
+    def close(self) -> None:
+        self._stop = True
+        self._wanted.set()
 
 
 def run_batch(items: list[WorkItem]) -> list:
@@ -90,6 +174,10 @@ class Runtime:
         self.draining = False
         self.admitting = True
         self.inflight = 0
+        self.upload_budget = UploadBudget(settings.max_uploads, settings.max_upload_bytes)
+        self.upload_deadline: float | None = None  # time.monotonic() by which bodies must be in (draining)
+        self.memory: dict = {}  # memory_bound()'s terms once the model is warm
+        self.trimmer = MemoryTrimmer(enabled=settings.malloc_trim)
         self._idle = threading.Event()
         self._idle.set()
         self.decode_pool = ThreadPoolExecutor(settings.effective_decode_threads(), thread_name_prefix="decode")
@@ -98,6 +186,9 @@ class Runtime:
         self._loader: threading.Thread | None = None
         metrics.queue_depth.set_function(lambda: self.batcher.depth if self.batcher is not None else 0)
         metrics.ready.set_function(lambda: 1.0 if self.ready else 0.0)
+        metrics.uploads.set_function(lambda: self.upload_budget.uploads)
+        metrics.upload_bytes.set_function(lambda: self.upload_budget.bytes)
+        metrics.memory_bound.set_function(lambda: self.memory.get("total", 0))
 
     # ------------------------------------------------------------------ loading
     def start_loading(self) -> None:
@@ -143,6 +234,7 @@ class Runtime:
             self.metrics.model_info.labels(
                 info.get("preset", "?"), str(info.get("checkpoint_sha256")), str(info.get("device", "?")), mode
             ).set(1)
+            self._compute_memory_bound(predictor)
             self.state, self.reason = "ready", ""
             log.info(
                 "model ready",
@@ -159,6 +251,19 @@ class Runtime:
             log.exception("model load failed")
             if self.fatal_callback is not None:
                 self.fatal_callback()
+
+    def _compute_memory_bound(self, predictor: Predictor) -> None:
+        from .parsing import Limits
+
+        baseline = rss_bytes("VmHWM")
+        if baseline is None:  # no /proc: the bound cannot be stated
+            return
+        cfg = predictor.cfg
+        cap = Limits.from_settings(self.settings).decode_pixel_cap(tuple(cfg.image_size))
+        self.memory = memory_bound(self.settings, baseline, tuple(cfg.padded_size), cap)
+        self.memory["decode_pixel_cap"] = cap
+        self.trimmer.request()  # the warm-up's buffers
+        log.info("memory bound", extra={f"memory_{k}": v for k, v in self.memory.items()})
 
     def _warm_decode_threads(self, predictor: Predictor) -> None:
         """Run the per-camera preprocessing once on every decode thread: a thread's first use pays for its
@@ -223,6 +328,8 @@ class Runtime:
             log.info("draining: readiness now 503")
 
     def stop_admitting(self) -> None:
+        # bodies still arriving get half the drain timeout, the rest is for their inference
+        self.upload_deadline = time.monotonic() + self.settings.drain_timeout_s / 2
         self.admitting = False
         log.info("draining: no longer admitting predictions", extra={"inflight": self.inflight})
 
@@ -233,6 +340,7 @@ class Runtime:
         if self.batcher is not None:
             self.batcher.stop(timeout=self.settings.drain_timeout_s, drain=True)
         self.decode_pool.shutdown(wait=False, cancel_futures=True)
+        self.trimmer.close()
 
 
 __all__ = ["Runtime", "WorkItem", "default_predictor_factory", "run_batch"]

@@ -2,8 +2,9 @@
 
 First signal: readiness goes 503 at once; predictions are still admitted for `drain_delay_s` (load balancers
 and Kubernetes endpoints deregister the pod meanwhile), then new predictions get 503 + Retry-After while
-every admitted request finishes (at most `drain_timeout_s`); then uvicorn stops (listener closed, idle
-keep-alive connections closed, lifespan shutdown) and the process exits 0. A second signal forces the exit.
+every admitted request finishes (at most `drain_timeout_s`; a body still arriving gets half of it, then 503);
+then uvicorn stops within SHUTDOWN_GRACE_S more (listener closed, idle keep-alive connections closed, lifespan
+shutdown) and the process exits 0. A second signal forces the exit.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from .http_protocol import protocol_class
 from .protocol import Predictor
 
 log = logging.getLogger("scalablemap.service")
+
+SHUTDOWN_GRACE_S = 2  # uvicorn's own wait for connections after our drain (int: uvicorn's type)
 
 
 class DrainingServer(uvicorn.Server):
@@ -78,8 +81,10 @@ def build_server(
         h11_max_incomplete_event_size=settings.max_header_bytes,
         loop="auto",  # uvloop when installed
         timeout_keep_alive=int(settings.timeout_keep_alive_s),
-        # Connections still open after our own drain: give them a short, bounded grace.
-        timeout_graceful_shutdown=max(1, int(settings.drain_timeout_s)),
+        # Our drain (below) already waited for the admitted requests, and bodies still arriving were cut off at
+        # half the drain timeout; what uvicorn still waits for gets a short grace, so SIGTERM -> exit stays
+        # within drain_delay_s + drain_timeout_s + SHUTDOWN_GRACE_S.
+        timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
         server_header=False,
         backlog=2048,
     )

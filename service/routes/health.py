@@ -4,29 +4,35 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
+from ..contract import Liveness, LivenessFailed, NotReady, Ready
 from ..deps import RuntimeDep
 from ._json import JSONResponse
 
 router = APIRouter()
 
 
+def _body(model, **members) -> dict:
+    """`members` checked against the route's response model (service/contract.py): the body is the contract."""
+    return model(**members).model_dump(exclude_none=True)
+
+
 @router.get("/healthz", summary="Liveness (cheap, never blocked by the model)")
 async def healthz(rt: RuntimeDep):
     b = rt.batcher
     if rt.state == "failed":
-        return JSONResponse({"status": "failed", "reason": rt.reason}, status_code=503)
+        return JSONResponse(_body(LivenessFailed, status="failed", reason=rt.reason), status_code=503)
     if b is not None and not b.alive and not rt.draining:
-        return JSONResponse({"status": "dead", "reason": "inference worker stopped"}, status_code=503)
-    return JSONResponse({"status": "alive", "state": rt.state, "draining": rt.draining})
+        return JSONResponse(_body(LivenessFailed, status="dead", reason="inference worker stopped"), status_code=503)
+    return JSONResponse(_body(Liveness, status="alive", state=rt.state, draining=rt.draining))
 
 
 @router.get("/readyz", summary="Readiness: loaded, warm and not draining")
 async def readyz(rt: RuntimeDep):
     ok, reason = rt.readiness()
     if ok:
-        return JSONResponse({"status": "ready"})
+        return JSONResponse(_body(Ready, status="ready"))
     return JSONResponse(
-        {"status": "not_ready", "reason": reason},
+        _body(NotReady, status="not_ready", reason=reason),
         status_code=503,
         headers={"Retry-After": "1" if reason == "draining" else "5"},
     )

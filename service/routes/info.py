@@ -8,6 +8,7 @@ from fastapi import APIRouter
 from scalablemap import __version__
 from scalablemap.geometry import EGO_FRAME
 
+from ..contract import ModelInfo
 from ..deps import PredictorDep, RuntimeDep
 from ..protocol import Predictor
 from ..runtime import Runtime
@@ -50,7 +51,14 @@ async def model_route(rt: RuntimeDep, predictor: PredictorDep):
         "max_image_bytes": s.max_image_bytes,
         "max_image_pixels": s.max_image_pixels,
         "auth": bool(s.api_keys),
+        "max_uploads": s.max_uploads,
+        "max_upload_bytes": s.max_upload_bytes,
+        "body_stall_timeout_s": s.body_stall_timeout_s,
+        "body_min_rate": s.body_min_rate,
+        "max_decode_pixels": rt.memory.get("decode_pixel_cap"),
+        "memory_bound_bytes": rt.memory.get("total"),
     }
+    ModelInfo.model_validate(info)  # the contract (service/contract.py); the members keep their order
     return JSONResponse(info)
 
 
