@@ -293,7 +293,7 @@ def client_env(tmp_path_factory):
 
 
 def test_client_env_imports_without_torch_or_fastapi(client_env, tmp_path):
-    for dep in ("torch", "fastapi", "uvicorn", "starlette"):
+    for dep in ("torch", "fastapi", "uvicorn", "starlette", "ray", "pyproj"):
         assert not client_env.has(dep), f"the base install pulled in {dep}"
     for cwd in (ROOT, tmp_path):
         import_probe(client_env, ["scalablemap.client", "scalablemap.client.label", "scalablemap.client.render"], cwd)

@@ -8,7 +8,7 @@ the extras in agreement):
     model     pip install 'scalablemap-serve[model]'    the network for training, `eval --checkpoint`, `info`,
                                                          `bench model` (torch, safetensors, scipy, matplotlib, tqdm)
     serve     pip install 'scalablemap-serve[serve]'    the HTTP service: torch and safetensors for inference, the
-                                                         web stack; no training dependencies
+                                                         web stack, pyproj (crs=wgs84); no training dependencies
     nuscenes  pip install 'scalablemap-serve[nuscenes]' the nuScenes devkit (trainval split lists)
     ray       pip install 'scalablemap-serve[ray]'      fleet labeling on Ray Data (`label --engine ray`): ray[data],
                                                          torch and safetensors for in-process predictors
@@ -43,6 +43,7 @@ EXTRAS: dict[str, dict[str, str]] = {
         "pydantic_settings": "pydantic-settings",
         "prometheus_client": "prometheus-client",
         "orjson": "orjson",
+        "pyproj": "pyproj",
     },
     "nuscenes": {"nuscenes": "nuscenes-devkit"},
     "ray": {"ray": "ray", "torch": "torch", "safetensors": "safetensors"},

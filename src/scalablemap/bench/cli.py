@@ -43,8 +43,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--workdir", help="where to keep the sample and server logs")
     s.add_argument("--device", default="cpu", help="device for the server and the model-forward baseline")
     s.add_argument("--server-arg", action="append", default=[], help="extra argument passed to `scalablemap serve`")
+    s.add_argument(
+        "--light",
+        action="store_true",
+        help="light uploads (client-side downscale) against full-resolution ones: bytes, decode time, agreement, "
+        "overhead_ratio of each (scalablemap.bench.serve_bench.bench_light)",
+    )
+    s.add_argument("--light-samples", type=int, default=20, help="held-out synthetic samples for --light")
+    s.add_argument("--light-seed", type=int, default=515151, help="their synth seed (never used in training)")
+    s.add_argument("--light-format", choices=["jpeg", "png"], default="jpeg", help="re-encoding of light uploads")
+    s.add_argument("--light-quality", type=int, default=95, help="JPEG quality of light uploads (default 95)")
     s.add_argument("--json", help="write the results here")
     s.add_argument("--plot", help="also write a latency-vs-throughput PNG here")
+
+    from scalablemap.bench.label_bench import add_parser as add_label_parser
+
+    add_label_parser(sub)  # `bench label`: --engine ray against the HTTP labeler
+
+    from scalablemap.bench.soak import add_parser as add_soak_parser
+
+    add_soak_parser(sub)  # `bench soak`: mixed hostile traffic, RSS growth and open descriptors
+
+    from scalablemap.bench.train_bench import add_parser as add_train_parser
+
+    add_train_parser(sub)  # `bench train`: training samples/s, fp32 vs bf16, 1 vs 2 processes
 
     pl = sub.add_parser("plot", help="latency-vs-throughput PNG from `bench serve --json` files")
     pl.add_argument("json_files", nargs="+")
@@ -80,6 +102,37 @@ def main(args) -> int:
             "post-processing; medians in ms"
         )
         out = {"results": results}
+    elif args.what == "soak":
+        from scalablemap.bench.soak import run as run_soak
+
+        out = run_soak(args, log)
+    elif args.what == "train":
+        from scalablemap.bench.train_bench import run as run_train
+
+        out = run_train(args, log)
+    elif args.what == "label":
+        from scalablemap.bench.label_bench import run as run_label
+
+        out = run_label(args, log)
+    elif getattr(args, "light", False):
+        from scalablemap.bench.serve_bench import bench_light
+
+        out = bench_light(
+            args.preset,
+            args.checkpoint,
+            samples=args.light_samples,
+            seed=args.light_seed,
+            image_format=args.light_format,
+            quality=args.light_quality,
+            model_repeats=args.model_repeats,
+            rounds=args.rounds,
+            workdir=args.workdir,
+            device=args.device,
+            extra_server_args=tuple(args.server_arg),
+            log=log,
+        )
+        print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "ratios", "agreement")}, indent=2))
+        print(json.dumps({k: {m: out[k][m] for m in ("mAP", "overhead_ratio")} for k in ("full", "light")}, indent=2))
     else:
         from scalablemap.bench.serve_bench import bench_serve
 
