@@ -40,8 +40,9 @@ _SLUGS = {
     400: "bad-request",
     414: "uri-too-long",
     431: "request-header-fields-too-large",
-    501: "not-implemented",
 }
+# h11 hints 501 for a transfer coding other than chunked (RFC 9112's suggestion); it is answered 400 like every
+# other framing error, as httptools does, so a client's malformed request never shows in the 5xx series.
 
 # uvicorn internals these subclasses use (checked at import: a missing one is an ImportError naming it).
 _H11_NEEDS = ("data_received", "handle_events", "send_400_response", "_unset_keepalive_if_required")

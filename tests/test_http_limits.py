@@ -144,6 +144,19 @@ def test_chunked_garbage_400(server):
     _assert_still_serving(port)
 
 
+def test_unknown_transfer_coding_400(server):
+    """h11 hints 501 for a transfer coding other than chunked; both parsers answer 400, never a 5xx."""
+    port, _ = server
+    req = (
+        b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=x\r\n"
+        b"Transfer-Encoding: gzip\r\nConnection: close\r\n\r\n\x1f\x8b\x08\x00garbage"
+    )
+    raw = _exchange(port, req)
+    assert raw.startswith(b"HTTP/1.1 400"), raw[:300]
+    _assert_problem(raw, 400, "bad-request")
+    _assert_still_serving(port)
+
+
 def test_bad_request_line_400(server):
     port, _ = server
     _assert_problem(_exchange(port, b"\x00\x01 garbage\r\n\r\n"), 400, "bad-request")
