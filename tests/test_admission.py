@@ -37,7 +37,7 @@ DRAIN_TIMEOUT_S = 4.0
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def started_server(tmp_path_factory):
     port = free_port()
     env = {
         "SCALABLEMAP_DEVICE": "cpu",
@@ -58,6 +58,18 @@ def server(tmp_path_factory):
         yield url, port, proc
     finally:
         _stop(proc)
+
+
+@pytest.fixture
+def server(started_server):
+    """The module's server once it holds no upload slot: a slot comes back when the server sees its client go (or
+    the body stall), which a busy machine can delay past the end of the test before."""
+    url = started_server[0]
+    stop = time.monotonic() + 3 * STALL_S + 10
+    while (n := _metric(url, "scalablemap_uploads_in_flight")) != 0:
+        assert time.monotonic() < stop, f"{n} uploads still in flight before the test"
+        time.sleep(0.1)
+    return started_server
 
 
 @pytest.fixture(scope="module")
@@ -113,15 +125,6 @@ def _metric(url: str, name: str) -> float:
     raise AssertionError(f"{name} not in /metrics")
 
 
-def _wait_uploads_idle(url: str, timeout: float = 3 * STALL_S + 10) -> None:
-    """Wait until the server holds no upload slot: a slot comes back when the server sees its client go (or the
-    body stall), which a busy machine can delay past the end of the test before."""
-    stop = time.monotonic() + timeout
-    while (n := _metric(url, "scalablemap_uploads_in_flight")) != 0:
-        assert time.monotonic() < stop, f"{n} uploads still in flight after {timeout} s"
-        time.sleep(0.1)
-
-
 def _problem(status: int, headers: dict, payload: bytes, code: int, slug: str) -> dict:
     assert status == code, payload[:500]
     assert headers["content-type"] == PROBLEM
@@ -133,7 +136,6 @@ def _problem(status: int, headers: dict, payload: bytes, code: int, slug: str) -
 def test_third_upload_is_refused_at_once_while_two_are_received(server, body):
     url, port, _ = server
     data, ctype = body
-    _wait_uploads_idle(url)
     full_before = _metric(url, 'scalablemap_rejected_total{reason="uploads_full"}')
     slow = [_connect(port) for _ in range(2)]
     try:
@@ -171,7 +173,6 @@ def test_third_upload_is_refused_at_once_while_two_are_received(server, body):
 def test_chunked_body_outgrowing_the_byte_budget_is_refused_mid_body(server, body):
     url, port, _ = server
     data, ctype = body
-    _wait_uploads_idle(url)
     big = 4 * 1024 * 1024  # declared: reserves 4 of the 6 MiB
     with _connect(port) as holder, _connect(port) as chunked:
         holder.sendall(_head(ctype, big) + data[:1000])
@@ -201,7 +202,6 @@ def test_chunked_body_outgrowing_the_byte_budget_is_refused_mid_body(server, bod
 def test_stalled_body_gets_408_and_the_connection_is_closed(server, body):
     url, port, _ = server
     data, ctype = body
-    _wait_uploads_idle(url)
     before = _metric(url, 'scalablemap_rejected_total{reason="body_timeout"}')
     with _connect(port) as s:
         t0 = time.monotonic()
@@ -219,7 +219,6 @@ def test_stalled_body_gets_408_and_the_connection_is_closed(server, body):
 def test_body_below_the_minimum_rate_gets_408(server, body):
     url, port, _ = server
     data, ctype = body
-    _wait_uploads_idle(url)
     with _connect(port) as s:
         s.sendall(_head(ctype, len(data)))
         t0 = time.monotonic()
@@ -249,7 +248,6 @@ def test_body_below_the_minimum_rate_gets_408(server, body):
 def test_probes_answer_while_uploads_stall(server, body):
     url, port, _ = server
     data, ctype = body
-    _wait_uploads_idle(url)
     slow = [_connect(port) for _ in range(2)]
     try:
         for s in slow:
@@ -275,7 +273,6 @@ def test_sigterm_does_not_wait_for_a_slow_upload_past_the_drain_timeout(server, 
     """Last in this module: it stops the server."""
     url, port, proc = server
     data, ctype = body
-    _wait_uploads_idle(url)  # the slow uploads of the tests before may still hold their slots
     boundary = ctype.partition("boundary=")[2].encode()
     opening = b"--" + boundary + b'\r\nContent-Disposition: form-data; name="CAM_FRONT"\r\n\r\n'
     with _connect(port) as s:

@@ -174,18 +174,17 @@ def test_mismatches_are_named(tmp_path, r50_pth, long_data, capsys):
 def test_nano_backbone_exported_from_the_embedded_checkpoint_loads(tmp_path):
     """The Table 3 reproduction (docs/training.md) starts every row from the embedded checkpoint's image backbone
     written as a torchvision-format file: nano's ResNet-18 at width 32 loads strictly and bit for bit."""
-    from scalablemap.model.checkpoint import default_checkpoint_path
-    from scalablemap.model.config import get_preset
+    from scalablemap.model.checkpoint import default_checkpoint_path, load_checkpoint
 
-    sd = load_file(str(default_checkpoint_path()))
-    exported = {k[len("backbone.") :]: v for k, v in sd.items() if k.startswith("backbone.")}
+    model, cfg, _ = load_checkpoint(default_checkpoint_path())
+    exported = model.backbone.state_dict()
     path = tmp_path / "nano-backbone.safetensors"
-    save_file({k: (v.float() if v.is_floating_point() else v).contiguous() for k, v in exported.items()}, str(path))
-    cfg = get_preset("nano")
+    save_file(exported, str(path))
+    weights = read_backbone_weights(path)
     backbone = ResNet(cfg.backbone, cfg.backbone_width, cfg.backbone_out_stage, frozen_stages=0, freeze_bn=False)
-    load_torchvision_weights(backbone, read_backbone_weights(path), source=str(path))
+    load_torchvision_weights(backbone, weights, source=str(path))
     for k, v in backbone.state_dict().items():
-        assert torch.equal(v, exported[k].to(v.dtype)), k
+        assert torch.equal(v, exported[k]), k
     wide = ResNet(cfg.backbone, 64, cfg.backbone_out_stage, frozen_stages=0, freeze_bn=False)
     with pytest.raises(BackboneWeightsError, match="shape mismatches: conv1.weight"):
-        load_torchvision_weights(wide, read_backbone_weights(path), source=str(path))
+        load_torchvision_weights(wide, weights, source=str(path))
