@@ -251,3 +251,97 @@ def test_degenerate_layout_is_redrawn_deterministically(monkeypatch):
     c = synth.make_sample(3, 1, image_size=(160, 90))  # attempt 0: the sample's own stream, another layout
     assert "layout_attempt" not in c["meta"]
     assert not all(np.array_equal(x, y) for x, y in zip(a["images"], c["images"]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# an existing dataset is never shrunk, reseeded or duplicated without --overwrite
+# ----------------------------------------------------------------------------------------------------------------
+
+SMALL = {"image_size": (160, 90)}
+
+
+def _snapshot(root):
+    """Every file under a dataset folder -> its bytes."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _synth_cli(*argv):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "scalablemap.cli", "synth", "--image-size", "160x90", *map(str, argv)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def three(tmp_path_factory):
+    root = tmp_path_factory.mktemp("three") / "d"
+    generate(root, 3, seed=2, **SMALL)
+    return root
+
+
+@pytest.mark.parametrize(
+    "argv,words",
+    [
+        (["--samples", "2", "--seed", "2"], ["3 synthetic samples of seed 2", "--start 3", "--overwrite"]),
+        (["--samples", "1", "--seed", "7", "--start", "3"], ["--seed 7 (the dataset has 2)", "--overwrite"]),
+        (["--samples", "2", "--seed", "2", "--start", "1"], ["--start 1 would write their samples again", "--start 3"]),
+        (["--samples", "1", "--seed", "2", "--start", "3", "--jitter"], ["--jitter True (the dataset has False)"]),
+    ],
+    ids=["shrink", "reseed", "duplicate", "other-settings"],
+)
+def test_existing_dataset_is_refused_untouched(three, argv, words):
+    before = _snapshot(three)
+    res = _synth_cli("--out", three, *argv)
+    assert res.returncode == 2, res.stderr
+    assert str(three) in res.stderr and "Traceback" not in res.stderr
+    for w in words:
+        assert w in res.stderr, res.stderr
+    assert _snapshot(three) == before  # nothing written, nothing removed
+
+
+def test_extending_with_start_equals_one_run(tmp_path, three):
+    import shutil
+
+    ext = tmp_path / "ext"
+    shutil.copytree(three, ext)
+    info_before = (ext / "dataset.json").read_bytes()
+    generate(ext, 2, seed=2, start=3, **SMALL)  # the README's recipe: the same seed at the next index
+    generate(tmp_path / "one", 5, seed=2, **SMALL)
+    assert (ext / "manifest.jsonl").read_text() == (tmp_path / "one/manifest.jsonl").read_text()
+    assert (ext / "dataset.json").read_bytes() == info_before
+    generate(ext, 1, seed=2, start=7, **SMALL)  # a gap (after a failed sample) is allowed: no id repeats
+    ids = [s.sample_id for _, s in read_manifest(ext)]
+    assert ids[-1] == "synth-2-000007" and len(ids) == len(set(ids)) == 6
+
+
+def test_overwrite_replaces_the_dataset_without_orphans(tmp_path, three):
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(three, root)
+    (root / "notes.txt").write_text("mine")
+    res = _synth_cli("--out", root, "--samples", "1", "--seed", "5", "--overwrite", "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    rows = [s for _, s in read_manifest(root)]
+    assert [s.sample_id for s in rows] == ["synth-5-000000"]
+    referenced = {*rows[0].images.values(), rows[0].drivable_mask}
+    on_disk = {str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p.suffix in (".jpg", ".png")}
+    assert on_disk == referenced  # the old dataset's images and masks are gone
+    assert json.loads((root / "dataset.json").read_text())["seed"] == 5
+    assert (root / "notes.txt").read_text() == "mine"  # files that are not the dataset's stay
+
+
+def test_a_folder_that_is_not_a_dataset_is_never_cleared(tmp_path):
+    from scalablemap.data.synth_target import TargetError
+
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "thesis.tex").write_text("x")
+    for overwrite in (False, True):
+        with pytest.raises(TargetError, match="holds no dataset") as ei:
+            generate(tmp_path / "home", 1, seed=1, overwrite=overwrite, **SMALL)
+        assert "thesis.tex" in str(ei.value)
+    assert sorted(p.name for p in (tmp_path / "home").iterdir()) == ["thesis.tex"]
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(TargetError, match="is a file"):
+        generate(tmp_path / "f", 1, seed=1, **SMALL)

@@ -8,6 +8,8 @@ Output folder:
     preview/<sample_id>.png            (--preview) cameras with GT projected + BEV with GT
 Frame: nuScenes ego frame (x forward, y left, z up, metres, origin at the rear axle on the ground).
 Sample i of seed S depends only on (S, i), not on --workers.
+An existing dataset is extended (same seed and settings, --start at or after its next index) or, with
+--overwrite, replaced; nothing else is written over it (scalablemap.data.synth_target).
 """
 
 from __future__ import annotations
@@ -53,6 +55,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--jitter", action="store_true", help="small per-sample calibration perturbations")
     p.add_argument("--start", type=int, default=0, help="first sample index (to extend a dataset)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        dest="overwrite",
+        help="replace the dataset already in --out (its images, masks and manifest are removed first); without "
+        "it, synth only writes a new dataset or extends the one there (same seed and settings, --start at or "
+        "after its next index)",
+    )
 
 
 def preview_image(images, cameras, vectors, x_range, y_range, drivable=None, tile_w: int = 480) -> Image.Image:
@@ -141,6 +151,41 @@ def _commit_manifest(out: Path, tmp: Path, start: int) -> None:
         tmp.replace(manifest)
 
 
+def _prepare(out: Path, seed, start, range_name, image_size, jitter, overwrite, preview) -> None:
+    """Check what the run may do to `out` (TargetError), clear a replaced dataset, make the folders and write
+    dataset.json (an extended dataset keeps its own: the same settings, checked)."""
+    from scalablemap.data.synth_target import check_target, clear_dataset
+
+    mode = check_target(
+        out,
+        seed=seed,
+        start=start,
+        range_name=range_name,
+        image_size=image_size,
+        jitter=jitter,
+        overwrite=overwrite,
+    )
+    if mode == "replace":
+        clear_dataset(out)
+    for cam in CAMERA_ORDER:
+        (out / "samples" / cam).mkdir(parents=True, exist_ok=True)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    if preview:
+        (out / "preview").mkdir(parents=True, exist_ok=True)
+    if mode != "extend":
+        r = RANGES[range_name]
+        write_dataset_info(
+            out,
+            r["x_range"],
+            r["y_range"],
+            range_name,
+            "scalablemap.synth",
+            seed=seed,
+            image_size=list(image_size),
+            jitter=jitter,
+        )
+
+
 def generate(
     out,
     samples: int,
@@ -151,25 +196,14 @@ def generate(
     image_size=(1600, 900),
     jitter: bool = False,
     start: int = 0,
+    overwrite: bool = False,
 ) -> dict:
-    """Write a synthetic dataset; returns {"samples", "seconds", "rate"} (samples per second)."""
+    """Write a synthetic dataset; returns {"samples", "seconds", "rate"} (samples per second).
+
+    An existing dataset in `out` is only extended (same seed and settings, `start` at or after its next index)
+    or, with `overwrite`, replaced; anything else raises `synth_target.TargetError` before a file is written."""
     out = Path(out)
-    for cam in CAMERA_ORDER:
-        (out / "samples" / cam).mkdir(parents=True, exist_ok=True)
-    (out / "masks").mkdir(parents=True, exist_ok=True)
-    if preview:
-        (out / "preview").mkdir(parents=True, exist_ok=True)
-    r = RANGES[range_name]
-    write_dataset_info(
-        out,
-        r["x_range"],
-        r["y_range"],
-        range_name,
-        "scalablemap.synth",
-        seed=seed,
-        image_size=list(image_size),
-        jitter=jitter,
-    )
+    _prepare(out, seed, start, range_name, image_size, jitter, overwrite, preview)
     jobs = [(str(out), seed, i, tuple(image_size), jitter, range_name, preview) for i in range(start, start + samples)]
     t0 = time.perf_counter()
     tmp = out / (MANIFEST_NAME + ".tmp")
@@ -202,21 +236,32 @@ def generate(
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    if args.samples < 1:
-        log.error("--samples must be >= 1")
-        return 2
+    from scalablemap.data.synth_target import TargetError
+
+    for flag, value, least in (
+        ("--samples", args.samples, 1),
+        ("--start", args.start, 0),
+        ("--workers", args.workers, 1),
+    ):
+        if value < least:
+            log.error("synth: %s must be at least %d, got %d", flag, least, value)
+            return 2
     try:
         stats = generate(
             args.out,
             args.samples,
             args.seed,
             args.range,
-            max(1, args.workers),
+            args.workers,
             args.preview,
             args.image_size,
             args.jitter,
             args.start,
+            args.overwrite,
         )
+    except TargetError as e:
+        log.error("synth: %s", e)
+        return 2
     except SynthError as e:
         log.error("synth: %s", e)
         return 1
