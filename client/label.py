@@ -673,7 +673,7 @@ async def label_manifest(
                 )
                 doc = pred.to_geojson()
                 if job.georef is not None:
-                    from scalablemap.geo import to_wgs84
+                    from scalablemap.formats.geojson import to_wgs84
 
                     doc = to_wgs84(doc, job.georef)
                 data = json.dumps(doc, ensure_ascii=False, allow_nan=False).encode("utf-8")

@@ -27,7 +27,7 @@ import logging
 import time
 from dataclasses import dataclass
 
-from .errors import PROBLEM_MEDIA_TYPE, ProblemError, field_error, problem_body
+from .errors import ProblemError, field_error, route_path, scope_problem_response
 
 log = logging.getLogger("scalablemap.service")
 
@@ -85,14 +85,6 @@ class UploadBudget:
         ticket.released = True
         self.uploads -= 1
         self.bytes -= ticket.reserved
-
-
-def _route_path(scope) -> str:
-    path = scope.get("path", "")
-    root = scope.get("root_path", "")
-    if root and path.startswith(root):
-        path = path[len(root) :] or "/"
-    return path
 
 
 def _content_length(scope) -> tuple[int | None, bool]:
@@ -225,7 +217,7 @@ class UploadAdmissionMiddleware:
         self.runtime = runtime
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or scope.get("method") != "POST" or _route_path(scope) != PREDICT_PATH:
+        if scope["type"] != "http" or scope.get("method") != "POST" or route_path(scope) != PREDICT_PATH:
             return await self.app(scope, receive, send)
         rt = self.runtime
         declared, readable = _content_length(scope)
@@ -236,13 +228,7 @@ class UploadAdmissionMiddleware:
         ticket = budget.acquire(declared or 0)
         if ticket is None:
             rt.metrics.rejected.labels("uploads_full").inc()
-            err = _uploads_full(budget)
-            rid = scope.get("state", {}).get("request_id")
-            body = problem_body(err.status, err.slug, err.detail, scope.get("path", ""), err.errors, err.title, rid)
-            headers = [(b"content-type", PROBLEM_MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode())]
-            headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in err.headers.items()]
-            await send({"type": "http.response.start", "status": err.status, "headers": headers})
-            await send({"type": "http.response.body", "body": body})
+            await scope_problem_response(_uploads_full(budget), scope)(scope, receive, send)
             return
         upload = Upload(budget, ticket, declared, rt, receive)
         scope[UPLOAD_SCOPE_KEY] = upload

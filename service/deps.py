@@ -13,7 +13,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from .config import Settings
-from .errors import PROBLEM_MEDIA_TYPE, ProblemError, field_error, problem_body
+from .errors import PROBLEM_MEDIA_TYPE, ProblemError, field_error, route_path, scope_problem_response
 from .protocol import Predictor
 from .runtime import Runtime
 
@@ -81,14 +81,6 @@ def check_authorization(raw_headers, keys) -> ProblemError | None:
     )
 
 
-def _route_path(scope) -> str:
-    path = scope.get("path", "")
-    root = scope.get("root_path", "")
-    if root and path.startswith(root):
-        path = path[len(root) :] or "/"
-    return path
-
-
 class AuthMiddleware:
     """Pure ASGI: when `keys` is non-empty, every HTTP request except GET /healthz and /readyz (any method) needs a
     valid bearer key; it is checked before the body is read, and rejected requests never reach a route
@@ -101,19 +93,14 @@ class AuthMiddleware:
         self.metrics = metrics
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or not self.keys or _route_path(scope) in PUBLIC_PATHS:
+        if scope["type"] != "http" or not self.keys or route_path(scope) in PUBLIC_PATHS:
             return await self.app(scope, receive, send)
         err = check_authorization(scope.get("headers", ()), self.keys)
         if err is None:
             return await self.app(scope, receive, send)
         if self.metrics is not None:
             self.metrics.rejected.labels("unauthorized").inc()  # the 400 (duplicate field) too
-        rid = scope.get("state", {}).get("request_id")
-        body = problem_body(err.status, err.slug, err.detail, scope.get("path", ""), err.errors, err.title, rid)
-        headers = [(b"content-type", PROBLEM_MEDIA_TYPE.encode()), (b"content-length", str(len(body)).encode())]
-        headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in err.headers.items()]
-        await send({"type": "http.response.start", "status": err.status, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
+        await scope_problem_response(err, scope)(scope, receive, send)
 
 
 def secure_openapi(schema: dict) -> dict:

@@ -50,9 +50,6 @@ class ProblemError(Exception):
         super().__init__(detail)
 
 
-problem_body = problem_bytes  # the service's name for the one problem+json encoder
-
-
 def problem_response(
     status: int,
     slug: str,
@@ -65,11 +62,28 @@ def problem_response(
     instance = request.url.path if request is not None else ""
     rid = getattr(request.state, "request_id", None) if request is not None else None
     return Response(
-        problem_body(status, slug, detail, instance, errors, title, rid),
+        problem_bytes(status, slug, detail, instance, errors, title, rid),
         status_code=status,
         media_type=PROBLEM_MEDIA_TYPE,
         headers=headers,
     )
+
+
+def route_path(scope) -> str:
+    """The path a route sees (`root_path` taken off): what the ASGI middlewares match their routes against."""
+    path = scope.get("path", "")
+    root = scope.get("root_path", "")
+    if root and path.startswith(root):
+        path = path[len(root) :] or "/"
+    return path
+
+
+def scope_problem_response(err: ProblemError, scope) -> Response:
+    """The problem+json answer to `err` for a pure ASGI middleware that answers before any route is reached (the
+    bearer-key check, upload admission); `await scope_problem_response(err, scope)(scope, receive, send)`."""
+    rid = scope.get("state", {}).get("request_id")
+    body = problem_bytes(err.status, err.slug, err.detail, scope.get("path", ""), err.errors, err.title, rid)
+    return Response(body, status_code=err.status, media_type=PROBLEM_MEDIA_TYPE, headers=err.headers)
 
 
 def install_handlers(app: FastAPI) -> None:
@@ -100,7 +114,8 @@ __all__ = [
     "ProblemError",
     "field_error",
     "install_handlers",
-    "problem_body",
     "problem_response",
     "pydantic_errors",
+    "route_path",
+    "scope_problem_response",
 ]

@@ -1,7 +1,7 @@
 """WGS 84 answers for /v1/predict: `crs=wgs84` with `location=` (a nuScenes map) or `origin_lat=`/`origin_lon=`.
 
-The conversion is `scalablemap.geo`'s (ego -> global by the calibration's `ego_pose`, global -> longitude/latitude
-about the map origin); this module checks the query parameters before the body is read, checks that the
+The conversion is `scalablemap.formats.geojson.to_wgs84` through a `scalablemap.geo.GeoReference` (ego -> global
+by the calibration's `ego_pose`, global -> longitude/latitude about the map origin); this module checks the query parameters before the body is read, checks that the
 calibration carries an ego pose before inference, and converts the finished ego-frame document. Every mistake
 is a 422 naming its field (`query.location`, `query.origin_lat`, `calibration.ego_pose`, ...). The answer is
 RFC 7946 GeoJSON served as `application/geo+json`; the default (`crs=ego`) is unchanged.
@@ -72,11 +72,4 @@ def geo_request(
     return req
 
 
-def to_wgs84(doc: dict, reference: geo.GeoReference) -> dict:
-    """The ego-frame answer as RFC 7946 WGS 84 GeoJSON (the `timing` member is added by the caller, last)."""
-    return geo.to_wgs84(doc, reference)
-
-
-MEDIA_TYPE = geo.MEDIA_TYPE
-
-__all__ = ["MEDIA_TYPE", "Crs", "GeoRequest", "Location", "geo_request", "to_wgs84"]
+__all__ = ["Crs", "GeoRequest", "Location", "geo_request"]

@@ -32,6 +32,8 @@ import orjson
 from fastapi import APIRouter, Query, Request
 from starlette.responses import Response
 
+from scalablemap.formats.geojson import MEDIA_TYPE as GEO_MEDIA_TYPE
+from scalablemap.formats.geojson import dumps, feature_collection, to_wgs84
 from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.schema import Calibration
 
@@ -39,9 +41,7 @@ from .admission import release_upload
 from .batcher import BatcherStopped, DeadlineExceeded, QueueFull
 from .deps import AuthDep, PredictorDep, RuntimeDep
 from .errors import ProblemError, field_error
-from .geojson import dumps, feature_collection
-from .georef import MEDIA_TYPE as GEO_MEDIA_TYPE
-from .georef import Crs, GeoRequest, Location, geo_request, to_wgs84
+from .georef import Crs, GeoRequest, Location, geo_request
 from .parsing import ClientGone, Limits, decode_into, parse_calibration, read_multipart
 from .protocol import InputBuilder, Predictor
 from .routes.info import model_member
@@ -368,7 +368,7 @@ async def respond(
         ego_pose=received.calibration.ego_pose,
     )
     if reference is not None and media != "image/png":
-        doc = to_wgs84(doc, reference)
+        doc = to_wgs84(doc, reference)  # the `timing` member is added below, last
         media = GEO_MEDIA_TYPE
     if with_timing:  # last member: the bytes before it are identical for identical requests
         doc["timing"] = _timing_member(received, inferred, t_start)

@@ -16,20 +16,23 @@ pytest.importorskip("pyproj")
 from scalablemap.client import MapPrediction
 from scalablemap.client.label import FAILURES_NAME, INDEX_NAME, label_manifest, output_path
 from scalablemap.client.testing import StandInServer, write_synthetic_manifest
-from scalablemap.formats.geojson import decode_feature_collection, feature_collection
-from scalablemap.geo import (
+from scalablemap.formats.geojson import (
     DECIMALS,
-    EARTH_RADIUS_M,
     MEDIA_TYPE,
+    decode_feature_collection,
+    feature_collection,
+    from_wgs84,
+    is_wgs84,
+    to_wgs84,
+)
+from scalablemap.geo import (
+    EARTH_RADIUS_M,
     NUSCENES_ORIGINS,
     GeoError,
     GeoReference,
     MapOrigin,
-    convert_document,
-    from_wgs84,
     georeference,
     parse_origin,
-    to_wgs84,
 )
 from scalablemap.geometry import signed_area
 from scalablemap.schema import Pose
@@ -218,23 +221,26 @@ def test_decoder_converts_back_to_ego():
     assert from_wgs84(doc)["frame"]["name"] == "ego"
 
 
-def test_service_entry_point():
+def test_one_wgs84_detection_and_no_import_cycle():
+    """`formats.geojson.is_wgs84` is the one detection (the label folder's frame uses it), and `scalablemap.geo`
+    (the georeferencing maths) imports nothing of `scalablemap.formats`, which owns the WGS 84 document."""
+    import ast
+    import inspect
+
+    from scalablemap import geo, labelfolder
+
     ego = feature_collection(ELEMENTS, model_info=None, sample_id="x")
-    same, media = convert_document(ego, crs="ego")
-    assert same == ego and media == "application/json"
     pose = {"translation": [100.0, 200.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
-    out, media = convert_document(ego, crs="wgs84", location="boston-seaport", ego_pose=pose)
-    assert media == MEDIA_TYPE == "application/geo+json"
-    _check_rfc7946(out)
-    for kw, field in (
-        ({"crs": "utm"}, "crs"),
-        ({"crs": "wgs84", "location": "boston-seaport"}, "ego_pose"),
-        ({"crs": "wgs84", "origin_lat": 1.0, "ego_pose": pose}, "origin_lon"),
-        ({"crs": "ego", "location": "boston-seaport"}, "crs"),
-    ):
-        with pytest.raises(GeoError) as e:
-            convert_document(ego, **kw)
-        assert e.value.field == field
+    wgs = to_wgs84(ego, georeference(pose, location="boston-seaport"))
+    _check_rfc7946(wgs)
+    assert MEDIA_TYPE == "application/geo+json"
+    assert is_wgs84(wgs) and not is_wgs84(ego) and not is_wgs84([]) and not is_wgs84(None)
+    assert is_wgs84({"frame": {"name": "wgs84"}}) and is_wgs84({"profile": "scalablemap-wgs84/1"})
+    assert labelfolder.document_frame(wgs) == "wgs84" and labelfolder.document_frame(ego) == "ego"
+    tree = ast.parse(inspect.getsource(geo))
+    imported = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert not [m for m in imported if m and m.startswith("scalablemap.formats")], imported
 
 
 # --- label --crs wgs84 -------------------------------------------------------------------------------------------

@@ -258,7 +258,8 @@ def test_render_cli_draws_a_wgs84_file_like_its_ego_original(tmp_path):
     """`scalablemap render` takes a `--crs wgs84` label file: it is converted back to the ego frame with the
     georeference the file records, so the picture is the ego file's (pixel for pixel)."""
     pytest.importorskip("pyproj")
-    from scalablemap.geo import georeference, to_wgs84
+    from scalablemap.formats.geojson import to_wgs84
+    from scalablemap.geo import georeference
 
     ego = fake_prediction("sample-0001")
     pose = {"translation": [420.0, 1337.0, 0.0], "rotation": [0.8, 0.0, 0.0, 0.6]}

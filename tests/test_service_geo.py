@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from scalablemap import geo
+from scalablemap.formats.geojson import from_wgs84
 from scalablemap.service.testing import FakePredictor, ServerThread, multipart_files, synthetic_request
 
 POSE = {"translation": [600.0, 1600.0, 0.0], "rotation": [math.cos(0.3), 0.0, 0.0, math.sin(0.3)]}  # yaw 0.6 rad
@@ -79,7 +80,7 @@ def test_wgs84_answer_is_rfc7946_and_matches_the_ego_answer(client):
             want_lon, want_lat = _spherical_destination(lat0, lon0, east, north)
             assert abs(lon - want_lon) * 111_000 * math.cos(math.radians(lat0)) < 0.01  # centimetre
             assert abs(lat - want_lat) * 111_000 < 0.01
-    back = geo.from_wgs84(doc)
+    back = from_wgs84(doc)
     for f, e in zip(back["features"], ego_doc["features"], strict=True):
         np.testing.assert_allclose(
             np.array(f["geometry"]["coordinates"], dtype=object).tolist(), e["geometry"]["coordinates"], atol=2e-3

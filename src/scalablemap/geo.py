@@ -2,7 +2,9 @@
 
 Everything else in the project is in the nuScenes ego frame (x forward, y left, z up, metres, origin at the rear
 axle on the ground). This module is the one place that leaves it, for RFC 7946 GeoJSON in WGS 84 (the `[geo]`
-extra, pyproj; imported lazily, so the base install imports this module without it).
+extra, pyproj; imported lazily, so the base install imports this module without it). It is the georeferencing
+only; the WGS 84 document (`to_wgs84`, `from_wgs84`, `is_wgs84`) is `scalablemap.formats.geojson`'s, which imports
+this module (never the other way).
 
 A `GeoReference` is an ego pose (ego -> global: translation [x, y, z] metres, rotation quaternion [w, x, y, z], as
 the calibration's and the manifest's `ego_pose` carry it) plus a `MapOrigin`, the WGS 84 position of the global
@@ -23,7 +25,6 @@ Which one the nuScenes maps were built on is not published; the devkit's is the 
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -33,17 +34,8 @@ from typing import Any
 import numpy as np
 
 from scalablemap._extras import require
-from scalablemap.geometry import EGO_FRAME, ego_to_global, orient_ring, pose_matrix
+from scalablemap.geometry import ego_to_global, pose_matrix
 
-MEDIA_TYPE = "application/geo+json"
-"""The media type of RFC 7946 GeoJSON (RFC 7946 section 12)."""
-WGS84_PROFILE = "scalablemap-wgs84/1"
-CRS_NAME = "OGC:CRS84"
-"""WGS 84 longitude, latitude (degrees), the only CRS of RFC 7946 (which has no `crs` member: it is named in
-the FeatureCollection's `properties` only, for people)."""
-DECIMALS = 9
-"""Decimals of degrees written: 1e-9 degrees is 0.11 mm of latitude (8 would be 1.1 mm; centimetres need 7)."""
-CRS_CHOICES = ("ego", "wgs84")
 EARTH_RADIUS_M = 6378137.0
 """The sphere of the nuScenes devkit's conversion (its EARTH_RADIUS_METERS: the WGS 84 equatorial radius)."""
 ELLIPSOIDS = ("sphere", "wgs84")
@@ -252,169 +244,12 @@ def georeference(
     return GeoReference(ego_pose, origin)
 
 
-# --- documents ---------------------------------------------------------------------------------------------------
-WGS84_FRAME: dict = {
-    "name": "wgs84",
-    "description": "WGS 84 geographic coordinates (RFC 7946): positions [longitude, latitude] in degrees",
-    "axes": {"x": "longitude (east)", "y": "latitude (north)"},
-    "units": "degrees",
-}
-
-
-def _convert_geometry(geom: dict, fn, field: str, decimals: int | None) -> dict:
-    """A LineString or Polygon with every position mapped by `fn` ((N, 2) -> (N, 2)); Polygon exteriors are wound
-    counter-clockwise and holes clockwise in the new coordinates (RFC 7946 section 3.1.6)."""
-    from scalablemap.formats.geojson import GeoJSONError, positions
-
-    if not isinstance(geom, Mapping):
-        raise GeoJSONError(field, "expected a geometry object")
-    gtype, coords = geom.get("type"), geom.get("coordinates")
-
-    def conv(ps):
-        p = fn(np.asarray(ps, dtype=np.float64))
-        if decimals is not None:
-            p = np.round(p, decimals)
-        return p + 0.0
-
-    if gtype == "LineString":
-        return {"type": "LineString", "coordinates": conv(positions(coords, f"{field}.coordinates")).tolist()}
-    if gtype == "Polygon":
-        if not isinstance(coords, list) or not coords:
-            raise GeoJSONError(f"{field}.coordinates", "expected a list of rings")
-        rings = []
-        for k, ring in enumerate(coords):
-            r = conv(positions(ring, f"{field}.coordinates[{k}]", min_points=4))
-            rings.append(orient_ring(r, clockwise=k > 0).tolist())
-        return {"type": "Polygon", "coordinates": rings}
-    raise GeoJSONError(f"{field}.type", f"expected LineString or Polygon, got {gtype!r}")
-
-
-def to_wgs84(doc: Mapping, georef: GeoReference, decimals: int | None = DECIMALS) -> dict:
-    """An ego-frame FeatureCollection (the service's profile, or `MapPrediction.to_geojson()`) -> the same features
-    as RFC 7946 WGS 84 GeoJSON: [lon, lat] degrees rounded to `decimals`, rings re-wound, `frame` WGS84_FRAME,
-    `properties` with the CRS and the georeference. `global_frame`/`global_features` (map metres) are dropped."""
-    from scalablemap.formats.geojson import GeoJSONError
-
-    if not isinstance(doc, Mapping) or not isinstance(doc.get("features"), list):
-        raise GeoJSONError("features", "expected a FeatureCollection with a list of features")
-    frame = doc.get("frame")
-    if isinstance(frame, Mapping) and frame.get("name", "ego") != "ego":
-        raise GeoJSONError("frame.name", f"features must be in the ego frame to convert, got {frame.get('name')!r}")
-    features = []
-    for i, feat in enumerate(doc["features"]):
-        if not isinstance(feat, Mapping):
-            raise GeoJSONError(f"features[{i}]", "expected a Feature object")
-        out = {k: copy.deepcopy(v) for k, v in feat.items() if k != "geometry"}
-        out["geometry"] = _convert_geometry(
-            feat.get("geometry"), georef.ego_to_lonlat, f"features[{i}].geometry", decimals
-        )
-        features.append({"type": "Feature", **{k: out[k] for k in ("id", "geometry", "properties") if k in out}})
-    result: dict[str, Any] = {"type": "FeatureCollection", "profile": WGS84_PROFILE, "frame": dict(WGS84_FRAME)}
-    for key in ("model", "sample_id"):
-        if key in doc:
-            result[key] = copy.deepcopy(doc[key])
-    result["properties"] = {
-        "crs": CRS_NAME,
-        "crs_description": "WGS 84 longitude, latitude in degrees, [lon, lat] order (RFC 7946); no altitude",
-        "decimals": decimals,
-        "georeference": georef.to_json(),
-        "converted_from": dict(EGO_FRAME),
-    }
-    result["features"] = features
-    for key in ("dropped_non_finite", "timing"):
-        if key in doc:
-            result[key] = copy.deepcopy(doc[key])
-    return result
-
-
-def is_wgs84(doc: Any) -> bool:
-    """Whether a parsed document is this module's WGS 84 output (its `frame` or `profile` says so)."""
-    if not isinstance(doc, Mapping):
-        return False
-    frame = doc.get("frame")
-    return doc.get("profile") == WGS84_PROFILE or (isinstance(frame, Mapping) and frame.get("name") == "wgs84")
-
-
-def from_wgs84(doc: Mapping, georef: GeoReference | None = None, decimals: int | None = 3) -> dict:
-    """The inverse of `to_wgs84`: a WGS 84 document -> the ego-frame FeatureCollection (positions rounded to
-    `decimals` metres). `georef` defaults to the one the document records in `properties.georeference`."""
-    from scalablemap.formats.geojson import GEOJSON_PROFILE, GeoJSONError
-
-    if not isinstance(doc, Mapping) or not isinstance(doc.get("features"), list):
-        raise GeoJSONError("features", "expected a FeatureCollection with a list of features")
-    if georef is None:
-        props = doc.get("properties")
-        if not isinstance(props, Mapping) or "georeference" not in props:
-            raise GeoJSONError(
-                "properties.georeference", "a WGS 84 document needs its georeference to be converted to the ego frame"
-            )
-        try:
-            georef = GeoReference.from_json(props["georeference"])
-        except GeoError as e:
-            raise GeoJSONError(f"properties.georeference.{e.field}", e.message) from None
-    features = []
-    for i, feat in enumerate(doc["features"]):
-        if not isinstance(feat, Mapping):
-            raise GeoJSONError(f"features[{i}]", "expected a Feature object")
-        geom = _convert_geometry(feat.get("geometry"), georef.lonlat_to_ego, f"features[{i}].geometry", decimals)
-        out = {"type": "Feature"}
-        if "id" in feat:
-            out["id"] = feat["id"]
-        out["geometry"] = geom
-        out["properties"] = copy.deepcopy(feat.get("properties"))
-        features.append(out)
-    result: dict[str, Any] = {"type": "FeatureCollection", "profile": GEOJSON_PROFILE, "frame": dict(EGO_FRAME)}
-    for key in ("model", "sample_id"):
-        if key in doc:
-            result[key] = copy.deepcopy(doc[key])
-    result["features"] = features
-    return result
-
-
-def convert_document(
-    doc: Mapping,
-    *,
-    crs: str = "ego",
-    location: str | None = None,
-    origin_lat: float | None = None,
-    origin_lon: float | None = None,
-    ellipsoid: str | None = None,
-    ego_pose: Any = None,
-) -> tuple[dict, str]:
-    """For the service: the answer document in the requested CRS and its media type.
-
-    `doc` is the ego-frame FeatureCollection; `crs` "ego" returns it unchanged with `application/json`; "wgs84"
-    returns `to_wgs84(doc, georeference(ego_pose, location=..., origin_lat=..., origin_lon=..., ellipsoid=...))`
-    with `application/geo+json`. `ego_pose` is the calibration's (a Pose or its dict). Raises GeoError naming the
-    parameter (`crs`, `location`, `origin_lat`, `origin_lon`, `ellipsoid`, `ego_pose`): a 422 for a client."""
-    if crs not in CRS_CHOICES:
-        raise GeoError("crs", f"expected one of {list(CRS_CHOICES)}, got {crs!r}")
-    if crs == "ego":
-        if location is not None or origin_lat is not None or origin_lon is not None:
-            raise GeoError("crs", "location/origin_lat/origin_lon are for crs=wgs84")
-        return dict(doc), "application/json"
-    georef = georeference(
-        ego_pose, location=location, origin_lat=origin_lat, origin_lon=origin_lon, ellipsoid=ellipsoid
-    )
-    return to_wgs84(doc, georef), MEDIA_TYPE
-
-
 __all__ = [
-    "CRS_CHOICES",
-    "CRS_NAME",
-    "DECIMALS",
     "EARTH_RADIUS_M",
-    "MEDIA_TYPE",
     "NUSCENES_ORIGINS",
-    "WGS84_FRAME",
-    "WGS84_PROFILE",
     "GeoError",
     "GeoReference",
     "MapOrigin",
-    "convert_document",
-    "from_wgs84",
     "georeference",
-    "is_wgs84",
     "parse_origin",
-    "to_wgs84",
 ]

@@ -37,13 +37,10 @@ class LabelFolderError(ValueError):
 
 
 def document_frame(doc: Any) -> str:
-    """ "wgs84" for a WGS 84 document (profile `scalablemap-wgs84/1` or a frame named wgs84), else "ego"."""
-    if not isinstance(doc, dict):
-        return EGO
-    frame = doc.get("frame")
-    if doc.get("profile") == "scalablemap-wgs84/1" or (isinstance(frame, dict) and frame.get("name") == WGS84):
-        return WGS84
-    return EGO
+    """ "wgs84" for a WGS 84 document (`scalablemap.formats.geojson.is_wgs84`), else "ego"."""
+    from scalablemap.formats.geojson import is_wgs84
+
+    return WGS84 if is_wgs84(doc) else EGO
 
 
 @dataclass(frozen=True)

@@ -395,7 +395,7 @@ def _run(ray, source, out_dir, indexed, index, failures, summary, progress, stop
                 try:
                     data = bytes(batch["geojson"][i])
                     if geo_origin is not None:
-                        from scalablemap.geo import to_wgs84
+                        from scalablemap.formats.geojson import to_wgs84
 
                         doc = to_wgs84(json.loads(data), georefs.pop(sid))
                         data = json.dumps(doc, ensure_ascii=False, allow_nan=False).encode("utf-8")

@@ -16,11 +16,13 @@ serialise to identical bytes.
 - every number is finite: an element with a non-finite score or position (in either frame, after rounding) is
   left out of both feature lists, and `dropped_non_finite` (after `features`, only when > 0) counts them.
 
-WGS 84 (the `[geo]` extra, `scalablemap.geo`): `feature_collection(..., georeference=G)` returns the same features
-as RFC 7946 GeoJSON in [lon, lat] degrees instead (profile `scalablemap-wgs84/1`, served as application/geo+json),
-with the CRS and the georeference in the FeatureCollection's `properties`; the ego frame stays the default.
-`decode_feature_collection` takes such a document too: it converts it back to ego metres with the georeference
-the document records (so render and eval read either).
+WGS 84 (profile `scalablemap-wgs84/1`, the `[geo]` extra): `to_wgs84(doc, G)` (G a `scalablemap.geo.GeoReference`:
+the sample's ego pose and the map origin) returns the same features as RFC 7946 GeoJSON in [lon, lat] degrees
+(served as application/geo+json), with the CRS and the georeference in the FeatureCollection's `properties`;
+`feature_collection(..., georeference=G)` is the same. `is_wgs84(doc)` is the one test for such a document;
+`decode_feature_collection` takes one too and converts it back to ego metres with the georeference the document
+records (`from_wgs84`), so render, eval and the label-folder reader read either. This module owns both profiles;
+`scalablemap.geo` is only the georeferencing and imports nothing of it. The ego frame stays the default.
 
 Decoding reads `features` only (ego metres); a Polygon contributes its exterior ring (holes are ignored), a z is
 dropped, a closed element's first point is repeated at its end. Every error is a `GeoJSONError` naming the field,
@@ -29,6 +31,7 @@ e.g. `features[2].properties.score: score must be in [0, 1], got 1.5`.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -36,9 +39,18 @@ from typing import Any
 
 import numpy as np
 
+from scalablemap.geo import GeoError, GeoReference
 from scalablemap.geometry import CLASSES, EGO_FRAME, ego_to_global, orient_ring
 
 GEOJSON_PROFILE = "scalablemap-ego/1"
+MEDIA_TYPE = "application/geo+json"
+"""The media type of RFC 7946 GeoJSON (RFC 7946 section 12)."""
+WGS84_PROFILE = "scalablemap-wgs84/1"
+CRS_NAME = "OGC:CRS84"
+"""WGS 84 longitude, latitude (degrees), the only CRS of RFC 7946 (which has no `crs` member: it is named in
+the FeatureCollection's `properties` only, for people)."""
+DECIMALS = 9
+"""Decimals of degrees written: 1e-9 degrees is 0.11 mm of latitude (8 would be 1.1 mm; centimetres need 7)."""
 EGO_FRAME_NAME = "ego"
 KNOWN_PROPERTIES = frozenset({"category", "class", "score", "query_id", "closed"})
 _TOP_MEMBERS = ("type", "features", "frame", "model", "sample_id")
@@ -138,10 +150,8 @@ def feature_collection(
     """The profile's FeatureCollection of post-processed elements ({"category", "score", "points" (P, 2) ego
     metres, "closed", "query_id"}, best first). `model_info` is copied into `model`; an `ego_pose` adds
     `global_frame` and `global_features`. With `georeference` (a `scalablemap.geo.GeoReference`) the answer is the
-    WGS 84 document instead (`scalablemap.geo.to_wgs84` of the ego one; `ego_pose` is then not needed)."""
+    WGS 84 document instead (`to_wgs84` of the ego one; `ego_pose` is then not needed)."""
     if georeference is not None:
-        from scalablemap.geo import to_wgs84
-
         ego = feature_collection(
             elements, model_info=model_info, sample_id=sample_id, decimals=decimals, closed_property=closed_property
         )
@@ -310,11 +320,6 @@ def decode_feature(feat: Any, index: int) -> dict:
     }
 
 
-def _is_wgs84(doc: dict) -> bool:
-    frame = doc.get("frame")
-    return doc.get("profile") == "scalablemap-wgs84/1" or (isinstance(frame, dict) and frame.get("name") == "wgs84")
-
-
 def decode_feature_collection(doc: Any) -> DecodedCollection:
     """A profile FeatureCollection (a parsed JSON object) -> DecodedCollection. `type` may be left out; a `frame`
     must be the ego frame, or the document is `scalablemap.geo`'s WGS 84 output, converted back to ego metres.
@@ -323,9 +328,7 @@ def decode_feature_collection(doc: Any) -> DecodedCollection:
         raise GeoJSONError("", f"expected a JSON object, got {type(doc).__name__}")
     if "type" in doc and doc["type"] != "FeatureCollection":
         raise GeoJSONError("type", f"expected a GeoJSON FeatureCollection, got {doc['type']!r}")
-    if _is_wgs84(doc):  # back to ego metres with the document's own georeference (needs the [geo] extra)
-        from scalablemap.geo import from_wgs84
-
+    if is_wgs84(doc):  # back to ego metres with the document's own georeference (needs the [geo] extra)
         doc = from_wgs84(doc)
     frame = doc.get("frame")
     if frame is not None:
@@ -345,8 +348,126 @@ def decode_feature_collection(doc: Any) -> DecodedCollection:
     )
 
 
+# --- WGS 84 documents (RFC 7946) ---------------------------------------------------------------------------------------------------
+WGS84_FRAME: dict = {
+    "name": "wgs84",
+    "description": "WGS 84 geographic coordinates (RFC 7946): positions [longitude, latitude] in degrees",
+    "axes": {"x": "longitude (east)", "y": "latitude (north)"},
+    "units": "degrees",
+}
+
+
+def _convert_geometry(geom: dict, fn, field: str, decimals: int | None) -> dict:
+    """A LineString or Polygon with every position mapped by `fn` ((N, 2) -> (N, 2)); Polygon exteriors are wound
+    counter-clockwise and holes clockwise in the new coordinates (RFC 7946 section 3.1.6)."""
+    if not isinstance(geom, Mapping):
+        raise GeoJSONError(field, "expected a geometry object")
+    gtype, coords = geom.get("type"), geom.get("coordinates")
+
+    def conv(ps):
+        p = fn(np.asarray(ps, dtype=np.float64))
+        if decimals is not None:
+            p = np.round(p, decimals)
+        return p + 0.0
+
+    if gtype == "LineString":
+        return {"type": "LineString", "coordinates": conv(positions(coords, f"{field}.coordinates")).tolist()}
+    if gtype == "Polygon":
+        if not isinstance(coords, list) or not coords:
+            raise GeoJSONError(f"{field}.coordinates", "expected a list of rings")
+        rings = []
+        for k, ring in enumerate(coords):
+            r = conv(positions(ring, f"{field}.coordinates[{k}]", min_points=4))
+            rings.append(orient_ring(r, clockwise=k > 0).tolist())
+        return {"type": "Polygon", "coordinates": rings}
+    raise GeoJSONError(f"{field}.type", f"expected LineString or Polygon, got {gtype!r}")
+
+
+def to_wgs84(doc: Mapping, georef: GeoReference, decimals: int | None = DECIMALS) -> dict:
+    """An ego-frame FeatureCollection (the service's profile, or `MapPrediction.to_geojson()`) -> the same features
+    as RFC 7946 WGS 84 GeoJSON: [lon, lat] degrees rounded to `decimals`, rings re-wound, `frame` WGS84_FRAME,
+    `properties` with the CRS and the georeference. `global_frame`/`global_features` (map metres) are dropped."""
+    if not isinstance(doc, Mapping) or not isinstance(doc.get("features"), list):
+        raise GeoJSONError("features", "expected a FeatureCollection with a list of features")
+    frame = doc.get("frame")
+    if isinstance(frame, Mapping) and frame.get("name", "ego") != "ego":
+        raise GeoJSONError("frame.name", f"features must be in the ego frame to convert, got {frame.get('name')!r}")
+    features = []
+    for i, feat in enumerate(doc["features"]):
+        if not isinstance(feat, Mapping):
+            raise GeoJSONError(f"features[{i}]", "expected a Feature object")
+        out = {k: copy.deepcopy(v) for k, v in feat.items() if k != "geometry"}
+        out["geometry"] = _convert_geometry(
+            feat.get("geometry"), georef.ego_to_lonlat, f"features[{i}].geometry", decimals
+        )
+        features.append({"type": "Feature", **{k: out[k] for k in ("id", "geometry", "properties") if k in out}})
+    result: dict[str, Any] = {"type": "FeatureCollection", "profile": WGS84_PROFILE, "frame": dict(WGS84_FRAME)}
+    for key in ("model", "sample_id"):
+        if key in doc:
+            result[key] = copy.deepcopy(doc[key])
+    result["properties"] = {
+        "crs": CRS_NAME,
+        "crs_description": "WGS 84 longitude, latitude in degrees, [lon, lat] order (RFC 7946); no altitude",
+        "decimals": decimals,
+        "georeference": georef.to_json(),
+        "converted_from": dict(EGO_FRAME),
+    }
+    result["features"] = features
+    for key in ("dropped_non_finite", "timing"):
+        if key in doc:
+            result[key] = copy.deepcopy(doc[key])
+    return result
+
+
+def is_wgs84(doc: Any) -> bool:
+    """Whether a parsed document is this module's WGS 84 output (its `frame` or `profile` says so)."""
+    if not isinstance(doc, Mapping):
+        return False
+    frame = doc.get("frame")
+    return doc.get("profile") == WGS84_PROFILE or (isinstance(frame, Mapping) and frame.get("name") == "wgs84")
+
+
+def from_wgs84(doc: Mapping, georef: GeoReference | None = None, decimals: int | None = 3) -> dict:
+    """The inverse of `to_wgs84`: a WGS 84 document -> the ego-frame FeatureCollection (positions rounded to
+    `decimals` metres). `georef` defaults to the one the document records in `properties.georeference`."""
+    if not isinstance(doc, Mapping) or not isinstance(doc.get("features"), list):
+        raise GeoJSONError("features", "expected a FeatureCollection with a list of features")
+    if georef is None:
+        props = doc.get("properties")
+        if not isinstance(props, Mapping) or "georeference" not in props:
+            raise GeoJSONError(
+                "properties.georeference", "a WGS 84 document needs its georeference to be converted to the ego frame"
+            )
+        try:
+            georef = GeoReference.from_json(props["georeference"])
+        except GeoError as e:
+            raise GeoJSONError(f"properties.georeference.{e.field}", e.message) from None
+    features = []
+    for i, feat in enumerate(doc["features"]):
+        if not isinstance(feat, Mapping):
+            raise GeoJSONError(f"features[{i}]", "expected a Feature object")
+        geom = _convert_geometry(feat.get("geometry"), georef.lonlat_to_ego, f"features[{i}].geometry", decimals)
+        out = {"type": "Feature"}
+        if "id" in feat:
+            out["id"] = feat["id"]
+        out["geometry"] = geom
+        out["properties"] = copy.deepcopy(feat.get("properties"))
+        features.append(out)
+    result: dict[str, Any] = {"type": "FeatureCollection", "profile": GEOJSON_PROFILE, "frame": dict(EGO_FRAME)}
+    for key in ("model", "sample_id"):
+        if key in doc:
+            result[key] = copy.deepcopy(doc[key])
+    result["features"] = features
+    return result
+
+
 __all__ = [
+    "CRS_NAME",
+    "DECIMALS",
     "GEOJSON_PROFILE",
+    "MEDIA_TYPE",
+    "WGS84_FRAME",
+    "WGS84_PROFILE",
     "DecodedCollection",
     "GeoJSONError",
     "category",
@@ -360,7 +481,10 @@ __all__ = [
     "encode_geometry",
     "feature_collection",
     "finite_element",
+    "from_wgs84",
     "global_frame",
+    "is_wgs84",
     "positions",
     "score",
+    "to_wgs84",
 ]
