@@ -29,7 +29,7 @@ from scalablemap.client import _constants as C
 from scalablemap.client import _retry
 from scalablemap.client._errors import APIResponseValidationError, InvalidInputError, MapClientError
 from scalablemap.client._types import MapPrediction, ModelInfo, parse_timing_headers
-from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.geometry import CAMERA_ORDER, bilinear_taps
 from scalablemap.schema import Calibration, ManifestSample
 
 
@@ -220,24 +220,12 @@ def _open_pil(image: Any, name: str):
         raise InvalidInputError(f"{name}: not a decodable image") from e
 
 
-def _bilinear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Source taps of a bilinear resize from n_in to n_out pixels with pixel centres at i + 0.5 (no antialias):
-    output pixel i samples src = (i + 0.5) n_in / n_out - 0.5 (clamped to [0, n_in - 1]) between its two
-    neighbours. The service resizes with these taps (its preprocessing), so an image resized here and sent at the
-    model's input size reaches the network as the service's own resize of the full-size image would."""
-    f32 = np.float32  # in float32, as PyTorch computes them
-    src = np.maximum((np.arange(n_out, dtype=f32) + f32(0.5)) * (f32(n_in) / f32(n_out)) - f32(0.5), f32(0.0))
-    i0 = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
-    i1 = np.minimum(i0 + 1, n_in - 1)
-    return i0, i1, (src - i0.astype(f32)).astype(f32)
-
-
 def bilinear_resize(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
-    """(H, W[, C]) uint8 -> (h, w[, C]) uint8, bilinear with the service's taps (`_bilinear_taps`), rounded."""
+    """(H, W[, C]) uint8 -> (h, w[, C]) uint8, bilinear with `scalablemap.geometry.bilinear_taps`, rounded."""
     a = np.asarray(image, dtype=np.float32)
     h, w = int(size_hw[0]), int(size_hw[1])
-    r0, r1, wr = _bilinear_taps(a.shape[0], h)
-    c0, c1, wc = _bilinear_taps(a.shape[1], w)
+    r0, r1, wr = bilinear_taps(a.shape[0], h)
+    c0, c1, wc = bilinear_taps(a.shape[1], w)
     shape = (-1, 1) + (1,) * (a.ndim - 2)
     rows = a[r0] * (1 - wr).reshape(shape) + a[r1] * wr.reshape(shape)
     shape = (1, -1) + (1,) * (a.ndim - 2)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.geometry import CAMERA_ORDER, bilinear_taps
 from scalablemap.schema import Calibration
 
 IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB, 0-255 scale
@@ -122,18 +122,6 @@ def ego2img_matrices(
     return torch.from_numpy(mats).to(torch.float32)  # (6, 4, 4)
 
 
-def _taps(n_in: int, n_out: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bilinear taps of output indices first..n_out-1 as PyTorch computes them (align_corners=False):
-    src = (i + 0.5) * n_in / n_out - 0.5, clamped at 0; returns (i0, i1, weight of i1)."""
-    scale = np.float32(n_in) / np.float32(n_out)
-    i = np.arange(first, n_out, dtype=np.float32)
-    src = np.maximum((i + np.float32(0.5)) * scale - np.float32(0.5), np.float32(0.0))
-    i0 = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
-    i1 = np.minimum(i0 + 1, n_in - 1)
-    lam = (src - i0.astype(np.float32)).astype(np.float32)
-    return i0, i1, lam
-
-
 class ImagePlan:
     """Precomputed bilinear taps for one (source H, W) -> cfg.image_size resize, rows after crop_top only."""
 
@@ -143,8 +131,8 @@ class ImagePlan:
         self.crop = int(getattr(cfg, "crop_top", 0))
         self.out_hw = (Ht - self.crop, Wt)
         self.identity = (h, w) == (Ht, Wt)
-        self.y0, self.y1, ly = _taps(h, Ht, self.crop)
-        self.x0, self.x1, lx = _taps(w, Wt)
+        self.y0, self.y1, ly = bilinear_taps(h, Ht, self.crop)
+        self.x0, self.x1, lx = bilinear_taps(w, Wt)
         self.ly = ly[:, None, None]
         self.lx = lx[None, :, None]
         # (x - mean) / std as x * a + b, per channel (HWC order: last axis)

@@ -230,3 +230,29 @@ def test_as_float32_lives_in_the_model_core():
     assert inference.as_float32 is precision.as_float32 is loop.as_float32
     out = precision.as_float32({"a": [torch.ones(2, dtype=torch.bfloat16)], "b": torch.ones(1, dtype=torch.long)})
     assert out["a"][0].dtype == torch.float32 and out["b"].dtype == torch.long
+
+
+@pytest.mark.parametrize(("n_in", "n_out"), [(900, 216), (450, 216), (1600, 384), (100, 384), (216, 216)])
+def test_bilinear_taps_are_torchs_and_the_one_rule_of_both_resizes(n_in, n_out):
+    """`geometry.bilinear_taps` reproduces PyTorch's bilinear resize (align_corners=False) of a 1-D signal, its
+    `first` is a slice of the full taps, and the service's preprocessing and the client's light uploads both
+    resample through it (neither keeps a copy)."""
+    torch = pytest.importorskip("torch")
+    import torch.nn.functional as F
+
+    from scalablemap.client import _base
+    from scalablemap.geometry import bilinear_taps
+    from scalablemap.model import preprocess
+
+    signal = np.random.default_rng(n_in).uniform(0, 255, n_in).astype(np.float32)
+    i0, i1, w = bilinear_taps(n_in, n_out)
+    got = signal[i0] * (1 - w) + signal[i1] * w
+    ref = F.interpolate(torch.from_numpy(signal)[None, None], size=n_out, mode="linear", align_corners=False)
+    assert np.abs(got - ref[0, 0].numpy()).max() < 0.01  # float32 sums in another order; a wrong tap is off by units
+    j0, j1, v = bilinear_taps(n_in, n_out, first=n_out // 3)
+    assert (
+        np.array_equal(j0, i0[n_out // 3 :])
+        and np.array_equal(j1, i1[n_out // 3 :])
+        and np.array_equal(v, w[n_out // 3 :])
+    )
+    assert preprocess.bilinear_taps is bilinear_taps and _base.bilinear_taps is bilinear_taps

@@ -174,6 +174,19 @@ def bev_cell_centres(bev_size, x_range=(0.0, 1.0), y_range=(0.0, 1.0)) -> np.nda
     return np.stack([gx, gy], -1)
 
 
+def bilinear_taps(n_in: int, n_out: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The one resampling rule (the service's preprocessing and the client's light uploads): the taps of a bilinear
+    resize from `n_in` to `n_out` pixels, output indices `first`..n_out-1, as PyTorch computes them
+    (align_corners=False, no antialias), in float32: output pixel i samples src = (i + 0.5) n_in / n_out - 0.5,
+    clamped to [0, n_in - 1], between its two neighbours. Returns (i0, i1, weight of i1)."""
+    f32 = np.float32
+    src = np.arange(first, n_out, dtype=f32)
+    src = np.maximum((src + f32(0.5)) * (f32(n_in) / f32(n_out)) - f32(0.5), f32(0.0))
+    i0 = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    return i0, i1, (src - i0.astype(f32)).astype(f32)
+
+
 def interpolate_polylines(lines: np.ndarray, stations: np.ndarray) -> np.ndarray:
     """(K, V, 2) polylines (V >= 2) and (K, n) arc-length stations d >= 0 -> (K, n, 2) points, the one polyline
     interpolation of the project (resampling for evaluation, HSMR and uniform training targets).
