@@ -514,29 +514,7 @@ class BaseMapClient:
         with self._lock:
             return any(s is not server and s.down_until <= now for s in self._servers)
 
-    # --- retry policy (the decision is `_retry.py`'s; these are its pieces under their old names) ---------------
-    @staticmethod
-    def _should_retry(response: httpx.Response) -> bool:
-        """Whether a response is worth another try: 429 and 503 only (see _constants.RETRY_STATUSES)."""
-        return _retry.should_retry_status(response.status_code)
-
-    @staticmethod
-    def _parse_retry_after(headers: Mapping[str, str] | None, now: float | None = None) -> float | None:
-        """Seconds to wait from `retry-after-ms`, or `Retry-After` as delta-seconds or an HTTP-date; None if absent
-        or unparseable."""
-        return _retry.parse_retry_after(headers, now=now)
-
-    def _calculate_retry_timeout(
-        self,
-        retries_done: int,
-        headers: Mapping[str, str] | None = None,
-        *,
-        rand: float | None = None,
-        now: float | None = None,
-    ) -> float:
-        """Seconds to sleep before retry number `retries_done + 1`."""
-        return _retry.retry_delay(retries_done, headers, rand=rand, now=now)
-
+    # --- retry policy (the decision is `_retry.py`'s) -------------------------------------------------------------
     def _attempts(
         self, *, max_retries: Any = NOT_GIVEN, server: _Server | None = None, raise_for_status: bool = True
     ) -> _retry.Attempts:

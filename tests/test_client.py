@@ -35,12 +35,13 @@ from scalablemap.client import (
     ServiceUnavailableError,
     UnprocessableEntityError,
     UnsupportedMediaTypeError,
+    _retry,
     calibration_from_manifest,
     calibration_from_nuscenes,
     resize_calibration,
 )
 from scalablemap.client import _constants as C
-from scalablemap.client._base import BaseMapClient, encode_image
+from scalablemap.client._base import encode_image
 from scalablemap.client._types import parse_timing_headers
 from scalablemap.client.testing import fake_prediction
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
@@ -165,7 +166,7 @@ def test_import_does_not_pull_torch_or_fastapi():
     ],
 )
 def test_should_retry_table(status, retry):
-    assert BaseMapClient._should_retry(httpx.Response(status)) is retry
+    assert _retry.should_retry_status(httpx.Response(status).status_code) is retry
 
 
 NOW = 1_700_000_000.0
@@ -187,15 +188,14 @@ NOW = 1_700_000_000.0
     ],
 )
 def test_parse_retry_after_table(headers, expected):
-    got = BaseMapClient._parse_retry_after(httpx.Headers(headers), now=NOW)
+    got = _retry.parse_retry_after(httpx.Headers(headers), now=NOW)
     assert got == (None if expected is None else pytest.approx(expected, abs=1e-6))
 
 
 @pytest.mark.parametrize("retries_done", range(8))
 @pytest.mark.parametrize("rand", [0.0, 0.5, 1.0])
 def test_backoff_bounds(retries_done, rand):
-    c = MapClient("http://a", transport=httpx.MockTransport(lambda r: httpx.Response(200)))
-    d = c._calculate_retry_timeout(retries_done, rand=rand)
+    d = _retry.retry_delay(retries_done, rand=rand)
     nominal = min(C.INITIAL_RETRY_DELAY * 2**retries_done, C.MAX_RETRY_DELAY)
     assert nominal * (1 - C.RETRY_JITTER) - 1e-9 <= d <= nominal + 1e-9
     assert d == pytest.approx(nominal * (1 - C.RETRY_JITTER * rand))
@@ -215,8 +215,7 @@ def test_backoff_bounds(retries_done, rand):
     ],
 )
 def test_calculate_retry_timeout_honours_retry_after(headers, expected):
-    c = MapClient("http://a", transport=httpx.MockTransport(lambda r: httpx.Response(200)))
-    got = c._calculate_retry_timeout(1, httpx.Headers(headers), rand=0.0, now=NOW)
+    got = _retry.retry_delay(1, httpx.Headers(headers), rand=0.0, now=NOW)
     assert got == pytest.approx(C.INITIAL_RETRY_DELAY * 2 if expected == "backoff" else expected, abs=1e-6)
 
 
