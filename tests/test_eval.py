@@ -378,11 +378,16 @@ def run_cli(argv):
 def test_cli_predictions_json_and_table(tmp_path, capsys):
     data = make_dataset(tmp_path / "ds", {"a": [el("divider", line(0, 0, 10, 0))], "b": perfect_scene()})
     preds = tmp_path / "p.jsonl"
-    preds.write_text(json.dumps({"sample_id": "a", "elements": [el("divider", line(0, 0.75, 10, 0.75), 0.9)]}) + "\n")
+    lines = [
+        {"sample_id": "a", "elements": [el("divider", line(0, 0.75, 10, 0.75), 0.9)]},
+        {"sample_id": "b", "elements": []},  # predicted, with nothing found
+    ]
+    preds.write_text("".join(json.dumps(x) + "\n" for x in lines))
     out = tmp_path / "m.json"
     assert run_cli(["--data", str(data), "--predictions", str(preds), "--json", str(out)]) == 0
     m = json.loads(out.read_text())
     assert set(m) >= {"mAP", "AP", "bands", "samples"}
+    assert m["samples_without_predictions"] == 0 and m["scores"] == "fractions in [0, 1]"
     assert m["samples"] == 2
     assert set(m["AP"]) == {"divider", "ped_crossing", "boundary"}
     assert set(m["AP"]["divider"]) == {"0.5", "1.0", "1.5", "mean"}
@@ -393,7 +398,9 @@ def test_cli_predictions_json_and_table(tmp_path, capsys):
     assert m["AP"]["divider"]["0.5"] == 0.0 and m["AP"]["divider"]["1.0"] == pytest.approx(1 / 3)
     assert m["range_source"] == "default (long range)"
     text = capsys.readouterr().out
-    assert "mAP" in text and "ego" in text and "divider" in text
+    assert "mAP" in text and "ego" in text and "divider" in text and "fractions, 0 to 1" in text
+    row = next(t for t in text.splitlines() if t.startswith("divider"))
+    assert row.split()[1:4] == ["0.0000", f"{1 / 3:.4f}", f"{m['AP']['divider']['1.5']:.4f}"]  # fractions, not %
 
 
 def test_cli_range_from_dataset_json_and_nan_as_null(tmp_path):
@@ -497,3 +504,92 @@ def test_cli_checkpoint_runs_the_model(tmp_path, capsys):
     assert b["mAP"] == pytest.approx(a["mAP"], abs=1e-12)
     assert b["AP"] == a["AP"] and b["bands"] == a["bands"]
     assert "mAP" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------------ label folders
+
+
+def _label_document(sid, elements, georeference=None):
+    """A sample file as `scalablemap label` writes it: the service's profile, no trailing newline."""
+    from scalablemap.formats.geojson import dumps, feature_collection
+
+    els = [{**e, "query_id": i} for i, e in enumerate(elements)]
+    doc = feature_collection(els, model_info={"preset": "nano"}, sample_id=sid, georeference=georeference)
+    return dumps(doc)
+
+
+def _label_folder(root, docs: dict):
+    root.mkdir(parents=True)
+    with (root / "index.jsonl").open("w") as index:
+        for sid, body in docs.items():
+            (root / f"{sid}.geojson").write_bytes(body)
+            index.write(json.dumps({"sample_id": sid, "file": f"{sid}.geojson", "status": "ok"}) + "\n")
+    return root
+
+
+FOUR = {
+    "s0": [el("divider", line(0, 0, 10, 0))],
+    "s1": [el("boundary", line(-20, 5, 20, 5))],
+    "s2": [el("divider", line(5, -3, 25, -3))],
+    "s3": [el("boundary", line(-30, -8, 10, -8))],
+}
+
+
+def _perfect(sid):
+    return [{**e, "score": 0.9} for e in FOUR[sid]]
+
+
+@pytest.mark.parametrize("frame", ["ego", "wgs84"])
+def test_eval_reads_a_label_folder_and_concatenated_files(tmp_path, capsys, frame):
+    georef = None
+    if frame == "wgs84":
+        pytest.importorskip("pyproj")
+        from scalablemap.geo import georeference
+
+        pose = {"translation": [600.0, 1600.0, 0.0], "rotation": [0.7071068, 0.0, 0.0, 0.7071068]}
+        georef = georeference(pose, location="boston-seaport")
+    data = make_dataset(tmp_path / "ds", FOUR)
+    labels = _label_folder(tmp_path / "labels", {sid: _label_document(sid, _perfect(sid), georef) for sid in FOUR})
+    assert not (labels / "s0.geojson").read_bytes().endswith(b"\n")
+    out = tmp_path / "m.json"
+    assert run_cli(["--data", str(data), "--predictions", str(labels), "--json", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["samples"] == 4 and m["mAP"] == pytest.approx(1.0)  # WGS 84 files come back to ego metres
+    # the same files concatenated (`cat labels/*.geojson > all.geojson`): no newline between the documents
+    cat = tmp_path / "all.geojson"
+    cat.write_bytes(b"".join((labels / f"{sid}.geojson").read_bytes() for sid in FOUR))
+    assert run_cli(["--data", str(data), "--predictions", str(cat), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["mAP"] == pytest.approx(1.0)
+    capsys.readouterr()
+
+
+def test_missing_predictions_are_an_error_unless_allowed(tmp_path, capsys):
+    data = make_dataset(tmp_path / "ds", FOUR)
+    labels = _label_folder(tmp_path / "labels", {"s1": _label_document("s1", _perfect("s1"))})
+    assert run_cli(["--data", str(data), "--predictions", str(labels)]) == 2
+    err = capsys.readouterr().err
+    assert "3 of the 4 samples" in err and "1 have one" in err and "--allow-missing" in err and "Traceback" not in err
+    out = tmp_path / "m.json"
+    assert run_cli(["--data", str(data), "--predictions", str(labels), "--allow-missing", "--json", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "3 of 4 samples have no prediction" in cap.err
+    assert "1 samples scored; 3 of the dataset's 4 had no prediction" in cap.out
+    m = json.loads(out.read_text())
+    # only s1 is scored (its boundary found): the missing samples' dividers are not counted as misses
+    assert m["samples"] == 1 and m["samples_without_predictions"] == 3
+    assert m["AP"]["boundary"]["mean"] == pytest.approx(1.0) and m["num_gt"]["divider"] == 0
+    empty = _label_folder(tmp_path / "none", {})
+    assert run_cli(["--data", str(data), "--predictions", str(empty), "--allow-missing"]) == 2
+    assert "no labelled samples" in capsys.readouterr().err
+
+
+def test_label_folder_with_a_broken_file_names_it(tmp_path, capsys):
+    data = make_dataset(tmp_path / "ds", FOUR)
+    docs = {sid: _label_document(sid, _perfect(sid)) for sid in FOUR}
+    docs["s2"] = b'{"type": "FeatureCollection", "features": [{"type": "Feature"'
+    labels = _label_folder(tmp_path / "labels", docs)
+    assert run_cli(["--data", str(data), "--predictions", str(labels)]) == 2
+    err = capsys.readouterr().err
+    assert str(labels / "s2.geojson") in err and "Traceback" not in err
+    assert run_cli(["--data", str(data), "--predictions", str(tmp_path / "nope")]) == 2
+    assert "--predictions" in capsys.readouterr().err

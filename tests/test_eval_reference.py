@@ -255,7 +255,8 @@ def test_cli_predictions_matches_reference(tmp_path, fmt):
             )
     pf = tmp_path / "p.jsonl"
     with pf.open("w") as f:
-        for sid, els in preds.items():
+        for sid in gts:  # every sample gets a line (an empty one when it has no prediction): eval needs them all
+            els = preds.get(sid, [])
             if fmt == "elements":
                 f.write(json.dumps({"sample_id": sid, "elements": els}) + "\n")
                 continue

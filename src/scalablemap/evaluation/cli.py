@@ -1,7 +1,12 @@
 """`scalablemap eval`: chamfer-distance AP (MapTR / ScalableMap protocol) of a prediction file or a checkpoint.
 
     scalablemap eval --data DIR --predictions preds.jsonl [--json metrics.json]
+    scalablemap eval --data DIR --predictions labels/          (a `scalablemap label` folder, ego or WGS 84)
     scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl]
+
+Every score is a fraction in [0, 1] (the table, --json and the docs alike). A sample of the dataset without a
+prediction is an error (the count is reported) unless `--allow-missing`, which scores only the samples that
+have predictions and says how many were left out.
 
 GT comes from DIR/manifest.jsonl (every sample needs `vectors`). The evaluation range is, first found:
 `--range`, DIR/dataset.json (x_range, y_range), the checkpoint's config, the long range (x +-60 m, y +-15 m).
@@ -129,17 +134,28 @@ def _nan_to_none(obj: Any):
 
 
 def _fmt(v: float) -> str:
-    return "   n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:6.2f}"
+    return "   n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:6.4f}"
+
+
+def _samples_line(result: dict) -> str:
+    left_out = result.get("samples_without_predictions", 0)
+    if not left_out:
+        return f"{result['samples']} samples"
+    return (
+        f"{result['samples']} samples scored; {left_out} of the dataset's {result['samples'] + left_out} had no "
+        "prediction and are left out (--allow-missing)"
+    )
 
 
 def format_table(result: dict) -> str:
-    """Human-readable summary: AP (%) per class and threshold, mAP, band mAPs, the frame."""
+    """Human-readable summary: AP per class and threshold, mAP and band mAPs, all as fractions in [0, 1]."""
     thr_keys = [str(float(t)) for t in result["thresholds"]]
     head = f"{'class':14s}" + "".join(f"  AP@{k:<4s}" for k in thr_keys) + "    mean     #gt   #pred"
     lines = [
-        "chamfer-distance AP, ScalableMap/MapTR protocol, ego-centred patch",
+        "chamfer-distance AP (fractions, 0 to 1; AP@t: threshold t metres), ScalableMap/MapTR protocol, "
+        "ego-centred patch",
         f"frame: {EGO_FRAME['name']} ({EGO_FRAME['axes']['x']} x, {EGO_FRAME['axes']['y']} y, "
-        f"{EGO_FRAME['units']}); x {result['x_range']} m, y {result['y_range']} m; {result['samples']} samples",
+        f"{EGO_FRAME['units']}); x {result['x_range']} m, y {result['y_range']} m; {_samples_line(result)}",
         head,
         "-" * len(head),
     ]
@@ -151,11 +167,11 @@ def format_table(result: dict) -> str:
             + f"  {_fmt(ap['mean']):>6s}  {result['num_gt'][name]:6d}  {result['num_pred'][name]:6d}"
         )
     lines.append("-" * len(head))
-    lines.append(f"{'mAP':14s}" + " " * (10 * len(thr_keys)) + f"  {_fmt(result['mAP']):>6s}")
+    lines.append(f"{'mAP (fraction)':14s}" + " " * (10 * len(thr_keys)) + f"  {_fmt(result['mAP']):>6s}")
     if result["classes_without_gt"]:
         lines.append(f"note: no GT for {', '.join(result['classes_without_gt'])}: AP n/a, mAP averages the others")
     for band, v in result["bands"].items():
-        lines.append(f"band |x| {band} m: mAP {_fmt(v).strip()}")
+        lines.append(f"band |x| {band} m: mAP {_fmt(v).strip()} (fraction)")
     return "\n".join(lines)
 
 
@@ -168,7 +184,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--data", required=True, help="dataset folder with manifest.jsonl (GT vectors)")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="run this checkpoint (.safetensors) over the dataset (needs torch)")
-    src.add_argument("--predictions", help="JSONL predictions: elements lines or the service's FeatureCollections")
+    src.add_argument(
+        "--predictions",
+        help="predictions: a label folder written by `scalablemap label` (either engine, ego or WGS 84), a JSONL "
+        "file (elements lines or the service's FeatureCollections) or GeoJSON documents concatenated in one file",
+    )
+    parser.add_argument(
+        "--allow-missing",
+        action="store_true",
+        help="--predictions: score only the samples that have a prediction (default: a missing one is an error)",
+    )
     parser.add_argument("--json", dest="json_out", help="write the metrics as JSON to this file")
     parser.add_argument(
         "--range",
@@ -181,35 +206,77 @@ def add_arguments(parser) -> None:
     parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
 
 
+def _check_args(args) -> Path:
+    """Validate paths and options before any work (EvalError names the option); returns the dataset folder."""
+    root = Path(args.data)
+    if not root.is_dir():
+        raise EvalError(f"--data {root}: no such folder (expected a dataset folder with manifest.jsonl)")
+    if getattr(args, "range", None):
+        parse_range(args.range)
+    if args.checkpoint:
+        if not Path(args.checkpoint).is_file():
+            raise EvalError(f"--checkpoint {args.checkpoint}: no such checkpoint file")
+        if args.batch_size < 1:
+            raise EvalError(f"--batch-size must be at least 1, got {args.batch_size}")
+    else:
+        if not Path(args.predictions).exists():
+            raise EvalError(f"--predictions {args.predictions}: no such file or label folder")
+        for flag in ("save_predictions", "score_threshold"):
+            if getattr(args, flag, None) is not None:
+                raise EvalError(f"--{flag.replace('_', '-')} needs --checkpoint")
+    for flag in ("json_out", "save_predictions"):
+        target = getattr(args, flag, None)
+        if target is not None and not Path(target).resolve().parent.is_dir():
+            name = "--json" if flag == "json_out" else "--save-predictions"
+            raise EvalError(f"{name} {target}: its folder does not exist")
+    return root
+
+
+def _given_predictions(args, gts: dict, root: Path) -> tuple[dict, dict, int]:
+    """(predictions, the GT they are scored against, samples left out) for --predictions."""
+    from scalablemap.evaluation.predictions import read_predictions
+
+    preds = read_predictions(args.predictions)
+    manifest = root / "manifest.jsonl"
+    unknown = [sid for sid in preds if sid not in gts]
+    if unknown:
+        raise EvalError(
+            f"--predictions {args.predictions}: {len(unknown)} sample id(s) not in {manifest}, e.g. {unknown[0]!r}"
+        )
+    missing = [sid for sid in gts if sid not in preds]
+    if missing and (not getattr(args, "allow_missing", False) or len(missing) == len(gts)):
+        raise EvalError(
+            f"--predictions {args.predictions}: {len(missing)} of the {len(gts)} samples of {manifest} have no "
+            f"prediction (e.g. {missing[0]!r}; {len(preds)} have one); label them, or pass --allow-missing to "
+            "score only the samples that have one" + (" (here: none)" if len(missing) == len(gts) else "")
+        )
+    if missing:
+        sys.stderr.write(
+            f"scalablemap eval: warning: {len(missing)} of {len(gts)} samples have no prediction and are left out "
+            f"(--allow-missing); scoring the other {len(gts) - len(missing)}\n"
+        )
+    return preds, {sid: g for sid, g in gts.items() if sid in preds}, len(missing)
+
+
 def run(args) -> dict:
     """Evaluate as the command does and return the metrics dict (raises EvalError / ValueError)."""
     from scalablemap.evaluation.chamfer import evaluate
-    from scalablemap.evaluation.predictions import read_predictions, write_predictions
+    from scalablemap.evaluation.predictions import write_predictions
 
-    root = Path(args.data)
-    if not root.is_dir():
-        raise EvalError(f"--data: {root} is not a folder")
+    root = _check_args(args)
     gts = load_ground_truth(root)
-    cfg = None
+    cfg, left_out = None, 0
     if args.checkpoint:
-        if args.batch_size < 1:
-            raise EvalError("--batch-size must be >= 1")
         cfg, preds = predict_with_checkpoint(root, args.checkpoint, args.device, args.batch_size, args.score_threshold)
         if args.save_predictions:
             write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
     else:
-        if args.save_predictions:
-            raise EvalError("--save-predictions needs --checkpoint")
-        preds = read_predictions(args.predictions)
-        unknown = [sid for sid in preds if sid not in gts]
-        if unknown:
-            raise EvalError(
-                f"{args.predictions}: {len(unknown)} sample id(s) not in {root / 'manifest.jsonl'}, e.g. {unknown[0]!r}"
-            )
+        preds, gts, left_out = _given_predictions(args, gts, root)
     x_range, y_range, source = resolve_range(args, root, cfg)
     result = evaluate(gts, preds, x_range=x_range, y_range=y_range)
     result["range_source"] = source
-    result["samples_without_predictions"] = sum(1 for sid in gts if sid not in preds)
+    result["samples_without_predictions"] = left_out
+    result["scores"] = "fractions in [0, 1]"
     result["frame"] = EGO_FRAME
     return result
 
@@ -217,7 +284,7 @@ def run(args) -> dict:
 def main(args) -> int:
     try:
         result = run(args)
-    except (EvalError, ValueError, FileNotFoundError) as e:
+    except (EvalError, ValueError, OSError) as e:
         sys.stderr.write(f"scalablemap eval: {e}\n")
         return 2
     sys.stdout.write(format_table(result) + "\n")

@@ -1,6 +1,9 @@
-"""Reading and writing prediction files (JSONL, one sample per line), numpy only.
+"""Reading and writing predictions (JSONL files, concatenated GeoJSON documents, label folders), numpy only.
 
-Each non-blank line is one JSON object, in either form:
+A prediction file holds one JSON object per sample: one per line (JSONL), or documents simply written one after
+another (`cat labels/*.geojson > all.geojson`; the labeler's files end without a newline). A label folder
+written by `scalablemap label` (either engine, ego or WGS 84 files) is read through `scalablemap.labelfolder`.
+Each object is in either form:
 
 1. elements form (what `scalablemap eval --save-predictions` writes):
    `{"sample_id": "...", "elements": [{"category", "score", "points": [[x, y], ...], "closed"}]}`;
@@ -70,16 +73,12 @@ def _parse_features(obj: dict) -> list[dict]:
     ]
 
 
-def parse_prediction_line(text: str, path="<string>", line_no: int = 1) -> tuple[str, list[dict]]:
-    """One JSONL line -> (sample_id, elements as dicts {category, score, points (list), closed})."""
+def parse_prediction_object(obj: Any, path="<string>", line_no: int = 1) -> tuple[str, list[dict]]:
+    """One parsed JSON document -> (sample_id, elements as dicts {category, score, points (list), closed})."""
 
     def fail(field: str, message: str):
         raise PredictionFileError(path, line_no, field, message)
 
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as e:
-        fail("", f"invalid JSON ({e.msg} at column {e.colno})")
     if not isinstance(obj, dict):
         fail("", "expected a JSON object")
     sid = obj.get("sample_id")
@@ -96,20 +95,71 @@ def parse_prediction_line(text: str, path="<string>", line_no: int = 1) -> tuple
     raise AssertionError  # unreachable: fail raises
 
 
+def parse_prediction_line(text: str, path="<string>", line_no: int = 1) -> tuple[str, list[dict]]:
+    """One JSONL line -> (sample_id, elements as dicts {category, score, points (list), closed})."""
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise PredictionFileError(path, line_no, "", f"invalid JSON ({e.msg} at column {e.colno})") from None
+    return parse_prediction_object(obj, path, line_no)
+
+
+def iter_documents(text: str, path="<string>"):
+    """(line number, parsed object) for every JSON document in `text`: JSONL, or documents written one after
+    another with or without whitespace between them (`cat labels/*.geojson`: the labeler's files end without a
+    newline). Invalid JSON raises PredictionFileError naming the line."""
+    decoder = json.JSONDecoder()
+    pos, n, line_no, counted = 0, len(text), 1, 0
+    while True:
+        while pos < n and text[pos] in " \t\r\n":
+            pos += 1
+        if pos >= n:
+            return
+        line_no, counted = line_no + text.count("\n", counted, pos), pos  # counted once: linear in the text
+        try:
+            obj, pos = decoder.raw_decode(text, pos)
+        except json.JSONDecodeError as e:
+            col = e.pos - (text.rfind("\n", 0, e.pos) + 1) + 1
+            raise PredictionFileError(path, e.lineno, "", f"invalid JSON ({e.msg} at column {col})") from None
+        yield line_no, obj
+
+
+def _read_label_folder(folder: Path) -> list[tuple[str, list[dict], str]]:
+    """(sample_id, elements, where) per finished sample of a `scalablemap label` folder (either labeler, ego or
+    WGS 84 files), through the folder's one reader, `scalablemap.labelfolder`."""
+    from scalablemap.labelfolder import read_label_folder
+
+    out = []
+    for rec in read_label_folder(folder):
+        elements = [
+            {"category": e["category"], "score": e["score"], "points": e["points"], "closed": e["closed"]}
+            for e in rec.decoded().elements
+        ]
+        out.append((rec.sample_id, elements, str(rec.path)))
+    return out
+
+
 def read_predictions(path) -> dict[str, list[dict]]:
-    """Read a JSONL prediction file -> {sample_id: [element dicts]}; a repeated sample_id is an error."""
+    """Read predictions -> {sample_id: [element dicts]}; a repeated sample_id is an error.
+
+    `path` is a JSONL file (either form above), a file of GeoJSON documents written one after another, or a
+    label folder written by `scalablemap label` (either engine, ego-frame or WGS 84 files; WGS 84 ones are
+    converted back to ego metres with their own georeference and need the `[geo]` extra)."""
     path = Path(path)
     out: dict[str, list[dict]] = {}
-    first_line: dict[str, int] = {}
-    with path.open("r", encoding="utf-8") as fh:
-        for line_no, text in enumerate(fh, start=1):
-            if not text.strip():
-                continue
-            sid, elements = parse_prediction_line(text, path, line_no)
+    first: dict[str, str] = {}
+    if path.is_dir():
+        for sid, elements, where in _read_label_folder(path):
             if sid in out:
-                raise PredictionFileError(path, line_no, "sample_id", f"{sid!r} repeats line {first_line[sid]}")
-            out[sid] = elements
-            first_line[sid] = line_no
+                raise PredictionFileError(where, 1, "sample_id", f"{sid!r} repeats {first[sid]}")
+            out[sid], first[sid] = elements, where
+        return out
+    text = path.read_text(encoding="utf-8")
+    for line_no, obj in iter_documents(text, path):
+        sid, elements = parse_prediction_object(obj, path, line_no)
+        if sid in out:
+            raise PredictionFileError(path, line_no, "sample_id", f"{sid!r} repeats {first[sid]}")
+        out[sid], first[sid] = elements, f"line {line_no}"
     return out
 
 
@@ -141,4 +191,11 @@ def write_predictions(path, predictions: Iterable[tuple[str, Iterable[Any]]]) ->
     return n
 
 
-__all__ = ["PredictionFileError", "parse_prediction_line", "read_predictions", "write_predictions"]
+__all__ = [
+    "PredictionFileError",
+    "iter_documents",
+    "parse_prediction_line",
+    "parse_prediction_object",
+    "read_predictions",
+    "write_predictions",
+]
