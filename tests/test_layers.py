@@ -27,10 +27,11 @@ ALLOWED = {
     "evaluation": {"core", "model", "data", "evaluation"},
     "training": {"core", "model", "data", "training"},
     "fleet": {"core", "client", "model", "fleet"},
-    "bench": {"core", "model", "service", "client", "data", "bench"},
-    "cli": {"core", "model", "service", "client", "data", "evaluation", "training", "fleet", "bench", "cli"},
+    "maps": {"core", "evaluation", "maps"},
+    "bench": {"core", "model", "service", "client", "data", "maps", "bench"},
+    "cli": {"core", "model", "service", "client", "data", "evaluation", "training", "fleet", "maps", "bench", "cli"},
 }
-SUBLAYERS = ("service", "client", "model", "training", "evaluation", "data", "fleet", "bench", "cli")
+SUBLAYERS = ("service", "client", "model", "training", "evaluation", "data", "fleet", "maps", "bench", "cli")
 
 
 def layer_of(module: str) -> str | None:

@@ -59,6 +59,7 @@ class BuiltElement:
     score: float = 0.0
     support: float = 0.0
     frames: set = field(default_factory=set)  # indices of the frames that observed it
+    in_view: float = 0.0  # frames that had it in view (mean along a line)
 
 
 # --- lines ------------------------------------------------------------------------------------------------------
@@ -98,8 +99,16 @@ def tile_lines(grid: TileGrid, category: str, key: tuple[int, int], opt: BuildOp
 
 
 def lines_from_pieces(pieces: list[np.ndarray], opt: BuildOptions) -> list[np.ndarray]:
-    lines = extract.stitch(pieces)
+    lines = [_simplify(ln) for ln in extract.stitch(pieces)]
     return [ln for ln in lines if LineString(ln).length >= opt.min_length]
+
+
+def _simplify(line: np.ndarray, tol: float = 0.03) -> np.ndarray:
+    closed = np.array_equal(line[0], line[-1])
+    out = np.asarray(shapely.simplify(LineString(line), tol).coords, dtype=np.float64)
+    if closed and not np.array_equal(out[0], out[-1]):
+        out = np.concatenate([out, out[:1]])
+    return out
 
 
 def _cells(points: np.ndarray) -> np.ndarray:
@@ -126,7 +135,8 @@ def line_element(grid: TileGrid, category: str, line: np.ndarray) -> BuiltElemen
     ev = grid_values(grid, f"ev:{category}", c)
     closed = len(line) >= 4 and np.array_equal(line[0], line[-1])
     score = float(np.clip(ev / vw, 0.0, 1.0).mean())
-    return BuiltElement(category, line, closed, score, float(np.clip(obs / view, 0.0, 1.0).mean()))
+    support = float(np.clip(obs / view, 0.0, 1.0).mean())
+    return BuiltElement(category, line, closed, score, support, set(), float(view.mean()))
 
 
 # --- crossings --------------------------------------------------------------------------------------------------
@@ -210,7 +220,7 @@ def crossings(frames: Sequence[Frame], opt: BuildOptions) -> list[BuiltElement]:
             best[obs[i][0]] = max(best.get(obs[i][0], 0.0), obs[i][2])
         score = float(np.clip(sum(best.values()) / max(views_w, 1e-6), 0.0, 1.0))
         support = min(len(seen) / max(len(in_view), 1), 1.0)
-        out.append(BuiltElement("ped_crossing", ring, True, score, support, set(seen)))
+        out.append(BuiltElement("ped_crossing", ring, True, score, support, set(seen), float(len(in_view))))
     return out
 
 

@@ -49,6 +49,7 @@ class Frame:
     translation: np.ndarray  # (2,) ego origin in the map frame, metres
     yaw: float  # radians, ego x axis from the map's east axis, counter-clockwise
     elements: list[Element] = field(default_factory=list)
+    origin: dict | None = None  # a WGS 84 label's map origin ({"lat", "lon", ...}), else None
 
     def rotation(self) -> np.ndarray:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
@@ -139,7 +140,7 @@ def _record_frame(rec: LabelRecord, info: ManifestInfo | None, manifest: Path | 
     ]
     drive = info.drive_id if info is not None and info.drive_id else "drive"
     ts = info.timestamp if info is not None else None
-    return Frame(rec.sample_id, drive, ts, t, yaw, elements)
+    return Frame(rec.sample_id, drive, ts, t, yaw, elements, rec.origin)
 
 
 def load_frames(label_dirs: Sequence[Path | str], manifest: Path | str | None = None) -> list[Frame]:
