@@ -2,13 +2,16 @@
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `main(args) -> int`.
 Only the chosen subcommand's module is imported, so torch-free commands (`label`, `render`, eval of a
-prediction file) work with the base install.
+prediction file) work with the base install. Usage errors are one sentence on stderr with exit status 2
+(`CommandParser`); each command checks its paths and values before it starts work, with the same status.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
+import re
 import sys
 
 # name -> (module, one-line help, the extra it needs; None = the base install)
@@ -21,9 +24,28 @@ COMMANDS: dict[str, tuple[str, str, str | None]] = {
     "eval": ("scalablemap.evaluation.cli", "chamfer-distance AP (MapTR protocol)", None),
     "label": ("scalablemap.client.label", "label a manifest through one or more servers", None),
     "render": ("scalablemap.client.render_cli", "draw a prediction (BEV, cameras, ground truth) to PNG", None),
-    "map": ("scalablemap.maps.cli", "one map from many frames' labels: build, eval, diff (map frame + WGS 84)", "geo"),
     "bench": ("scalablemap.bench.cli", "benchmarks: model speed and HTTP serving", "model"),
 }
+
+
+class CommandParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one sentence on stderr (exit 2): the problem, naming the option,
+    the closest known option for a mistyped one, and where the help is. Sub-parsers inherit it."""
+
+    def error(self, message: str):
+        hint = self._closest(message)
+        self.exit(2, f"{self.prog}: error: {message}{hint} (see `{self.prog} --help`)\n")
+
+    def _closest(self, message: str) -> str:
+        if not message.startswith("unrecognized arguments:"):
+            return ""
+        known = sorted(set(re.findall(r"--[A-Za-z0-9][\w-]*", self.format_usage())))
+        words = [w.split("=", 1)[0] for w in message.split(":", 1)[1].split() if w.startswith("--")]
+        for word in words:
+            close = difflib.get_close_matches(word, known, n=1, cutoff=0.6)
+            if close:
+                return f"; did you mean {close[0]}?"
+        return ""
 
 
 def _missing(name: str, exc: ModuleNotFoundError, extra: str | None) -> int:
@@ -38,7 +60,7 @@ def _missing(name: str, exc: ModuleNotFoundError, extra: str | None) -> int:
 
 
 def _top_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="scalablemap",
         description="ScalableMap Serve. All coordinates: nuScenes ego frame (x forward, y left, z up, metres, "
         "origin at the rear axle on the ground).",
@@ -69,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
     module_name, help_text, extra = COMMANDS[name]
-    engine = argparse.ArgumentParser(prog=f"scalablemap {name}", add_help=False)
+    engine = CommandParser(prog=f"scalablemap {name}", add_help=False)
     engine.add_argument("--engine", choices=("http", "ray"), default="http")
     if name == "label" and engine.parse_known_args(rest)[0].engine == "ray":  # Ray Data: scalablemap.fleet
         module_name, extra = "scalablemap.fleet.cli", "ray"
@@ -77,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:  # an optional extra is missing
         return _missing(name, e, extra)
-    parser = argparse.ArgumentParser(prog=f"scalablemap {name}", description=help_text)
+    parser = CommandParser(prog=f"scalablemap {name}", description=help_text)
     if name == "label":
         parser.add_argument(
             "--engine",

@@ -5,7 +5,9 @@
     torchrun --nproc-per-node 2 -m scalablemap.cli train --preset nano ...      (data parallel, gloo on CPU)
 
 The config is the preset, then `--ablation` (a row of the paper's Table 3), then every `--set` in order, then
-the older shortcuts `--lr` / `--warmup`. Errors in them exit with status 2 and name the key.
+the older shortcuts `--lr` / `--warmup`. Errors in them exit with status 2 and name the key. The paths and
+numbers are checked before any work (`check_args`): a bad one exits 2 with a sentence naming the option, and no
+output folder is left behind.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -100,17 +103,84 @@ def resolve_config(args):
     return apply_overrides(cfg, extra)
 
 
+class TrainUsageError(ValueError):
+    """A bad path or option of `scalablemap train`; the message names the option."""
+
+
+def _check_numbers(args) -> None:
+    least = {"steps": 1, "batch_size": 1, "workers": 0, "ckpt_every": 1, "log_every": 1, "warmup": 0}
+    for name, low in least.items():
+        v = getattr(args, name)
+        if v is not None and v < low:
+            raise TrainUsageError(f"--{name.replace('_', '-')} must be at least {low}, got {v}")
+    if args.epochs is not None and not args.epochs > 0:
+        raise TrainUsageError(f"--epochs must be positive, got {args.epochs}")
+    if args.lr is not None and not args.lr > 0:
+        raise TrainUsageError(f"--lr must be positive, got {args.lr}")
+    if args.ema is not None and not 0 < args.ema < 1:
+        raise TrainUsageError(f"--ema is a decay between 0 and 1 (e.g. 0.999), got {args.ema}")
+
+
+def check_args(args) -> None:
+    """Validate the paths and options before any work (no output folder is made for a bad command line)."""
+    from scalablemap.formats.manifest import MANIFEST_NAME, ManifestError, read_manifest
+
+    _check_numbers(args)
+    data = Path(args.data)
+    if not data.is_dir():
+        raise TrainUsageError(f"--data {data}: no such folder (expected a dataset folder with {MANIFEST_NAME})")
+    try:
+        samples = [s for _, s in read_manifest(data / MANIFEST_NAME)]  # a bad line or a repeated id, named
+    except ManifestError as e:
+        raise TrainUsageError(f"--data {data}: {e}") from None
+    if not samples:
+        raise TrainUsageError(f"--data {data}: {MANIFEST_NAME} has no samples")
+    unlabelled = [s.sample_id for s in samples if s.vectors is None]
+    if unlabelled:
+        raise TrainUsageError(f"--data {data}: {len(unlabelled)} samples have no GT vectors, e.g. {unlabelled[0]!r}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise TrainUsageError(f"--out {out} is a file, not a folder")
+    for flag, value in (("--init", args.init), ("--backbone-weights", args.backbone_weights)):
+        if value is not None and not Path(value).is_file():
+            raise TrainUsageError(f"{flag} {value}: no such file")
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise TrainUsageError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:N)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TrainUsageError(f"--device {device}: this machine has no CUDA device (use --device cpu)")
+
+
 def main(args) -> int:
+    out_existed = Path(args.out).exists()
+    try:
+        cfg = resolve_config(args)
+        check_args(args)
+        _check_device(args.device)
+        result = _run(args, cfg)
+    except ValueError as e:  # usage errors, a bad manifest or checkpoint, a run that cannot resume
+        print(f"scalablemap train: {e}", file=sys.stderr)
+        out = Path(args.out)
+        if not out_existed and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # leave no empty output folder behind
+        return 2
+    if result.get("processes", 1) == 1 or _rank() == 0:
+        print(json.dumps(result))
+    return 0
+
+
+def _run(args, cfg) -> dict:
     import torch
 
     from scalablemap.model.backbone import BackboneWeightsError
     from scalablemap.training.loop import TrainOptions, train
 
-    try:
-        cfg = resolve_config(args)
-    except ValueError as e:
-        print(f"scalablemap train: {e}", file=sys.stderr)
-        return 2
     if args.device == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
     opts = TrainOptions(
@@ -134,13 +204,9 @@ def main(args) -> int:
         backbone_weights=args.backbone_weights,
     )
     try:
-        result = train(cfg, opts)
+        return train(cfg, opts)
     except BackboneWeightsError as e:
-        print(f"scalablemap train: --backbone-weights {e}", file=sys.stderr)
-        return 2
-    if result.get("processes", 1) == 1 or _rank() == 0:
-        print(json.dumps(result))
-    return 0
+        raise TrainUsageError(f"--backbone-weights {e}") from None
 
 
 def _rank() -> int:
