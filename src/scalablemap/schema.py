@@ -251,6 +251,8 @@ class ManifestSample(BaseModel):
     vectors: list[VectorElement] | None = None
     drivable_mask: str | None = None
     meta: dict | None = None
+    timestamp: int | None = Field(default=None, ge=0)  # microseconds (drives of `synth --town`)
+    drive_id: str | None = Field(default=None, min_length=1, max_length=128)
 
     @model_validator(mode="after")
     def _cameras_match(self):

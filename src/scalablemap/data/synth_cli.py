@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "it, synth only writes a new dataset or extends the one there (same seed and settings, --start at or "
         "after its next index)",
     )
+    from scalablemap.data.town_cli import add_town_arguments
+
+    add_town_arguments(p)
 
 
 def preview_image(images, cameras, vectors, x_range, y_range, drivable=None, tile_w: int = 480) -> Image.Image:
@@ -235,6 +238,10 @@ def generate(
 
 
 def main(args) -> int:
+    if getattr(args, "town", None) is not None:
+        from scalablemap.data.town_cli import main_town
+
+        return main_town(args)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from scalablemap.data.synth_target import TargetError
 
