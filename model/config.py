@@ -170,6 +170,18 @@ class ModelConfig:
         h -= self.crop_top
         return (-(-h // m) * m, -(-w // m) * m)
 
+    def input_description(self) -> dict:
+        """How a camera image becomes the network's input, as `scalablemap info` and `GET /v1/model` both state
+        it: resized to `input_size` (what a client downscales to), `crop_top` rows dropped at the top, then
+        zero-padded at the bottom/right to `padded_size`, the tensor the backbone sees. Sizes are {height, width}
+        pixels."""
+        (h, w), (ph, pw) = self.image_size, self.padded_size
+        return {
+            "input_size": {"height": h, "width": w},
+            "crop_top": self.crop_top,
+            "padded_size": {"height": ph, "width": pw},
+        }
+
     @property
     def stride(self) -> int:
         return 32 if self.backbone_out_stage == 4 else 16

@@ -253,8 +253,7 @@ class Predictor:
             "x_range": list(cfg.x_range),
             "y_range": list(cfg.y_range),
             "bev_size": list(cfg.bev_size),
-            "input_size": {"height": cfg.image_size[0], "width": cfg.image_size[1]},
-            "padded_size": {"height": cfg.padded_size[0], "width": cfg.padded_size[1]},
+            **cfg.input_description(),  # input_size, crop_top, padded_size: as `scalablemap info` says it
             "vertex_schedule": list(cfg.effective_schedule),
             "num_points": cfg.num_points,
             "num_instances": cfg.num_instances,

@@ -55,8 +55,7 @@ def summarize(cfg: ModelConfig) -> dict:
         "x_range": list(cfg.x_range),
         "y_range": list(cfg.y_range),
         "z_range": list(cfg.z_range),
-        "input_size": list(cfg.padded_size),
-        "image_size": list(cfg.image_size),
+        **cfg.input_description(),  # input_size, crop_top, padded_size: as GET /v1/model says it
         "feature_size": list(cfg.feat_size),
         "backbone": cfg.backbone,
         "embed_dims": cfg.embed_dims,
@@ -86,6 +85,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+def _hw(size: dict) -> str:
+    return f"{size['height']} x {size['width']} (height x width)"
+
+
 def _table(info: dict) -> str:
     rows = [
         ("preset", info["preset"]),
@@ -99,7 +102,9 @@ def _table(info: dict) -> str:
         ("bev_shape [H, W]", info["bev_shape"]),
         ("x_range (m, forward)", info["x_range"]),
         ("y_range (m, left)", info["y_range"]),
-        ("input_size [H, W] (padded)", info["input_size"]),
+        ("input_size (each camera resized to)", _hw(info["input_size"])),
+        ("crop_top (rows dropped at the top)", info["crop_top"]),
+        ("padded_size (the network's input)", _hw(info["padded_size"])),
         ("feature_size [H, W]", info["feature_size"]),
         ("backbone", info["backbone"]),
         ("vertex_schedule", info["vertex_schedule"]),

@@ -70,6 +70,21 @@ def settings_from_args(args: argparse.Namespace):
     return Settings(**overrides)
 
 
+def startup_problem(settings) -> str | None:
+    """A sentence naming what makes the model load fail before the server starts (a --checkpoint that is not a
+    file, --device cuda on a machine without CUDA), or None. The model load states any other reason itself."""
+    path = settings.checkpoint
+    if path is not None and not path.is_file():
+        what = "is a folder" if path.is_dir() else "does not exist"
+        return f"--checkpoint {path} {what} (or SCALABLEMAP_CHECKPOINT); give a .safetensors file"
+    if settings.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            return f"--device {settings.device}: CUDA is not available on this machine; use --device cpu or auto"
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
     from scalablemap._extras import EXTRAS, require
 
@@ -91,10 +106,14 @@ def main(args: argparse.Namespace) -> int:
             msg = err["msg"].removeprefix("Value error, ")
             print(f"scalablemap serve: invalid setting {loc}: {msg}" if loc else f"scalablemap serve: {msg}")
         return 2
+    problem = startup_problem(settings)
+    if problem:
+        print(f"scalablemap serve: {problem}")
+        return 2
     setup_logging(settings.log_level, settings.log_json)
     from .server import serve
 
     return serve(settings)
 
 
-__all__ = ["add_arguments", "main", "settings_from_args"]
+__all__ = ["add_arguments", "main", "settings_from_args", "startup_problem"]

@@ -120,7 +120,9 @@ class ModelInfo(BaseModel):
     camera_order: list[str]
     x_range: list[float] = Field(min_length=2, max_length=2)
     y_range: list[float] = Field(min_length=2, max_length=2)
-    input_size: Size | None = None
+    input_size: Size | None = Field(None, description="each camera is resized to this (a client downscales to it)")
+    crop_top: int | None = Field(None, ge=0, description="rows of the resized image dropped at the top")
+    padded_size: Size | None = Field(None, description="the network's input: the cropped image zero-padded")
     config_sha256: str | None = None
     frame: dict[str, Any]
     service: ServiceInfo

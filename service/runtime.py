@@ -247,10 +247,17 @@ class Runtime:
                 },
             )
         except Exception as e:  # the process keeps answering probes; the runner exits
-            self.state, self.reason = "failed", f"model load failed: {e}"
-            log.exception("model load failed")
-            if self.fatal_callback is not None:
-                self.fatal_callback()
+            self._load_failed(e)
+
+    def _load_failed(self, e: Exception) -> None:
+        """The reason first, in words (`model load failed: checkpoint not found: ...`); a traceback only for an
+        error that is not one of the loader's worded ones (a missing file, no CUDA, a bad config, a missing
+        extra, a factory that returns no predictor)."""
+        self.state, self.reason = "failed", f"model load failed: {e}"
+        worded = isinstance(e, (OSError, ValueError, RuntimeError, TypeError, ImportError))
+        log.error(self.reason, exc_info=None if worded else e, extra={"error": type(e).__name__})
+        if self.fatal_callback is not None:
+            self.fatal_callback()
 
     def _compute_memory_bound(self, predictor: Predictor) -> None:
         from .parsing import Limits

@@ -111,7 +111,7 @@ class FakePredictor:
             "camera_order": list(cfg.cameras),
             "x_range": list(cfg.x_range),
             "y_range": list(cfg.y_range),
-            "input_size": {"height": cfg.image_size[0], "width": cfg.image_size[1]},
+            **cfg.input_description(),
             "vertex_schedule": list(cfg.effective_schedule),
         }
 

@@ -148,7 +148,9 @@ def test_info_paper_json(capsys):
     assert info["vertex_schedule"] == [3, 5, 9, 17, 17, 17]
     assert info["num_instances"] == 50
     assert info["x_range"] == [-60, 60] and info["y_range"] == [-15, 15]
-    assert info["input_size"] == [480, 800]
+    cfg = get_preset("paper-r50-long")
+    assert info["input_size"] == {"height": cfg.image_size[0], "width": cfg.image_size[1]}
+    assert info["padded_size"] == {"height": 480, "width": 800} and info["crop_top"] == cfg.crop_top
     assert info["classes"] == ["divider", "ped_crossing", "boundary"]
     assert info["components"]["instance_global_linear"] == 7500 * 20000 + 20000
 
