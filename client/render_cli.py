@@ -73,14 +73,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, metavar="FILE.png")
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    """The paths and values, before any work (RenderUsageError names the option)."""
+    if not args.prediction.is_file():
+        raise RenderUsageError(f"--prediction {args.prediction}: no such file")
+    if args.size is not None and not 16 <= args.size <= 8192:
+        raise RenderUsageError(f"--size is the BEV height in pixels, 16 to 8192, got {args.size}")
+    if not 0.0 <= args.score_threshold <= 1.0:
+        raise RenderUsageError(f"--score-threshold must be between 0 and 1, got {args.score_threshold}")
+    if args.out.is_dir():
+        raise RenderUsageError(f"--out {args.out} is a folder; give the PNG file to write")
+
+
 def main(args: argparse.Namespace) -> int:
     from scalablemap.render import render_figure
 
     try:
+        _check_args(args)
         try:
             pred = MapPrediction.from_file(args.prediction)
         except ValueError as e:
-            raise RenderUsageError(str(e)) from None
+            raise RenderUsageError(f"--prediction {e}") from None
         sample = images = calibration = gt = None
         if args.sample is not None:
             sid = args.sample_id

@@ -342,10 +342,38 @@ def add_arguments(p) -> None:
         "--range", choices=sorted(RANGES), default="long", help="GT range: long (x +-60 m) or regular (+-30 m)"
     )
     p.add_argument("--skip-empty", action="store_true", help="drop samples without any GT element")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the manifest and masks of a dataset already in --out"
+    )
+
+
+def check_args(args) -> str | None:
+    """The first problem with the paths of a `convert-nuscenes` command line (naming the option), or None."""
+    root = Path(args.dataroot)
+    if not root.is_dir():
+        return f"--dataroot {root}: no such folder (expected the nuScenes root holding {args.version}/ and maps/)"
+    if not (root / args.version).is_dir():
+        found = sorted(p.name for p in root.glob("v1.0-*") if p.is_dir())
+        have = f"it holds {', '.join(found)}" if found else "it holds no v1.0-* folder"
+        return f"--dataroot {root}: no {args.version}/ tables folder ({have}); check --dataroot and --version"
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file, not a folder"
+    if (out / "manifest.jsonl").is_file() and not args.overwrite:
+        return f"--out {out} already holds a dataset (manifest.jsonl); write to a new folder or pass --overwrite"
+    return None
 
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    problem = check_args(args)
+    if problem is not None:
+        log.error("convert-nuscenes: %s", problem)
+        return 2
+    if args.overwrite:
+        from scalablemap.data.synth_target import clear_dataset
+
+        clear_dataset(args.out)  # the old dataset's manifest and masks: none is left behind
     try:
         n = convert(args.dataroot, args.version, args.split, args.out, args.range, skip_empty=args.skip_empty)
     except (NuScenesFormatError, RuntimeError, ValueError) as e:

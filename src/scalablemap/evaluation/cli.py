@@ -206,6 +206,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
 
 
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise EvalError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:N)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise EvalError(f"--device {device}: this machine has no CUDA device (use --device cpu)")
+
+
 def _check_args(args) -> Path:
     """Validate paths and options before any work (EvalError names the option); returns the dataset folder."""
     root = Path(args.data)
@@ -218,6 +229,8 @@ def _check_args(args) -> Path:
             raise EvalError(f"--checkpoint {args.checkpoint}: no such checkpoint file")
         if args.batch_size < 1:
             raise EvalError(f"--batch-size must be at least 1, got {args.batch_size}")
+        if args.device != "cpu":
+            _check_device(args.device)
     else:
         if not Path(args.predictions).exists():
             raise EvalError(f"--predictions {args.predictions}: no such file or label folder")
