@@ -44,6 +44,7 @@ class TownError(ValueError):
 
     def __init__(self, option: str, message: str):
         self.option = option
+        self.message = message
         super().__init__(f"{option}: {message}")
 
 
@@ -304,6 +305,11 @@ def draw_plan(seed: int, size=TOWN_SIZE) -> Plan:
              "crossing_style": str(rng.choice(["zebra", "zebra", "zebra", "ladder"]))}  # fmt: skip
     plan = Plan(int(seed), size, nodes, (nx, ny), streets, float(rng.uniform(6.0, 10.0)), [], [], style)
     _fix_zones_and_slots(plan, rng)
+    for st in streets:  # some lane dividers are worn off (an edited town may repaint them)
+        for mi, m in enumerate(st.road.markings):
+            for k, _, _ in divider_pieces(st):
+                if st.b is not None and m.kind == "lane_divider" and rng.random() < 0.08:
+                    st.removed.add(f"divider-e{st.sid:03d}-m{mi}-p{k}")
     plan.boxes = _place_boxes(plan, rng)
     return plan
 
@@ -593,7 +599,7 @@ def realise(plan: Plan) -> Town:
     from scalablemap.data.synth_render import _zebra
 
     zebras = [_zebra(p, t, plan.style["crossing_style"], bar, gap) for _, p, t in crossings]
-    kept = area.buffer(plan.style["sidewalk_width"] + 0.5, quad_segs=2)
+    kept = area.buffer(plan.style["sidewalk_width"] + 0.3, quad_segs=2)
     shapely.prepare(kept)
     hit = shapely.intersects(kept, shapely.polygons([b.footprint() for b in plan.boxes]))
     boxes = [b for b, h in zip(plan.boxes, hit) if b.height < 4.0 or not h]

@@ -46,7 +46,7 @@ def _origin(text: str) -> tuple[float, float]:
     try:
         return parse_origin(text)
     except GeoError as e:
-        raise argparse.ArgumentTypeError(f"--origin: {e.message}") from None
+        raise argparse.ArgumentTypeError(e.message) from None
 
 
 def _pose_noise(text: str) -> tuple[float, float]:
@@ -54,9 +54,9 @@ def _pose_noise(text: str) -> tuple[float, float]:
     try:
         m, d = (float(p) for p in parts)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--pose-noise must be METRES,DEGREES (e.g. 0.5,0.5), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected METRES,DEGREES (e.g. 0.5,0.5), got {text!r}") from None
     if not (math.isfinite(m) and math.isfinite(d) and 0 <= m <= 50 and 0 <= d <= 30):
-        raise argparse.ArgumentTypeError(f"--pose-noise {text!r}: metres must be in [0, 50] and degrees in [0, 30]")
+        raise argparse.ArgumentTypeError(f"{text!r}: metres must be in [0, 50] and degrees in [0, 30]")
     return m, d
 
 
@@ -64,7 +64,7 @@ def _town_size(text: str) -> tuple[float, float]:
     try:
         return parse_town_size(text)
     except TownError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+        raise argparse.ArgumentTypeError(e.message) from None
 
 
 def _seed(option: str):
@@ -72,9 +72,9 @@ def _seed(option: str):
         try:
             v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{option} must be a whole number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
         if not 0 <= v < 2**63:
-            raise argparse.ArgumentTypeError(f"{option} must be in [0, 2**63), got {v}")
+            raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**63), got {v}")
         return v
 
     return parse
