@@ -8,6 +8,7 @@ checkpoint (or, until it exists, an untrained random init, logged as a WARNING) 
 from __future__ import annotations
 
 import argparse
+import sys
 
 # flag -> Settings field
 _FLAGS = {
@@ -92,7 +93,7 @@ def main(args: argparse.Namespace) -> int:
     require(*EXTRAS["serve"], extra="serve", what="scalablemap serve")
     refused = getattr(args, "refused_key_flag", None)
     if refused:
-        print(_REFUSED_KEY_MESSAGE.format(flag=refused))
+        print(_REFUSED_KEY_MESSAGE.format(flag=refused), file=sys.stderr)
         return 2
     from pydantic import ValidationError
 
@@ -103,12 +104,14 @@ def main(args: argparse.Namespace) -> int:
     except ValidationError as e:
         for err in e.errors():
             loc = ".".join(str(p) for p in err["loc"])
+            loc = _FLAGS[loc][0] if loc in _FLAGS else loc  # the option's name, e.g. --port
             msg = err["msg"].removeprefix("Value error, ")
-            print(f"scalablemap serve: invalid setting {loc}: {msg}" if loc else f"scalablemap serve: {msg}")
+            line = f"scalablemap serve: invalid setting {loc}: {msg}" if loc else f"scalablemap serve: {msg}"
+            print(line, file=sys.stderr)
         return 2
     problem = startup_problem(settings)
     if problem:
-        print(f"scalablemap serve: {problem}")
+        print(f"scalablemap serve: {problem}", file=sys.stderr)
         return 2
     setup_logging(settings.log_level, settings.log_json)
     from .server import serve

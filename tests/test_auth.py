@@ -214,14 +214,14 @@ def test_keys_on_argv_are_refused(argv, capsys):
     args = _parse(argv)
     assert "sekret" not in repr(vars(args))  # the value is not kept
     assert cli.main(args) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "not accepted" in out and "SCALABLEMAP_API_KEYS" in out and "--api-keys-file" in out
 
 
 def test_keys_file_flag(tmp_path, capsys):
     missing = tmp_path / "nope.keys"
     assert cli.main(_parse(["--api-keys-file", str(missing)])) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert str(missing) in out and "cannot read" in out
     f = tmp_path / "k"
     f.write_text("flag-key-0001\n")
