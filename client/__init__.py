@@ -14,7 +14,14 @@ Modules are private and re-exported here; `scalablemap.client.render` (pictures)
 """
 
 from scalablemap.client._async import AsyncMapClient
-from scalablemap.client._base import NOT_GIVEN, BaseMapClient, encode_image
+from scalablemap.client._base import (
+    NOT_GIVEN,
+    BaseMapClient,
+    downscale_image,
+    encode_image,
+    read_image_file,
+    scaled_calibration,
+)
 from scalablemap.client._client import MapClient
 from scalablemap.client._errors import (
     APIConnectionError,
@@ -67,6 +74,9 @@ __all__ = [
     "UnsupportedMediaTypeError",
     "calibration_from_manifest",
     "calibration_from_nuscenes",
+    "downscale_image",
     "encode_image",
+    "read_image_file",
     "resize_calibration",
+    "scaled_calibration",
 ]

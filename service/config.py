@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from scalablemap.imaging import DEFAULT_MAX_IMAGE_BYTES, DEFAULT_MAX_IMAGE_PIXELS, DEFAULT_MAX_IMAGE_SIDE
+
 
 def _key_problem(key: str) -> str | None:
     """Why `key` cannot be a bearer key (None when it can): at least 8 visible ASCII characters, no whitespace.
@@ -86,10 +88,11 @@ class Settings(BaseSettings):
 
     # --- request limits ---
     max_body_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)  # Triton's default, 64 MiB
-    max_image_bytes: int = Field(default=16 * 1024 * 1024, ge=1024)  # per image part
+    # The per-image limits start from scalablemap.imaging's defaults (ImageLimits, shared with the Ray engine).
+    max_image_bytes: int = Field(default=DEFAULT_MAX_IMAGE_BYTES, ge=1024)  # per image part
     max_calibration_bytes: int = Field(default=256 * 1024, ge=256)
-    max_image_pixels: int = Field(default=40_000_000, ge=1)  # W * H read from the header, before decoding
-    max_image_side: int = Field(default=8192, ge=16)
+    max_image_pixels: int = Field(default=DEFAULT_MAX_IMAGE_PIXELS, ge=1)  # W * H read from the header, before decoding
+    max_image_side: int = Field(default=DEFAULT_MAX_IMAGE_SIDE, ge=16)
     # multipart parts read per request: 6 cameras + calibration + a few extras (reported by name); beyond: 413
     max_parts: int = Field(default=16, ge=7, le=1024)
     max_request_timeout_ms: int = Field(default=600_000, ge=1)

@@ -19,59 +19,45 @@
 
 from __future__ import annotations
 
-import io
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 
-import numpy as np
 import orjson
-from PIL import Image, UnidentifiedImageError
 from pydantic import ValidationError
 from python_multipart.multipart import MultipartParseError, MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect
 
 from scalablemap.geometry import CAMERA_ORDER
-from scalablemap.imaging import draft_reduced
+from scalablemap.imaging import DecodedImage, ImageLimits, ImageRefused
+from scalablemap.imaging import decode_image as decode_within_limits
 from scalablemap.schema import Calibration, image_size_errors
 
 from .errors import ProblemError, field_error, pydantic_errors
 
 CALIBRATION_PART = "calibration"
-FULL_DECODE_FACTOR = 64  # default full-size decode cap: 64 x the model input's pixels (8x per side)
 _CAMERAS = frozenset(CAMERA_ORDER)
 
 
 @dataclass(frozen=True)
-class Limits:
+class Limits(ImageLimits):
+    """The request's limits: the per-image ones of `scalablemap.imaging.ImageLimits` (shared with the Ray
+    engine), plus the body, the calibration part and the number of parts."""
+
     max_body_bytes: int = 64 * 1024 * 1024
-    max_image_bytes: int = 16 * 1024 * 1024
     max_calibration_bytes: int = 256 * 1024
-    max_image_pixels: int = 40_000_000
-    max_image_side: int = 8192
     max_parts: int = 16  # the six cameras and the calibration, plus a few tolerated (and reported) extras
-    max_decode_pixels: int | None = None  # full-size decodes (PNG, progressive JPEG); None = 64 x the model input
 
     @classmethod
     def from_settings(cls, s) -> Limits:
         return cls(
-            s.max_body_bytes,
-            s.max_image_bytes,
-            s.max_calibration_bytes,
-            s.max_image_pixels,
-            s.max_image_side,
-            max_parts=s.max_parts,
+            max_image_bytes=s.max_image_bytes,
+            max_image_pixels=s.max_image_pixels,
+            max_image_side=s.max_image_side,
             max_decode_pixels=s.max_decode_pixels,
+            max_body_bytes=s.max_body_bytes,
+            max_calibration_bytes=s.max_calibration_bytes,
+            max_parts=s.max_parts,
         )
-
-    def decode_pixel_cap(self, target_hw: tuple[int, int] | None) -> int:
-        """Most pixels one image may be decoded at full size (PNG, progressive JPEG) for a network input of
-        `target_hw` (H, W): `max_decode_pixels`, or by default 64 x the input (an image 8x the input per side,
-        what a baseline JPEG is reduced from at 1/8 scale), never above max_image_pixels."""
-        if self.max_decode_pixels is not None:
-            return min(self.max_decode_pixels, self.max_image_pixels)
-        if target_hw is None:
-            return self.max_image_pixels
-        return min(FULL_DECODE_FACTOR * int(target_hw[0]) * int(target_hw[1]), self.max_image_pixels)
 
 
 class ClientGone(Exception):
@@ -164,6 +150,133 @@ def check_content_length(headers: Mapping[str, str], limits: Limits) -> int | No
     return n
 
 
+class _PartCollector:
+    """The multipart parser's callbacks for one request: which parts arrived, their bytes (kept parts only) and
+    the errors found; a size error is kept to be raised by the reading loop, too many parts raise at once."""
+
+    def __init__(self, limits: Limits, on_image: Callable[[str, bytes], None] | None):
+        self.limits = limits
+        self.on_image = on_image
+        self.errors: list[dict] = []
+        self.parts: dict[str, bytes] = {}
+        self.seen: set[str] = set()
+        self.cur = _Part()
+        self.hdr_field = bytearray()
+        self.hdr_value = bytearray()
+        self.hdrs: dict[bytes, bytes] = {}
+        self.size_error: list[ProblemError] = []
+        self.n_parts = 0
+
+    def callbacks(self) -> dict:
+        return {
+            "on_part_begin": self.on_part_begin,
+            "on_part_data": self.on_part_data,
+            "on_part_end": self.on_part_end,
+            "on_header_field": lambda data, start, end: self.hdr_field.extend(data[start:end]),
+            "on_header_value": lambda data, start, end: self.hdr_value.extend(data[start:end]),
+            "on_header_end": self.on_header_end,
+            "on_headers_finished": self.on_headers_finished,
+        }
+
+    def on_part_begin(self) -> None:
+        self.n_parts += 1
+        if self.n_parts > self.limits.max_parts:  # raised through the parser: the rest of the body is never parsed
+            raise _too_many_parts(self.limits.max_parts)
+        self.cur = _Part()
+        self.hdrs.clear()
+
+    def on_header_end(self) -> None:
+        self.hdrs[bytes(self.hdr_field).lower()] = bytes(self.hdr_value)
+        self.hdr_field.clear()
+        self.hdr_value.clear()
+
+    def on_headers_finished(self) -> None:
+        disp = self.hdrs.get(b"content-disposition")
+        name = None
+        if disp is not None:
+            kind, opts = parse_options_header(disp)
+            if kind.lower() == b"form-data" and b"name" in opts:
+                name = opts[b"name"].decode("utf-8", "replace")
+        self.cur.name = name
+        if name is None:
+            self.errors.append(field_error("body", "a part without a Content-Disposition form-data name"))
+        elif name in self.seen:
+            self.errors.append(field_error(name, "duplicate part"))
+        elif name in _CAMERAS or name == CALIBRATION_PART:
+            self.seen.add(name)
+            self.cur.keep = True
+        else:
+            self.seen.add(name)
+            expected = f"unknown part; expected {', '.join(CAMERA_ORDER)} and {CALIBRATION_PART}"
+            self.errors.append(field_error(name, expected))
+
+    def on_part_data(self, data, start, end) -> None:
+        cur = self.cur
+        if not cur.keep or self.size_error:
+            return
+        cur.size += end - start
+        cap = self.limits.max_calibration_bytes if cur.name == CALIBRATION_PART else self.limits.max_image_bytes
+        if cur.size > cap:
+            what = "calibration part" if cur.name == CALIBRATION_PART else f"image part {cur.name}"
+            self.size_error.append(_too_large(cur.name, what, cap))
+            return
+        cur.chunks.append(memoryview(data)[start:end])  # no copy until the final join
+
+    def on_part_end(self) -> None:
+        cur = self.cur
+        if cur.keep and not self.size_error:
+            data = self.parts[cur.name] = b"".join(cur.chunks)  # the one copy of the part's bytes
+            if self.on_image is not None and cur.name in _CAMERAS:
+                self.on_image(cur.name, data)
+        cur.chunks = []
+
+    def check_complete(self) -> None:
+        """422 naming every missing, unknown, unnamed or repeated part."""
+        errors = list(self.errors)
+        for cam in CAMERA_ORDER:
+            if cam not in self.parts and cam not in self.seen:
+                errors.append(field_error(cam, "missing image part"))
+        if CALIBRATION_PART not in self.parts and CALIBRATION_PART not in self.seen:
+            errors.append(field_error(CALIBRATION_PART, "missing calibration part (JSON)"))
+        if errors:
+            raise ProblemError(
+                422,
+                "invalid-parts",
+                "the request's parts are not exactly the six cameras and the calibration",
+                errors,
+            )
+
+
+def _malformed(detail: str, field_name: str, message: str) -> ProblemError:
+    return ProblemError(400, "malformed-multipart", detail, [field_error(field_name, message)])
+
+
+async def _feed(parser, stream: AsyncIterator[bytes], parts: _PartCollector, limits: Limits) -> int:
+    """Feed the body to the parser chunk by chunk; returns its size. Raises 413 as soon as a limit is passed,
+    400 on a malformed or truncated body, ClientGone on a disconnect."""
+    total = 0
+    try:
+        async for chunk in stream:
+            if not chunk:
+                continue
+            if not isinstance(chunk, bytes):  # parts keep memoryviews of the chunks: they must be immutable
+                chunk = bytes(chunk)
+            total += len(chunk)
+            if total > limits.max_body_bytes:
+                raise _too_large("body", "request body", limits.max_body_bytes)
+            parser.write(chunk)
+            if parts.size_error:
+                raise parts.size_error[0]
+        parser.finalize()
+    except ClientDisconnect:
+        raise ClientGone(total) from None
+    except MultipartParseError as e:
+        raise _malformed(f"malformed multipart body: {e}", "body", "malformed multipart/form-data") from None
+    if parser.state != _END_STATE:
+        raise _malformed("multipart body ended before its closing boundary", "body", "truncated multipart/form-data")
+    return total
+
+
 async def read_multipart(
     headers: Mapping[str, str],
     stream: AsyncIterator[bytes],
@@ -180,137 +293,17 @@ async def read_multipart(
     """
     boundary = check_content_type(headers)
     check_content_length(headers, limits)
-
-    errors: list[dict] = []
-    parts: dict[str, bytes] = {}
-    seen: set[str] = set()
-    cur = _Part()
-    hdr_field = bytearray()
-    hdr_value = bytearray()
-    hdrs: dict[bytes, bytes] = {}
-    size_error: list[ProblemError] = []
-    n_parts = 0
-
-    def on_part_begin():
-        nonlocal cur, n_parts
-        n_parts += 1
-        if n_parts > limits.max_parts:  # raised through the parser: the rest of the body is never parsed
-            raise _too_many_parts(limits.max_parts)
-        cur = _Part()
-        hdrs.clear()
-
-    def on_header_field(data, start, end):
-        hdr_field.extend(data[start:end])
-
-    def on_header_value(data, start, end):
-        hdr_value.extend(data[start:end])
-
-    def on_header_end():
-        hdrs[bytes(hdr_field).lower()] = bytes(hdr_value)
-        hdr_field.clear()
-        hdr_value.clear()
-
-    def on_headers_finished():
-        disp = hdrs.get(b"content-disposition")
-        name = None
-        if disp is not None:
-            kind, opts = parse_options_header(disp)
-            if kind.lower() == b"form-data" and b"name" in opts:
-                name = opts[b"name"].decode("utf-8", "replace")
-        cur.name = name
-        if name is None:
-            errors.append(field_error("body", "a part without a Content-Disposition form-data name"))
-        elif name in seen:
-            errors.append(field_error(name, "duplicate part"))
-        elif name in _CAMERAS or name == CALIBRATION_PART:
-            seen.add(name)
-            cur.keep = True
-        else:
-            seen.add(name)
-            errors.append(field_error(name, f"unknown part; expected {', '.join(CAMERA_ORDER)} and {CALIBRATION_PART}"))
-
-    def on_part_data(data, start, end):
-        if not cur.keep or size_error:
-            return
-        cur.size += end - start
-        cap = limits.max_calibration_bytes if cur.name == CALIBRATION_PART else limits.max_image_bytes
-        if cur.size > cap:
-            what = "calibration part" if cur.name == CALIBRATION_PART else f"image part {cur.name}"
-            size_error.append(_too_large(cur.name, what, cap))
-            return
-        cur.chunks.append(memoryview(data)[start:end])  # no copy until the final join
-
-    def on_part_end():
-        if cur.keep and not size_error:
-            data = parts[cur.name] = b"".join(cur.chunks)  # the one copy of the part's bytes
-            if on_image is not None and cur.name in _CAMERAS:
-                on_image(cur.name, data)
-        cur.chunks = []
-
-    callbacks = {
-        "on_part_begin": on_part_begin,
-        "on_part_data": on_part_data,
-        "on_part_end": on_part_end,
-        "on_header_field": on_header_field,
-        "on_header_value": on_header_value,
-        "on_header_end": on_header_end,
-        "on_headers_finished": on_headers_finished,
-    }
+    parts = _PartCollector(limits, on_image)
     try:
-        parser = MultipartParser(boundary, callbacks)
+        parser = MultipartParser(boundary, parts.callbacks())
     except Exception as e:  # e.g. a boundary over 256 bytes
-        raise ProblemError(
-            400,
-            "malformed-multipart",
-            f"bad multipart boundary: {e}",
-            [field_error("header.Content-Type", "bad boundary")],
-        ) from None
-    total = 0
-    try:
-        async for chunk in stream:
-            if not chunk:
-                continue
-            if not isinstance(chunk, bytes):  # parts keep memoryviews of the chunks: they must be immutable
-                chunk = bytes(chunk)
-            total += len(chunk)
-            if total > limits.max_body_bytes:
-                raise _too_large("body", "request body", limits.max_body_bytes)
-            parser.write(chunk)
-            if size_error:
-                raise size_error[0]
-        parser.finalize()
-    except ClientDisconnect:
-        raise ClientGone(total) from None
-    except MultipartParseError as e:
-        raise ProblemError(
-            400,
-            "malformed-multipart",
-            f"malformed multipart body: {e}",
-            [field_error("body", "malformed multipart/form-data")],
-        ) from None
-    if parser.state != _END_STATE:
-        raise ProblemError(
-            400,
-            "malformed-multipart",
-            "multipart body ended before its closing boundary",
-            [field_error("body", "truncated multipart/form-data")],
-        )
-
-    for cam in CAMERA_ORDER:
-        if cam not in parts and cam not in seen:
-            errors.append(field_error(cam, "missing image part"))
-    if CALIBRATION_PART not in parts and CALIBRATION_PART not in seen:
-        errors.append(field_error(CALIBRATION_PART, "missing calibration part (JSON)"))
-    if errors:
-        raise ProblemError(
-            422,
-            "invalid-parts",
-            "the request's parts are not exactly the six cameras and the calibration",
-            errors,
-        )
-    images = {cam: parts[cam] for cam in CAMERA_ORDER}
-    check_calibration_images(parts[CALIBRATION_PART], images, limits)  # 422: intrinsics that do not fit the images
-    return RawRequest(images=images, calibration=parts[CALIBRATION_PART], body_bytes=total)
+        raise _malformed(f"bad multipart boundary: {e}", "header.Content-Type", "bad boundary") from None
+    total = await _feed(parser, stream, parts, limits)
+    parts.check_complete()
+    images = {cam: parts.parts[cam] for cam in CAMERA_ORDER}
+    calibration = parts.parts[CALIBRATION_PART]
+    check_calibration_images(calibration, images, limits)  # 422: intrinsics that do not fit the images
+    return RawRequest(images=images, calibration=calibration, body_bytes=total)
 
 
 def _end_state():
@@ -395,8 +388,7 @@ def check_calibration_images(calibration: bytes, images: Mapping[str, bytes], li
     sizes = {}
     for cam, data in images.items():
         size = image_header_size(data)
-        ok = size is not None and min(size) >= 2 and max(size) <= limits.max_image_side
-        sizes[cam] = size if ok and size[0] * size[1] <= limits.max_image_pixels else None
+        sizes[cam] = size if limits.size_fits(size) else None
     errs = image_size_errors(calib, sizes)
     if errs:
         fields = pydantic_errors(errs, prefix=CALIBRATION_PART)
@@ -408,83 +400,18 @@ def check_calibration_images(calibration: bytes, images: Mapping[str, bytes], li
         )
 
 
-@dataclass(frozen=True)
-class DecodedImage:
-    array: np.ndarray  # (H, W, 3) uint8 RGB, possibly at reduced scale
-    source_size: tuple[int, int]  # (W, H) in the pixel grid the intrinsics refer to
-
-
 def decode_image(name: str, data: bytes, limits: Limits, target_size: tuple[int, int] | None = None) -> DecodedImage:
-    """Decode one camera image (JPEG/PNG) into RGB uint8. Raises ProblemError naming `name`.
+    """Decode one camera image (JPEG/PNG) into RGB uint8 (`scalablemap.imaging.decode_image`, the rules and
+    limits the Ray engine applies too). Raises ProblemError (413/422) naming `name`.
 
     Args:
         target_size: (H, W) the network resizes to; JPEGs at least twice as large are decoded at reduced
             scale (never below the target).
     """
-    bio = io.BytesIO(data)  # shares the bytes object (copy-on-write), no copy
     try:
-        im = Image.open(bio, formats=("JPEG", "PNG"))
-    except UnidentifiedImageError:
-        raise ProblemError(
-            422, "invalid-image", f"{name} is not a JPEG or PNG image", [field_error(name, "not a JPEG or PNG image")]
-        ) from None
-    except Image.DecompressionBombError:
-        raise ProblemError(
-            413,
-            "image-too-large",
-            f"{name} has too many pixels",
-            [field_error(name, f"more than {limits.max_image_pixels} pixels")],
-        ) from None
-    except Exception as e:  # truncated headers etc.
-        raise ProblemError(
-            422, "invalid-image", f"{name} could not be read: {e}", [field_error(name, "corrupt image header")]
-        ) from None
-    with im:
-        w, h = im.size
-        if w * h > limits.max_image_pixels or max(w, h) > limits.max_image_side:
-            raise ProblemError(
-                413,
-                "image-too-large",
-                f"{name} is {w}x{h}; the limits are {limits.max_image_pixels} pixels and "
-                f"{limits.max_image_side} per side",
-                [field_error(name, f"{w}x{h} exceeds the pixel limit")],
-            )
-        if w < 2 or h < 2:
-            raise ProblemError(
-                422, "invalid-image", f"{name} is {w}x{h}; too small", [field_error(name, "image smaller than 2x2")]
-            )
-        # Full-size decodes cost memory in proportion to the source: a PNG, and a progressive JPEG (libjpeg keeps
-        # the whole image's DCT coefficients, whatever the output scale), must fit the decode cap.
-        cap = limits.decode_pixel_cap(target_size)
-        full_size = im.format != "JPEG" or bool(im.info.get("progressive") or im.info.get("progression"))
-        if full_size and w * h > cap:
-            kind = "a progressive JPEG" if im.format == "JPEG" else f"a {im.format}"
-            raise ProblemError(
-                413,
-                "image-too-large",
-                f"{name} is {kind} of {w}x{h} = {w * h} pixels, decoded at full size; the limit for such images is "
-                f"{cap} pixels (max_decode_pixels, by default 64 x the model input); send a smaller image or a "
-                "baseline JPEG, which is decoded at reduced scale",
-                [field_error(name, f"{w}x{h} exceeds the full-size decode limit of {cap} pixels")],
-            )
-        try:
-            # JPEGs at reduced scale; the size the intrinsics refer to is the reduced grid scaled by exactly s
-            # (ceil(W/s) * s), the rule of scalablemap.imaging, shared with the dataset
-            src = draft_reduced(im, target_size)
-            im.load()
-            if im.mode != "RGB":
-                im = im.convert("RGB")
-            arr = np.asarray(im)
-        except ProblemError:
-            raise
-        except Exception as e:  # truncated / corrupt data, unsupported modes
-            raise ProblemError(
-                422,
-                "invalid-image",
-                f"{name} could not be decoded: {e}",
-                [field_error(name, f"corrupt or unsupported image data: {e}")],
-            ) from None
-    return DecodedImage(arr, src)
+        return decode_within_limits(name, data, limits, target_size)
+    except ImageRefused as e:
+        raise ProblemError(e.status, e.kind, e.message, [field_error(name, e.field_message)]) from None
 
 
 _CAMERA_INDEX = {cam: i for i, cam in enumerate(CAMERA_ORDER)}

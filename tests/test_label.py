@@ -16,18 +16,18 @@ import pytest
 
 from scalablemap.cli import main as cli_main
 from scalablemap.client import MapPrediction
-from scalablemap.client.label import (
+from scalablemap.client.label import label_manifest
+from scalablemap.client.testing import StandInServer, write_synthetic_manifest
+from scalablemap.labelfolder import (
     FAILURES_NAME,
     INDEX_NAME,
-    Progress,
-    label_manifest,
     load_index,
     output_path,
     remove_temp_files,
     safe_name,
     write_atomic,
 )
-from scalablemap.client.testing import StandInServer, write_synthetic_manifest
+from scalablemap.labeling import Progress
 
 TRICKY = [
     "../../etc/passwd",

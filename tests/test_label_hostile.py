@@ -17,19 +17,12 @@ import pytest
 from scalablemap.cli import main as cli_main
 from scalablemap.client._base import read_image_file
 from scalablemap.client._errors import InvalidInputError
-from scalablemap.client.label import (
-    DEFAULT_MAX_IMAGE_BYTES,
-    FAILURES_NAME,
-    INDEX_NAME,
-    MAX_RECORD_TEXT,
-    _JsonlAppender,
-    _reason,
-    label_manifest,
-    output_path,
-    safe_name,
-)
+from scalablemap.client.label import label_manifest
 from scalablemap.client.testing import StandInServer, write_synthetic_manifest
 from scalablemap.formats import manifest as M
+from scalablemap.imaging import DEFAULT_MAX_IMAGE_BYTES
+from scalablemap.labelfolder import FAILURES_NAME, INDEX_NAME, output_path, safe_name
+from scalablemap.labeling import MAX_RECORD_TEXT, JsonlAppender, reason
 
 needs_fifo = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this platform")
 needs_dev_zero = pytest.mark.skipif(not os.path.exists("/dev/zero"), reason="no /dev/zero")
@@ -75,7 +68,7 @@ class _StrNotStr:
 
 def test_failure_writer_never_raises(tmp_path):
     path = tmp_path / FAILURES_NAME
-    w = _JsonlAppender(path, "w", strict=False)
+    w = JsonlAppender(path, "w", strict=False)
     nested: list = []
     cur = nested
     for _ in range(500):
@@ -89,8 +82,8 @@ def test_failure_writer_never_raises(tmp_path):
         {"sample_id": _ReprRaises(), "obj": _StrNotStr(), "set": {1, 2}, "bytes": b"\xff\x00"},
         {"nan": float("nan"), "inf": float("-inf"), "big": 2**100_000, "deep": nested},
         {"many": list(range(100_000)), "wide": {str(i): i for i in range(100_000)}},
-        {**_reason(_StrRaises()), "sample_id": None},
-        _reason(ValueError("\ud83d" + "z" * 10_000)),
+        {**reason(_StrRaises()), "sample_id": None},
+        reason(ValueError("\ud83d" + "z" * 10_000)),
     ]
     for doc in docs:
         w.write(doc)  # none of these raises
@@ -110,7 +103,7 @@ def test_failure_writer_never_raises(tmp_path):
 
 
 def test_failure_writer_survives_a_closed_file(tmp_path, capsys):
-    w = _JsonlAppender(tmp_path / FAILURES_NAME, "w", strict=False)
+    w = JsonlAppender(tmp_path / FAILURES_NAME, "w", strict=False)
     w._f.close()  # as if the disk went away: the write cannot happen, but it does not raise
     w.write({"sample_id": "a"})
     w.write({"sample_id": "b"})

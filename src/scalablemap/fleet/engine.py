@@ -4,10 +4,12 @@
         -> map_batches(PredictorStage | ServerStage, ActorPoolStrategy)                          model actors
         -> iter_batches (driver) -> <name>.geojson (atomic), index.jsonl, failures.jsonl
 
-The output folder is the HTTP labeler's (`scalablemap.client.label`), written by the same helpers: one GeoJSON
-per sample named `safe_name(sample_id)`, written atomically by the driver; `index.jsonl` appended per finished
-sample; `failures.jsonl` rewritten per run; the folder lock. Either labeler resumes the other's folder. Every
-coordinate is in the nuScenes ego frame (x forward, y left, z up, metres, origin at the rear axle on the ground).
+The output folder is the HTTP labeler's, written through the same labeling core (`scalablemap.labeling`: the
+options, the folder's run, the walk over the manifest, the stop rules, the summary): one GeoJSON per sample
+named `safe_name(sample_id)`, written atomically by the driver; `index.jsonl` appended per finished sample;
+`failures.jsonl` rewritten per run; the folder lock; one frame per folder. Either labeler resumes the other's
+folder. Every coordinate is in the nuScenes ego frame (x forward, y left, z up, metres, origin at the rear axle
+on the ground), or WGS 84 with `--crs wgs84`. This module keeps only what is Ray's: the windows and the pipeline.
 
 Exactly once. The driver is the only writer, and the file's existence is the source of truth (as in the HTTP
 labeler): a rerun skips samples whose file exists, adds the index line of one written just before a crash and
@@ -17,8 +19,8 @@ once, because only a finished task's output is delivered. If the driver dies, th
 starts from the files. Ray Data's own checkpointing (skipping ids already present in a `write_*` sink) is not
 used: the output is not a Ray datasink but the labeler's folder, and the driver's filter is the same idea.
 
-Windows. The driver parses and filters the manifest itself (line numbers, repeated ids, refused paths: the
-HTTP labeler's rules, `scalablemap.client.label`), streaming, and hands Ray `window` samples at a time, so its
+Windows. The driver walks the manifest itself (`LabelRun.jobs`: line numbers, repeated ids, refused paths, the
+HTTP labeler's rules), streaming, and hands Ray `window` samples at a time, so its
 memory does not grow with the manifest. The manifest may be a local path or a URI that pyarrow's file systems
 read (s3://, gs://, hdfs://, abfs://, file://); a URI manifest is copied to a temp file in the output folder
 first, and its image paths are taken relative to its folder URI.
@@ -33,32 +35,11 @@ import logging
 import math
 import os
 import threading
-import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from scalablemap.client import _constants as C
-from scalablemap.client.label import (
-    DEFAULT_MAX_IMAGE_BYTES,
-    FAILURES_NAME,
-    INDEX_NAME,
-    LabelSummary,
-    LabelUsageError,
-    Progress,
-    _folder_lock,
-    _geo_origin,
-    _JsonlAppender,
-    _now,
-    _reason,
-    _safe_text,
-    load_index,
-    output_path,
-    remove_temp_files,
-    resolve_sample_images,
-    write_atomic,
-)
 from scalablemap.fleet.stages import (
     PredictorStage,
     ServerStage,
@@ -67,7 +48,18 @@ from scalablemap.fleet.stages import (
     join_uri,
     prepare_rows,
 )
-from scalablemap.formats.manifest import ManifestError, count_manifest_lines, iter_manifest_lines
+from scalablemap.formats.manifest import ManifestError, count_manifest_lines
+from scalablemap.labeling import (
+    Job,
+    LabelOptions,
+    LabelRun,
+    LabelSummary,
+    LabelUsageError,
+    Progress,
+    open_label_run,
+    options_with,
+    resolve_sample_images,
+)
 
 log = logging.getLogger("scalablemap.fleet")
 
@@ -87,6 +79,15 @@ class RayOptions:
     device: str = "auto"  # auto: cuda when the cluster has GPUs (num_gpus=1 per actor), else cpu
     batch_size: int | None = None  # samples per model call; default 16 on GPU, 4 on CPU
     window: int = DEFAULT_WINDOW
+
+    def validate(self) -> None:
+        """LabelUsageError naming the Ray option whose value cannot be used."""
+        if self.window < 1 or (self.batch_size is not None and self.batch_size < 1):
+            raise LabelUsageError("--window and --batch-size must be >= 1")
+        if (self.num_actors is not None and self.num_actors < 1) or self.actor_cpus < 0 or self.decode_cpus <= 0:
+            raise LabelUsageError("--num-actors must be >= 1, --actor-cpus >= 0 and --decode-cpus > 0")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise LabelUsageError("--device must be auto, cpu or cuda")
 
 
 @dataclass(frozen=True)
@@ -141,9 +142,11 @@ def _data_context():
 
 def _quiet_console() -> None:
     """Ray Data's INFO lines (per-dataset plans, resource use) go to its log file in the session folder
-    (logs/ray-data/ray-data.log), not to the terminal, where the labeler draws its progress."""
+    (logs/ray-data/ray-data.log), not to the terminal, where the labeler draws its progress: its handlers that
+    write to a stream (the terminal's; a logging.FileHandler writes to a file) keep WARNING and above. Ray Data
+    configures that logger when it is imported (RAY_DATA_LOGGING_CONFIG replaces the whole configuration)."""
     for h in logging.getLogger("ray.data").handlers:
-        if not isinstance(h, logging.FileHandler) and "File" not in type(h).__name__:
+        if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler):
             h.setLevel(logging.WARNING)
 
 
@@ -225,273 +228,169 @@ class _Source:
                 self.tmp.unlink()
 
 
+@dataclass
+class _Driver:
+    """What the driver holds for one job: the run over the output folder, the source, and Ray's plan."""
+
+    ray: object
+    run: LabelRun
+    source: _Source
+    ro: RayOptions
+    model: ModelChoice | None
+    servers: list[str] | None
+    stage: StageOptions
+    device: str = "cpu"
+    num_actors: int = 1
+    batch_size: int = 4
+
+    def plan(self) -> None:
+        """The device, the number of model actors and the batch size, from the cluster's resources."""
+        gpus = int(self.ray.cluster_resources().get("GPU", 0))
+        ro = self.ro
+        self.device = ro.device if ro.device != "auto" else ("cuda" if gpus > 0 and not self.servers else "cpu")
+        if self.device == "cuda" and gpus == 0:
+            raise LabelUsageError("--device cuda: the Ray cluster has no GPU")
+        self.num_actors = ro.num_actors or (gpus if self.device == "cuda" else 1)
+        self.batch_size = ro.batch_size or (16 if self.device == "cuda" else 4)
+
+    def model_stage(self) -> tuple[type, dict]:
+        if self.servers:
+            o = self.run.options
+            http = dict(api_key=o.api_key, timeout=o.timeout, retries=o.retries, concurrency=o.concurrency)
+            return ServerStage, dict(servers=list(self.servers), options=self.stage, **http)
+        m = self.model
+        ctor = dict(checkpoint=m.checkpoint, preset=m.preset, device=self.device, model_member=m.member)
+        return PredictorStage, {**ctor, "options": self.stage}
+
+
+def _row(job: Job) -> dict:
+    calib = job.calibration.model_copy(update={"sample_id": job.sample_id})
+    return {
+        "line": job.line_no,
+        "sample_id": job.sample_id,
+        "file": job.path.name,
+        "images": json.dumps(job.images),
+        "calibration": calib.model_dump_json(),
+    }
+
+
+def _walk(d: _Driver) -> None:
+    """Stream the manifest's jobs in windows through the pipeline."""
+    window: dict[str, Job] = {}
+    src = d.source
+    for job in d.run.jobs(src.path, src.images, shown=src.shown):
+        if job is None:
+            continue
+        window[job.sample_id] = job
+        if len(window) >= d.ro.window:
+            _run_window(d, window)
+            window = {}  # samples of the window that did not come back failed (recorded)
+    if window and not d.run.stop.is_set():
+        _run_window(d, window)
+    if d.run.stop.is_set():
+        d.run.summary.interrupted = True
+
+
+def _run_window(d: _Driver, jobs: dict[str, Job]) -> None:
+    import ray.data
+
+    rows = [_row(j) for j in jobs.values()]
+    ds = ray.data.from_items(rows, override_num_blocks=max(1, math.ceil(len(rows) / DECODE_BATCH)))
+    ds = ds.map_batches(
+        prepare_rows,
+        fn_kwargs={"options": d.stage},
+        batch_size=DECODE_BATCH,
+        batch_format="numpy",
+        num_cpus=d.ro.decode_cpus,
+        memory=DECODE_MEMORY,  # also keeps this stage apart from the actors' (no operator fusion)
+    )
+    stage, ctor = d.model_stage()
+    ds = ds.map_batches(
+        stage,
+        fn_constructor_kwargs=ctor,
+        batch_size=d.batch_size,
+        batch_format="numpy",
+        compute=ray.data.ActorPoolStrategy(size=d.num_actors),
+        num_cpus=d.ro.actor_cpus,
+        num_gpus=1 if d.device == "cuda" else 0,
+    )
+    written: set[str] = set()
+    for batch in ds.iter_batches(batch_size=None, batch_format="numpy"):
+        for i in range(len(batch["line"])):
+            _deliver(d, batch, i, jobs, written)
+        if d.run.stop.is_set():
+            d.run.summary.interrupted = True
+            return
+
+
+def _deliver(d: _Driver, batch: dict, i: int, jobs: dict[str, Job], written: set[str]) -> None:
+    """One result of the model stage: its file and index line, or its failure record."""
+    sid = str(batch["sample_id"][i])
+    if sid in written or sid not in jobs:  # never twice, whatever the engine delivers
+        return
+    written.add(sid)
+    job = jobs[sid]
+    err = batch["error"][i]
+    if err:
+        d.run.fail(job.line_no, sid, json.loads(err))
+        return
+    try:
+        d.run.write_output(job, bytes(batch["geojson"][i]))
+    except Exception as e:  # a full disk, a pose the conversion refuses
+        d.run.fail(job.line_no, sid, e)
+        return
+    server = str(batch["server"][i])
+    d.run.record_ok(job, server=server, ms=float(batch["ms"][i]), elements=int(batch["elements"][i]))
+
+
 def label_manifest_ray(
     manifest: str | Path,
     out_dir: str | Path,
+    options: LabelOptions | None = None,
     *,
     servers: Sequence[str] | None = None,
     checkpoint: str | Path | None = None,
     preset: str = "nano",
     ray_options: RayOptions | None = None,
-    concurrency: int = 8,
-    api_key: str | None = None,
-    retries: int = C.DEFAULT_MAX_RETRIES,
-    timeout: float | None = C.DEFAULT_TIMEOUT,
-    score_threshold: float | None = None,
-    max_elements: int | None = None,
-    max_image_bytes: int | None = DEFAULT_MAX_IMAGE_BYTES,
-    allow_outside_paths: bool = False,
-    light_uploads: bool = True,
-    crs: str = "ego",
-    location: str | None = None,
-    origin: tuple[float, float] | None = None,
     progress: Progress | None = None,
     stop: threading.Event | None = None,
+    **changes,
 ) -> LabelSummary:
-    """Label every sample of `manifest` into `out_dir` on Ray (see the module docstring): with `servers`, model
-    actors call those services through the client; otherwise each actor loads `checkpoint` (default: the
+    """Label every sample of `manifest` into `out_dir` on Ray (see the module docstring) with the labelers'
+    `options` (`scalablemap.labeling.LabelOptions`; keyword arguments change single fields). With `servers`,
+    model actors call those services through the client; otherwise each actor loads `checkpoint` (default: the
     embedded nano weights). `light_uploads` (the HTTP labeler's default) reproduces its light uploads: each image
     downscaled to the model's input size with its intrinsics scaled, then decoded as the service decodes it;
-    False decodes the files as they are (the HTTP labeler's --full-resolution). `crs` "wgs84" converts each
-    output on the driver as the HTTP labeler does (`scalablemap.geo.to_wgs84`, the sample's ego_pose and the map
-    origin of a nuScenes `location` or `origin` (lat, lon)). Setting `stop` ends the run after the batch being written (what is in flight is
-    redone by the next run)."""
+    False decodes the files as they are (--full-resolution), within the service's image limits. Setting `stop`
+    ends the run after the batch being written (what is in flight is redone by the next run)."""
+    options = options_with(options, **changes)
+    options.validate()
     ro = ray_options or RayOptions()
-    out_dir = Path(out_dir)
-    if concurrency < 1:
-        raise LabelUsageError("--concurrency must be >= 1")
-    if max_image_bytes is not None and max_image_bytes < 1:
-        raise LabelUsageError("--max-image-bytes must be >= 1")
-    if ro.window < 1 or (ro.batch_size is not None and ro.batch_size < 1):
-        raise LabelUsageError("--window and --batch-size must be >= 1")
-    if (ro.num_actors is not None and ro.num_actors < 1) or ro.actor_cpus < 0 or ro.decode_cpus <= 0:
-        raise LabelUsageError("--num-actors must be >= 1, --actor-cpus >= 0 and --decode-cpus > 0")
-    if ro.device not in ("auto", "cpu", "cuda"):
-        raise LabelUsageError("--device must be auto, cpu or cuda")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise LabelUsageError(f"--out {out_dir} exists and is not a folder")
-    geo_origin = _geo_origin(crs, location, origin)
+    ro.validate()
     model = None if servers else resolve_model(checkpoint, preset)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    out_dir = out_dir.resolve()
-    stop = stop or threading.Event()
-    summary = LabelSummary()
-    t0 = time.monotonic()
-    with _folder_lock(out_dir):
-        summary.temp_removed = remove_temp_files(out_dir)
-        source = _Source(manifest, out_dir, allow_outside_paths)
+    stage = StageOptions(
+        model.cfg_json if model else None,
+        options.max_image_bytes,
+        options.score_threshold,
+        options.max_elements,
+        light=options.light_uploads,
+    )
+    if not (isinstance(manifest, str) and is_uri(manifest)) and not Path(manifest).is_file():
+        raise LabelUsageError(f"manifest {manifest} does not exist or is not a file")
+    with open_label_run(out_dir, options, progress=progress, stop=stop or threading.Event()) as run:
+        source = _Source(manifest, run.out_dir, options.allow_outside_paths)
         try:
-            indexed = load_index(out_dir / INDEX_NAME)
-            summary.total = count_manifest_lines(source.path)
-            if progress is not None:
-                progress.total = summary.total
+            run.path_alias = (str(source.tmp), source.shown) if source.tmp is not None else None
+            run.set_total(count_manifest_lines(source.path))
             with ray_session(ro.address) as ray:
-                index = _JsonlAppender(out_dir / INDEX_NAME, "a")
-                failures = _JsonlAppender(out_dir / FAILURES_NAME, "w", strict=False)
-                try:
-                    _run(
-                        ray,
-                        source,
-                        out_dir,
-                        indexed,
-                        index,
-                        failures,
-                        summary,
-                        progress,
-                        stop,
-                        ro,
-                        model,
-                        servers,
-                        StageOptions(
-                            model.cfg_json if model else None,
-                            max_image_bytes,
-                            score_threshold,
-                            max_elements,
-                            light=light_uploads,
-                        ),
-                        dict(api_key=api_key, timeout=timeout, retries=retries, concurrency=concurrency),
-                        (crs, geo_origin),
-                    )
-                finally:
-                    index.close()
-                    failures.close()
+                d = _Driver(ray, run, source, ro, model, list(servers) if servers else None, stage)
+                d.plan()
+                _data_context()
+                _quiet_console()
+                _walk(d)
         finally:
             source.close()
-            summary.seconds = time.monotonic() - t0
-            if progress is not None:
-                progress.finish()
-    return summary
-
-
-def _run(ray, source, out_dir, indexed, index, failures, summary, progress, stop, ro, model, servers, opts, http, geo):
-    """Stream the manifest in windows through the pipeline; write as results arrive."""
-    crs, geo_origin = geo
-    georefs: dict[str, object] = {}  # sample id -> its GeoReference (--crs wgs84), for the current window
-
-    def count(what: str) -> None:
-        setattr(summary, what, getattr(summary, what) + 1)
-        if progress is not None:
-            progress.add(what)
-
-    def fail(line_no, sample_id, record: dict) -> None:
-        with contextlib.suppress(Exception):
-            if "reason" in record:
-                record["reason"] = source.fix(str(record["reason"]))
-            failures.write({"sample_id": sample_id, "line": line_no, **record, "time": _now()})
-        count("failed")
-
-    resources = ray.cluster_resources()
-    gpus = int(resources.get("GPU", 0))
-    device = ro.device if ro.device != "auto" else ("cuda" if gpus > 0 and not servers else "cpu")
-    if device == "cuda" and gpus == 0:
-        raise LabelUsageError("--device cuda: the Ray cluster has no GPU")
-    num_actors = ro.num_actors or (gpus if device == "cuda" else 1)
-    batch_size = ro.batch_size or (16 if device == "cuda" else 4)
-    _data_context()
-    _quiet_console()
-
-    first_line: dict[str, int] = {}
-    window: list[dict] = []
-
-    def run_window(rows: list[dict]) -> None:
-        import ray.data
-
-        ds = ray.data.from_items(rows, override_num_blocks=max(1, math.ceil(len(rows) / DECODE_BATCH)))
-        ds = ds.map_batches(
-            prepare_rows,
-            fn_kwargs={"options": opts},
-            batch_size=DECODE_BATCH,
-            batch_format="numpy",
-            num_cpus=ro.decode_cpus,
-            memory=DECODE_MEMORY,  # also keeps this stage apart from the actors' (no operator fusion)
-        )
-        if servers:
-            stage, ctor = ServerStage, dict(servers=list(servers), options=opts, **http)
-        else:
-            stage = PredictorStage
-            ctor = dict(checkpoint=model.checkpoint, preset=model.preset, device=device, model_member=model.member)
-            ctor["options"] = opts
-        ds = ds.map_batches(
-            stage,
-            fn_constructor_kwargs=ctor,
-            batch_size=batch_size,
-            batch_format="numpy",
-            compute=ray.data.ActorPoolStrategy(size=num_actors),
-            num_cpus=ro.actor_cpus,
-            num_gpus=1 if device == "cuda" else 0,
-        )
-        written: set[str] = set()
-        for batch in ds.iter_batches(batch_size=None, batch_format="numpy"):
-            for i in range(len(batch["line"])):
-                sid, line_no = str(batch["sample_id"][i]), int(batch["line"][i])
-                if sid in written:  # never twice, whatever the engine delivers
-                    continue
-                written.add(sid)
-                err = batch["error"][i]
-                if err:
-                    fail(line_no, sid, json.loads(err))
-                    continue
-                path = out_dir / str(batch["file"][i])
-                try:
-                    data = bytes(batch["geojson"][i])
-                    if geo_origin is not None:
-                        from scalablemap.formats.geojson import to_wgs84
-
-                        doc = to_wgs84(json.loads(data), georefs.pop(sid))
-                        data = json.dumps(doc, ensure_ascii=False, allow_nan=False).encode("utf-8")
-                    write_atomic(path, data)
-                except Exception as e:  # a full disk, a pose the conversion refuses
-                    fail(line_no, sid, _reason(e))
-                    continue
-                index.write(
-                    {
-                        "sample_id": sid,
-                        "file": path.name,
-                        "status": "ok",
-                        "server": str(batch["server"][i]),
-                        "ms": float(batch["ms"][i]),
-                        "request_id": None,
-                        "elements": int(batch["elements"][i]),
-                        "crs": crs,
-                        "line": line_no,
-                        "time": _now(),
-                    }
-                )
-                indexed.add(sid)
-                summary.by_server[str(batch["server"][i])] += 1
-                count("ok")
-            if stop.is_set():
-                summary.interrupted = True
-                return
-
-    for ml in iter_manifest_lines(source.path):
-        if stop.is_set():
-            summary.interrupted = True
-            break
-        if ml.error is not None:
-            fail(ml.line_no, ml.error.sample_id, _reason(ml.error))
-            continue
-        sid = ml.sample.sample_id
-        try:
-            if sid in first_line:
-                raise ManifestError(
-                    source.shown,
-                    ml.line_no,
-                    "sample_id",
-                    f"duplicate sample_id {_safe_text(sid, 200)!r} (first on line {first_line[sid]}); line ignored",
-                    sid,
-                )
-            first_line[sid] = ml.line_no
-            path = output_path(out_dir, sid)
-            if path.exists():
-                if sid not in indexed:  # written just before a crash, index line lost
-                    index.write(
-                        {
-                            "sample_id": sid,
-                            "file": path.name,
-                            "status": "ok",
-                            "server": None,
-                            "ms": None,
-                            "recovered": True,
-                            "time": _now(),
-                        }
-                    )
-                    indexed.add(sid)
-                    summary.recovered += 1
-                count("skipped")
-                continue
-            if geo_origin is not None:  # before the job: a sample that cannot be converted costs no inference
-                if ml.sample.ego_pose is None:
-                    raise ManifestError(
-                        source.shown,
-                        ml.line_no,
-                        "ego_pose",
-                        "--crs wgs84 needs the sample's ego_pose (ego -> global)",
-                        sid,
-                    )
-                from scalablemap.geo import GeoReference
-
-                georefs[sid] = GeoReference(ml.sample.ego_pose, geo_origin)
-            calib = ml.sample.calibration().model_copy(update={"sample_id": sid})
-            row = {
-                "line": ml.line_no,
-                "sample_id": sid,
-                "file": path.name,
-                "images": json.dumps(source.images(ml.sample, ml.line_no)),
-                "calibration": calib.model_dump_json(),
-            }
-        except Exception as e:  # one line never ends the run
-            fail(ml.line_no, sid, _reason(e))
-            continue
-        window.append(row)
-        if len(window) >= ro.window:
-            run_window(window)
-            window = []
-            georefs.clear()  # samples of the window that did not come back failed (recorded)
-    if window and not stop.is_set():
-        run_window(window)
-    if stop.is_set():
-        summary.interrupted = True
+    return run.summary
 
 
 __all__ = ["DEFAULT_WINDOW", "ModelChoice", "RayOptions", "label_manifest_ray", "ray_session", "resolve_model"]

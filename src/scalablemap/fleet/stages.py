@@ -12,9 +12,10 @@ Rows (all plain columns, so Arrow blocks carry them without pickling):
   `ego2img` (bytes of the (6, 4, 4) float32 matrices); with `--server`: `CAM_FRONT` ... (the image files' bytes);
 - after the model stage: `geojson` (UTF-8 bytes of the output file), `elements`, `server`, `ms`.
 
-The CPU stage decodes exactly as the service does (`service/parsing.py`: JPEG or PNG sniffed from the content,
-the header's size checked against the pixel limits before any pixel is decoded, JPEGs decoded at reduced scale
-with `scalablemap.imaging.draft_reduced`, RGB) and builds the input with the service's preprocessing
+The CPU stage decodes with the service's decoder and limits (`scalablemap.imaging.decode_image` and
+`ImageLimits`: JPEG or PNG sniffed from the content, the header's size checked against the pixel limits before
+any pixel is decoded, a PNG or progressive JPEG over the full-size decode cap refused, JPEGs decoded at reduced
+scale, RGB), so it refuses what the service refuses, with the same words, and builds the input with the service's preprocessing
 (`scalablemap.model.preprocess.InputBuilder`); the model stage runs `scalablemap.model.inference.Predictor.run`
 and encodes with `scalablemap.formats.geojson.feature_collection`, then normalises the document through the
 client's `MapPrediction` as the HTTP labeler does. So both labelers write the same elements for one checkpoint.
@@ -33,10 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.imaging import ImageLimits, ImageRefused
 
-# The service's defaults (ServiceSettings): the per-image file size, pixel count and side limits.
-MAX_IMAGE_PIXELS = 40_000_000
-MAX_IMAGE_SIDE = 8192
 REMOTE_TRIES = 3  # reads of a URI: transient errors (a dropped connection, a throttled bucket) are retried
 
 
@@ -52,7 +51,7 @@ class SampleError(Exception):
 
 def failure_record(exc: BaseException) -> str:
     """The JSON failure record of an exception (error type, reason, field and status where known); never raises."""
-    from scalablemap.client.label import _reason
+    from scalablemap.client.label import failure_record as client_failure
 
     try:
         if isinstance(exc, SampleError):
@@ -62,7 +61,7 @@ def failure_record(exc: BaseException) -> str:
             if exc.status is not None:
                 doc["status"] = exc.status
         else:
-            doc = _reason(exc)
+            doc = client_failure(exc)
         return json.dumps(doc, ensure_ascii=False, default=str)
     except Exception:  # pragma: no cover - a record that cannot be written still marks the sample failed
         return json.dumps({"error": "Error", "reason": "unrecordable failure"})
@@ -123,8 +122,7 @@ def read_uri(uri: str, max_bytes: int | None, *, what: str = "file") -> bytes:
 
 def read_images(images: dict[str, str], max_bytes: int | None) -> dict[str, bytes]:
     """camera -> bytes of each image (local: the HTTP labeler's `read_image_file` rules; URI: `read_uri`)."""
-    from scalablemap.client._base import read_image_file
-    from scalablemap.client._errors import InvalidInputError
+    from scalablemap.client import InvalidInputError, read_image_file
 
     out = {}
     for cam in CAMERA_ORDER:
@@ -139,61 +137,42 @@ def read_images(images: dict[str, str], max_bytes: int | None) -> dict[str, byte
     return out
 
 
-# --- decoding (the service's rules, service/parsing.py decode_image) ------------------------------------------------
-def decode_image(cam: str, data: bytes, target_hw: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
-    """One camera's bytes -> (RGB uint8 (h, w, 3) at reduced scale, (W, H) the intrinsics refer to)."""
-    from PIL import Image, UnidentifiedImageError
+# --- decoding (the service's rules and limits: scalablemap.imaging) ---------------------------------------------
+_REFUSED_ERROR = {413: "ImageTooLarge", 422: "InvalidImage"}
 
-    from scalablemap.imaging import draft_reduced
 
-    field = f"images.{cam}"
+def decode_image(
+    cam: str, data: bytes, target_hw: tuple[int, int], limits: ImageLimits | None = None
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """One camera's bytes -> (RGB uint8 (h, w, 3) at reduced scale, (W, H) the intrinsics refer to), decoded by
+    `scalablemap.imaging.decode_image` within `limits` (default: the service's defaults); a refused image is a
+    SampleError with the service's status and sentence."""
+    from scalablemap.imaging import decode_image as decode_within_limits
+
     try:
-        im = Image.open(io.BytesIO(data), formats=("JPEG", "PNG"))
-    except UnidentifiedImageError:
-        raise SampleError(field, f"{cam} is not a JPEG or PNG image", "InvalidImage", 422) from None
-    except Image.DecompressionBombError:
-        raise SampleError(field, f"{cam} has too many pixels", "ImageTooLarge", 413) from None
-    except Exception as e:
-        raise SampleError(field, f"{cam} could not be read: {e}", "InvalidImage", 422) from None
-    with im:
-        w, h = im.size
-        if w * h > MAX_IMAGE_PIXELS or max(w, h) > MAX_IMAGE_SIDE:
-            raise SampleError(
-                field,
-                f"{cam} is {w}x{h}; the limits are {MAX_IMAGE_PIXELS} pixels and {MAX_IMAGE_SIDE} per side",
-                "ImageTooLarge",
-                413,
-            )
-        if w < 2 or h < 2:
-            raise SampleError(field, f"{cam} is {w}x{h}; too small", "InvalidImage", 422)
-        try:
-            src = draft_reduced(im, target_hw)
-            im.load()
-            if im.mode != "RGB":
-                im = im.convert("RGB")
-            arr = np.asarray(im)
-        except Exception as e:
-            raise SampleError(field, f"{cam} could not be decoded: {e}", "InvalidImage", 422) from None
-    return arr, src
+        img = decode_within_limits(cam, data, limits or ImageLimits(), target_hw)
+    except ImageRefused as e:
+        raise SampleError(f"images.{cam}", e.message, _REFUSED_ERROR.get(e.status, "InvalidImage"), e.status) from None
+    return img.array, img.source_size
 
 
-def check_sizes(calibration, images: dict[str, bytes]) -> None:
+def check_sizes(calibration, images: dict[str, bytes], limits: ImageLimits | None = None) -> None:
     """The service's calibration-vs-image check (focal lengths and principal point plausible for each image's
     size, read from the header): a SampleError naming `calibration.cameras.<camera>.intrinsics.r.c`."""
     from PIL import Image
 
     from scalablemap.schema import image_size_errors
 
+    limits = limits or ImageLimits()
     sizes = {}
     for cam, data in images.items():
         try:
             with Image.open(io.BytesIO(data), formats=("JPEG", "PNG")) as im:
-                w, h = im.size
+                size = im.size
         except Exception:
             sizes[cam] = None  # the decode reports it
             continue
-        ok = min(w, h) >= 2 and max(w, h) <= MAX_IMAGE_SIDE and w * h <= MAX_IMAGE_PIXELS
-        sizes[cam] = (w, h) if ok else None
+        sizes[cam] = size if limits.size_fits(size) else None
     errs = image_size_errors(calibration, sizes)
     if errs:
         e = errs[0]
@@ -210,6 +189,7 @@ class StageOptions:
     score_threshold: float | None = None
     max_elements: int | None = None
     light: bool = True  # the HTTP labeler's light uploads, reproduced (in-process) or sent (--server)
+    image_limits: ImageLimits = ImageLimits()  # the service's per-image limits (its defaults)
 
 
 def _cfg(cfg_json: str):
@@ -222,16 +202,12 @@ def light_inputs(calibration, images: dict[str, bytes], target_hw: tuple[int, in
     """What a light upload of the HTTP labeler sends for these files (`scalablemap.client` downscales each image
     to the model's input size and scales its intrinsics to match): the same bytes and calibration, so that the
     in-process path decodes what the service would have received."""
-    from scalablemap.client import _constants as C
-    from scalablemap.client._base import downscale_image, scaled_calibration
-    from scalablemap.client._errors import InvalidInputError
+    from scalablemap.client import InvalidInputError, downscale_image, scaled_calibration
 
     out, scales = {}, {}
     for cam in CAMERA_ORDER:
         try:
-            light = downscale_image(
-                images[cam], target_hw, image_format=C.LIGHT_IMAGE_FORMAT, quality=C.LIGHT_JPEG_QUALITY, name=cam
-            )
+            light = downscale_image(images[cam], target_hw, name=cam)  # the client's light-upload format
         except InvalidInputError as e:
             raise SampleError(f"images.{cam}", str(e), "InvalidImage", 422) from None
         out[cam], scales[cam] = light.data, light.scale
@@ -256,7 +232,7 @@ def prepare_rows(batch: dict, *, options: StageOptions) -> dict:
             data = read_images(json.loads(batch["images"][i]), options.max_image_bytes)
             if cfg is not None and options.light:
                 calib, data = light_inputs(calib, data, tuple(cfg.image_size))
-            check_sizes(calib, data)
+            check_sizes(calib, data, options.image_limits)
             if cfg is None:
                 for cam in CAMERA_ORDER:
                     raw[cam][i] = data[cam]
@@ -266,7 +242,7 @@ def prepare_rows(batch: dict, *, options: StageOptions) -> dict:
             builder = InputBuilder(cfg)
             target = tuple(cfg.image_size)
             for k, cam in enumerate(CAMERA_ORDER):
-                arr, src = decode_image(cam, data[cam], target)
+                arr, src = decode_image(cam, data[cam], target, options.image_limits)
                 try:
                     builder.add(k, arr, src)
                 except ValueError as e:
@@ -306,7 +282,7 @@ def encode_output(elements: list[dict], model_member: dict, calibration) -> tupl
     """Elements -> the output file's bytes, as the HTTP labeler writes them: the service's FeatureCollection
     (`feature_collection`, 3 decimals, ego pose -> global features), parsed and re-encoded by the client's
     MapPrediction (which adds `properties.closed`). Returns (bytes, number of elements)."""
-    from scalablemap.client._types import MapPrediction
+    from scalablemap.client import MapPrediction
     from scalablemap.formats.geojson import feature_collection
 
     doc = feature_collection(
