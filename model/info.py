@@ -144,9 +144,9 @@ def main(args: argparse.Namespace) -> int:
         cfg = get_preset(args.preset) if args.preset else None
         try:
             _, cfg, meta = load_checkpoint(args.checkpoint, cfg=cfg)
-        except CheckpointError as e:
-            print(f"scalablemap info: {e}", file=sys.stderr)
-            return 1
+        except CheckpointError as e:  # a missing or unreadable file: a usage error naming the option
+            print(f"scalablemap info: --checkpoint {e}", file=sys.stderr)
+            return 2
         extra = {"checkpoint": str(args.checkpoint), "sha256": file_sha256(args.checkpoint), "checkpoint_meta": meta}
     else:
         cfg = get_preset(args.preset)

@@ -163,5 +163,5 @@ def test_info_table_and_checkpoint(saved, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["sha256"] == file_sha256(path) and info["preset"] == "small"
     assert info["checkpoint_meta"]["step"] == 12
-    assert cli_main(["info", "--preset", "paper-r50-long", "--checkpoint", str(path)]) == 1
+    assert cli_main(["info", "--preset", "paper-r50-long", "--checkpoint", str(path)]) == 2  # a usage error
     assert "does not fit" in capsys.readouterr().err

@@ -74,6 +74,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pl.add_argument("--title")
 
 
+def _model_usage_problem(args) -> str | None:
+    """The first bad path or value of `bench model`, naming the option (checked before any work)."""
+    from pathlib import Path
+
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        return f"--checkpoint {args.checkpoint}: no such checkpoint file"
+    if args.repeats < 1 or args.warmup < 0:
+        return f"--repeats must be at least 1 and --warmup at least 0, got {args.repeats} and {args.warmup}"
+    if any(b < 1 for b in args.batch_size or []):
+        return f"--batch-size must be at least 1, got {args.batch_size}"
+    return None
+
+
 def main(args) -> int:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -84,6 +97,10 @@ def main(args) -> int:
         print(plot_serve(args.json_files, args.out, args.title))
         return 0
     if args.what == "model":
+        problem = _model_usage_problem(args)
+        if problem:
+            log(f"scalablemap bench model: {problem}")
+            return 2
         from scalablemap.bench.model_bench import bench_model, format_table
         from scalablemap.model.config import PRESETS
 

@@ -133,6 +133,9 @@ def check_target(folder, *, seed: int, start: int, range_name: str, image_size, 
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise TargetError(f"--out {folder} is a file, not a folder; choose a folder for the dataset")
+    above = next((p for p in folder.absolute().parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise TargetError(f"--out {folder}: {above} is a file, so the folder cannot be made there")
     if not folder.exists() or not any(folder.iterdir()):
         return "new"
     ds = existing_dataset(folder)
