@@ -32,19 +32,31 @@ class CommandParser(argparse.ArgumentParser):
     """An argument parser whose usage errors are one sentence on stderr (exit 2): the problem, naming the option,
     the closest known option for a mistyped one, and where the help is. Sub-parsers inherit it."""
 
+    argv: list[str] = []
+
+    def parse_args(self, args=None, namespace=None):
+        self.argv = list(sys.argv[1:] if args is None else args)  # for a hint when a required option is missing
+        return super().parse_args(args, namespace)
+
     def error(self, message: str):
         hint = self._closest(message)
         self.exit(2, f"{self.prog}: error: {message}{hint} (see `{self.prog} --help`)\n")
 
     def _closest(self, message: str) -> str:
-        if not message.startswith("unrecognized arguments:"):
-            return ""
+        """'; did you mean --samples?' for the first mistyped option, given or behind a missing required one."""
         known = sorted(set(re.findall(r"--[A-Za-z0-9][\w-]*", self.format_usage())))
-        words = [w.split("=", 1)[0] for w in message.split(":", 1)[1].split() if w.startswith("--")]
-        for word in words:
+        if message.startswith("unrecognized arguments:"):
+            words, lead = message.split(":", 1)[1].split(), ""
+        elif "required" in message:  # a mistyped required option is reported as missing
+            words, lead = self.argv, "unrecognized "
+        else:
+            return ""
+        for word in (w.split("=", 1)[0] for w in words if w.startswith("--")):
+            if any(k.startswith(word) for k in known):  # known, or an abbreviation argparse accepts
+                continue
             close = difflib.get_close_matches(word, known, n=1, cutoff=0.6)
             if close:
-                return f"; did you mean {close[0]}?"
+                return f"; {lead}{word}: did you mean {close[0]}?" if lead else f"; did you mean {close[0]}?"
         return ""
 
 

@@ -1,0 +1,158 @@
+"""No command prints a traceback for a user's mistake (issue 22, item 5).
+
+For every command (serve, info, synth, convert-nuscenes, train, eval, label with both engines, render, bench):
+a missing path, a mistyped option and an invalid value each exit with status 2 and a short sentence on stderr
+that names the option, with no traceback and no output folder left behind. Each case runs the real
+`scalablemap` entry point in a fresh folder, the way a user types it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+DATA = "data"  # a one-sample synthetic dataset, made once in the shared folder
+PRED = "pred.geojson"  # a valid one-sample prediction file there
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cli-errors")
+    res = _cli(root, "synth", "--out", DATA, "--samples", "1", "--seed", "3", "--image-size", "160x90")
+    assert res.returncode == 0, res.stderr
+    sid = json.loads((root / DATA / "manifest.jsonl").read_text().splitlines()[0])["sample_id"]
+    (root / PRED).write_text(json.dumps({"type": "FeatureCollection", "sample_id": sid, "features": []}))
+    (root / "afile").write_text("not a folder")
+    return root
+
+
+def _cli(cwd: Path, *argv: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "scalablemap.cli", *argv]
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=120)
+
+
+M = f"{DATA}/manifest.jsonl"
+SRV = "http://127.0.0.1:9"
+TRAIN = ["train", "--preset", "nano", "--out", "run"]
+# (command, kind) -> (argv, what stderr must name, a path that must not exist afterwards, the suggested option)
+CASES = {
+    ("serve", "missing"): (["serve", "--checkpoint", "nope.safetensors", "--port", "8799"], "--checkpoint", None, None),
+    ("serve", "mistyped"): (["serve", "--prot", "8000"], "--prot", None, "--port"),
+    ("serve", "invalid"): (["serve", "--port", "99999"], "--port", None, None),
+    ("info", "missing"): (["info", "--checkpoint", "nope.safetensors"], "--checkpoint", None, None),
+    ("info", "mistyped"): (["info", "--prset", "nano"], "--prset", None, "--preset"),
+    ("info", "invalid"): (["info", "--preset", "bogus"], "--preset", None, None),
+    ("synth", "missing"): (["synth", "--out", "afile/ds", "--samples", "1"], "--out", None, None),
+    ("synth", "mistyped"): (["synth", "--out", "s", "--smaples", "2"], "--smaples", "s", "--samples"),
+    ("synth", "invalid"): (["synth", "--out", "s", "--image-size", "10x10"], "--image-size", "s", None),
+    ("convert-nuscenes", "missing"): (
+        ["convert-nuscenes", "--dataroot", "nope", "--out", "o"],
+        "--dataroot",
+        "o",
+        None,
+    ),
+    ("convert-nuscenes", "mistyped"): (
+        ["convert-nuscenes", "--dataroot", DATA, "--out", "o", "--splt", "val"],
+        "--splt",
+        "o",
+        "--split",
+    ),
+    ("convert-nuscenes", "invalid"): (
+        ["convert-nuscenes", "--dataroot", DATA, "--out", "o", "--version", "v2"],
+        "--version",
+        "o",
+        None,
+    ),
+    ("train", "missing"): ([*TRAIN, "--data", "nodata", "--steps", "1"], "--data", "run", None),
+    ("train", "mistyped"): ([*TRAIN, "--data", DATA, "--stesp", "1"], "--stesp", "run", "--steps"),
+    ("train", "invalid"): ([*TRAIN, "--data", DATA, "--steps", "0"], "--steps", "run", None),
+    ("eval", "missing"): (["eval", "--data", DATA, "--predictions", "nope.jsonl"], "--predictions", None, None),
+    ("eval", "mistyped"): (["eval", "--data", DATA, "--predictons", PRED], "--predictons", None, "--predictions"),
+    ("eval", "invalid"): (["eval", "--data", DATA, "--predictions", PRED, "--range", "abc"], "--range", None, None),
+    ("label", "missing"): (["label", "--manifest", "nope.jsonl", "--server", SRV, "--out", "l"], "manifest", "l", None),
+    ("label", "mistyped"): (
+        ["label", "--manifest", M, "--server", SRV, "--out", "l", "--concurency", "2"],
+        "--concurency",
+        "l",
+        "--concurrency",
+    ),
+    ("label", "invalid"): (
+        ["label", "--manifest", M, "--server", SRV, "--out", "l", "--concurrency", "0"],
+        "--concurrency",
+        "l",
+        None,
+    ),
+    ("label --engine ray", "missing"): (
+        ["label", "--engine", "ray", "--manifest", "nope.jsonl", "--out", "l"],
+        "manifest",
+        "l",
+        None,
+    ),
+    ("label --engine ray", "mistyped"): (
+        ["label", "--engine", "ray", "--manifest", M, "--out", "l", "--num-actros", "1"],
+        "--num-actros",
+        "l",
+        "--num-actors",
+    ),
+    ("label --engine ray", "invalid"): (
+        ["label", "--engine", "ray", "--manifest", M, "--out", "l", "--num-actors", "0"],
+        "--num-actors",
+        "l",
+        None,
+    ),
+    ("render", "missing"): (
+        ["render", "--prediction", "nope.geojson", "--out", "x.png"],
+        "--prediction",
+        "x.png",
+        None,
+    ),
+    ("render", "mistyped"): (
+        ["render", "--prediction", PRED, "--out", "x.png", "--sze", "90"],
+        "--sze",
+        "x.png",
+        "--size",
+    ),
+    ("render", "invalid"): (
+        ["render", "--prediction", PRED, "--out", "x.png", "--size", "-3"],
+        "--size",
+        "x.png",
+        None,
+    ),
+    ("bench", "missing"): (["bench", "model", "--checkpoint", "nope.safetensors"], "--checkpoint", None, None),
+    ("bench", "mistyped"): (["bench", "model", "--repeets", "1"], "--repeets", None, None),
+    ("bench", "invalid"): (["bench", "model", "--repeats", "0"], "--repeats", None, None),
+}
+ENGINES = {"label --engine ray": "ray", "serve": "fastapi", "train": "torch", "info": "torch", "bench": "torch"}
+
+
+@pytest.mark.parametrize("case", list(CASES), ids=[f"{c}-{k}" for c, k in CASES])
+def test_a_mistake_is_a_sentence_with_status_2(workdir, case):
+    command, _kind = case
+    if command in ENGINES:
+        pytest.importorskip(ENGINES[command])
+    argv, named, absent, suggested = CASES[case]
+    res = _cli(workdir, *argv)
+    err = res.stderr.strip()
+    assert res.returncode == 2, (res.returncode, res.stdout[-2000:], err[-2000:])
+    assert "Traceback" not in res.stderr + res.stdout
+    assert named in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert 1 <= len(lines) <= 2, err  # a sentence, not a usage block or a log
+    assert len(err) < 600, err
+    if suggested is not None:
+        assert f"did you mean {suggested}?" in err, err
+    if absent is not None:
+        assert not (workdir / absent).exists(), f"{absent} was left behind"
+
+
+def test_the_cases_cover_every_command():
+    from scalablemap.cli import COMMANDS
+
+    covered = {c.split()[0] for c, _ in CASES}
+    assert covered >= set(COMMANDS) - {"map"}  # `map` belongs to the maps package's own tests
+    for command in {c for c, _ in CASES}:
+        assert {k for c, k in CASES if c == command} == {"missing", "mistyped", "invalid"}
