@@ -153,6 +153,7 @@ def test_wgs84_output_matches_the_http_labeler(cluster, dataset, server, tmp_pat
     assert asyncio.run(label_manifest(two, [server], http_out, **geo)).ok == 2
     summary = label_manifest_ray(str(two), ray_out, **geo)
     assert summary.ok == 2 and summary.success, summary.text(ray_out)
+    assert "WGS 84 [lon, lat]" in summary.text(ray_out) and "ego frame" not in summary.text(ray_out)  # what it wrote
     for s in ids:
         a = json.loads(output_path(ray_out, s).read_text())
         b = json.loads(output_path(http_out, s).read_text())
@@ -323,3 +324,43 @@ def test_a_manifest_uri(cluster, dataset, tmp_path):
     summary = label_manifest_ray((one / "manifest.jsonl").as_uri(), out, light_uploads=False)
     assert summary.ok == 1 and summary.success, summary.text(out)
     assert not list(out.glob(".*.tmp"))
+
+
+def test_the_ray_engine_refuses_an_over_cap_image_as_the_service_does(tmp_path):
+    """A PNG over the full-size decode cap (64 x the model input) within the header limits: the CPU stage of the
+    Ray engine (--full-resolution, in-process) refuses it with the service's status and sentence, not decoding
+    it at full size (no Ray cluster needed: the stage is a plain function)."""
+    import numpy as np
+    from PIL import Image
+
+    from scalablemap.client.testing import write_synthetic_manifest
+    from scalablemap.fleet.engine import resolve_model
+    from scalablemap.fleet.stages import StageOptions, prepare_rows
+    from scalablemap.formats.manifest import iter_manifest_lines
+    from scalablemap.service.errors import ProblemError
+    from scalablemap.service.parsing import Limits, decode_image
+
+    model = resolve_model(None, "nano")
+    h, w = json.loads(model.cfg_json)["image_size"]
+    size = (3072, 1730)
+    assert size[0] * size[1] > 64 * h * w  # over the cap, under max_image_pixels
+    m = write_synthetic_manifest(tmp_path / "ds", 1, image_size=size)
+    sample = next(iter(iter_manifest_lines(m))).sample
+    png = tmp_path / "ds" / "front.png"
+    Image.new("RGB", size, (90, 120, 150)).save(png)
+    images = {cam: str((m.parent / rel).resolve()) for cam, rel in sample.images.items()}
+    images["CAM_FRONT"] = str(png)
+    batch = {
+        "line": np.array([1]),
+        "sample_id": np.array([sample.sample_id], dtype=object),
+        "file": np.array(["x.geojson"], dtype=object),
+        "images": np.array([json.dumps(images)], dtype=object),
+        "calibration": np.array([sample.calibration().model_dump_json()], dtype=object),
+    }
+    out = prepare_rows(batch, options=StageOptions(model.cfg_json, None, light=False))
+    record = json.loads(out["error"][0])
+    with pytest.raises(ProblemError) as service:
+        decode_image("CAM_FRONT", png.read_bytes(), Limits(), (h, w))
+    assert record["status"] == service.value.status == 413
+    assert record["reason"] == service.value.detail and "full size" in record["reason"]
+    assert record["field"] == "images.CAM_FRONT" and record["error"] == "ImageTooLarge"

@@ -338,6 +338,7 @@ class LabelSummary:
     by_server: Counter = field(default_factory=Counter)
     crs: str = EGO  # the frame this run wrote
     kinds: dict = field(default_factory=dict)  # failure kind -> [count, the first one's text]
+    notes: list = field(default_factory=list)  # what the engine adds at the end (one line each)
 
     @property
     def success(self) -> bool:
@@ -365,13 +366,15 @@ class LabelSummary:
             lines.append(f"resume: {self.recovered} index lines recovered, {self.temp_removed} temp files removed")
         if self.overwritten:
             lines.append(f"--overwrite: {self.overwritten} earlier sample files removed first")
-        lines.append(f"output: {out_dir} ({FRAME_WORDS.get(self.crs, self.crs)}); index {out_dir / INDEX_NAME}")
+        frame = "WGS 84 [lon, lat] degrees" if self.crs == WGS84 else "ego frame: x forward, y left, metres"
+        lines.append(f"output: {out_dir} ({frame}); index {out_dir / INDEX_NAME}")
         if self.failed:
             lines.append(f"failures: {out_dir / FAILURES_NAME}; by kind, with the first of each:")
             for kind, (n, first) in list(self.kinds.items())[:6]:
                 lines.append(f"  {kind}: {n}, first {first}")
             if len(self.kinds) > 6:
                 lines.append(f"  ... and {len(self.kinds) - 6} more kinds")
+        lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
 

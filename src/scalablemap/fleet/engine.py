@@ -63,6 +63,14 @@ from scalablemap.labeling import (
 
 log = logging.getLogger("scalablemap.fleet")
 
+# Ray Data starts its model actors with max_restarts=-1 and hands them its context and map function through the
+# object store; Ray core (2.47 and later) then logs, at ERROR level from C++ on the driver's stderr, that such an
+# actor's restart would fail if those objects were lost (ray-project/ray#53727). They are the driver's and live
+# as long as the job (a killed actor is restarted: tests/test_fleet_ray.py), so the line is no failure of the run.
+RAY_RESTART_NOTE = (
+    "Ray's 'core_worker.cc ... E ... has constructor arguments in the object store and max_restarts > 0' line is "
+    "Ray's notice about restarting Ray Data's actors, not an error of this run (docs/fleet.md)"
+)
 DEFAULT_WINDOW = 5000  # samples per Ray Dataset: bounds the driver's memory and the object store's queue
 DECODE_BATCH = 2  # samples per CPU task
 DECODE_MEMORY = 512 * 1024 * 1024  # bytes reserved per CPU task (the worker with torch, six decoded images)
@@ -388,6 +396,7 @@ def label_manifest_ray(
                 _data_context()
                 _quiet_console()
                 _walk(d)
+                run.summary.notes.append(RAY_RESTART_NOTE)
         finally:
             source.close()
     return run.summary
