@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str, str | None]] = {
     "eval": ("scalablemap.evaluation.cli", "chamfer-distance AP (MapTR protocol)", None),
     "label": ("scalablemap.client.label", "label a manifest through one or more servers", None),
     "render": ("scalablemap.client.render_cli", "draw a prediction (BEV, cameras, ground truth) to PNG", None),
+    "map": ("scalablemap.maps.cli", "one map from many frames' labels: build, eval, diff (map frame + WGS 84)", "geo"),
     "bench": ("scalablemap.bench.cli", "benchmarks: model speed and HTTP serving", "model"),
 }
 
@@ -84,6 +85,35 @@ def _top_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _command_module(name: str, rest: list[str]) -> tuple[str, str | None]:
+    """(module, extra) that implements `scalablemap NAME` for these arguments (label --engine ray: the fleet)."""
+    module_name, _help, extra = COMMANDS[name]
+    engine = CommandParser(prog=f"scalablemap {name}", add_help=False)
+    engine.add_argument("--engine", choices=("http", "ray"), default="http")
+    if name == "label" and engine.parse_known_args(rest)[0].engine == "ray":  # Ray Data: scalablemap.fleet
+        module_name, extra = "scalablemap.fleet.cli", "ray"
+    if name == "render" and any(a == "--map" or a.startswith("--map=") for a in rest):  # a whole map
+        module_name, extra = "scalablemap.maps.render_cli", "geo"
+    return module_name, extra
+
+
+def command_parser(name: str, rest: list[str]):
+    """(module, parser) of the subcommand `name` as `main` builds them for the arguments `rest` (the docs' tests
+    parse every documented command line with it). ModuleNotFoundError when an optional extra is missing."""
+    module = importlib.import_module(_command_module(name, rest)[0])
+    parser = CommandParser(prog=f"scalablemap {name}", description=COMMANDS[name][1])
+    if name == "label":
+        parser.add_argument(
+            "--engine",
+            choices=("http", "ray"),
+            default="http",
+            help="http: concurrent requests to running services (default); ray: a Ray Data job, the model in "
+            "Ray actors or, with --server, actors calling services (the [ray] extra; see docs/fleet.md)",
+        )
+    module.add_arguments(parser)  # may read the model's config (the ablation rows, for `train`)
+    return module, parser
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     top = _top_parser()
@@ -102,27 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         tune_malloc()
     if name not in COMMANDS:
         top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
-    module_name, help_text, extra = COMMANDS[name]
-    engine = CommandParser(prog=f"scalablemap {name}", add_help=False)
-    engine.add_argument("--engine", choices=("http", "ray"), default="http")
-    if name == "label" and engine.parse_known_args(rest)[0].engine == "ray":  # Ray Data: scalablemap.fleet
-        module_name, extra = "scalablemap.fleet.cli", "ray"
+    extra = _command_module(name, rest)[1]
     try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:  # an optional extra is missing
-        return _missing(name, e, extra)
-    parser = CommandParser(prog=f"scalablemap {name}", description=help_text)
-    if name == "label":
-        parser.add_argument(
-            "--engine",
-            choices=("http", "ray"),
-            default="http",
-            help="http: concurrent requests to running services (default); ray: a Ray Data job, the model in "
-            "Ray actors or, with --server, actors calling services (the [ray] extra; see docs/fleet.md)",
-        )
-    try:
-        module.add_arguments(parser)  # may read the model's config (the ablation rows, for `train`)
-    except ModuleNotFoundError as e:
+        module, parser = command_parser(name, rest)
+    except ModuleNotFoundError as e:  # an optional extra is missing (importing the module or building its options)
         return _missing(name, e, extra)
     args = parser.parse_args(rest)
     try:

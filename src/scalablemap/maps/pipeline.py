@@ -124,6 +124,10 @@ def build_map(
             "manifest": None if manifest is None else str(manifest),
             "built": datetime.now(UTC).isoformat(timespec="seconds"),
             "options": opt.to_json(),
+            "tracks": {
+                d: [np.round(f.translation, 1).tolist() for f in frames if f.drive_id == d]
+                for d in sorted({f.drive_id for f in frames})
+            },
             "alignment": {"per_drive_mean_correction": summary, "units": "[east m, north m, yaw deg]"},
             "properties": "observations: frames that saw the element; in_view: frames that had its place in "
             "view; support = observed / in view; score: fused evidence per view in [0, 1]; first_seen / "
