@@ -348,6 +348,20 @@ def coerce_calibration(calibration: Any, sample_id: str | None) -> Calibration:
 
 
 # --- servers -----------------------------------------------------------------------------------------------------
+def _predict_params(score_threshold, max_elements) -> dict[str, str]:
+    """The query parameters of /v1/predict, checked: score_threshold in [0, 1], max_elements an integer >= 0."""
+    params: dict[str, str] = {}
+    if score_threshold is not None:
+        if not isinstance(score_threshold, (int, float)) or not 0.0 <= float(score_threshold) <= 1.0:
+            raise InvalidInputError(f"score_threshold must be in [0, 1], got {score_threshold!r}")
+        params["score_threshold"] = repr(float(score_threshold))
+    if max_elements is not None:
+        if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements < 0:
+            raise InvalidInputError(f"max_elements must be an integer >= 0, got {max_elements!r}")
+        params["max_elements"] = str(max_elements)
+    return params
+
+
 @dataclass
 class _Server:
     url: str
@@ -549,15 +563,27 @@ class BaseMapClient:
                 f"images: missing cameras {missing}, unknown cameras {unknown}; expected {list(CAMERA_ORDER)}"
             )
         calib = coerce_calibration(calibration, sample_id)
-        params: dict[str, Any] = {}
-        if score_threshold is not None:
-            if not isinstance(score_threshold, (int, float)) or not 0.0 <= float(score_threshold) <= 1.0:
-                raise InvalidInputError(f"score_threshold must be in [0, 1], got {score_threshold!r}")
-            params["score_threshold"] = repr(float(score_threshold))
-        if max_elements is not None:
-            if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements < 0:
-                raise InvalidInputError(f"max_elements must be an integer >= 0, got {max_elements!r}")
-            params["max_elements"] = str(max_elements)
+        params = _predict_params(score_threshold, max_elements)
+        files, scales = self._image_parts(images, upload_size)
+        if scales:
+            calib = scaled_calibration(calib, scales)
+        httpx_timeout = self._httpx_timeout(timeout)
+        headers = {}
+        if httpx_timeout.read is not None and 0 < httpx_timeout.read * 1000 <= C.MAX_REQUEST_TIMEOUT_MS:
+            headers[C.REQUEST_TIMEOUT_HEADER] = str(max(1, int(httpx_timeout.read * 1000)))
+        return PreparedRequest(
+            method="POST",
+            path="/v1/predict",
+            params=params,
+            data={"calibration": calib.model_dump_json()},
+            files=files,
+            headers=headers,
+            timeout=httpx_timeout,
+            sample_id=calib.sample_id,
+        )
+
+    def _image_parts(self, images: Mapping[str, Any], upload_size: tuple[int, int] | None):
+        """-> (the six multipart image parts in CAMERA_ORDER, {camera: (sx, sy)} of the light uploads' scales)."""
         files = []
         scales: dict[str, tuple[float, float]] = {}
         for cam in CAMERA_ORDER:
@@ -576,22 +602,7 @@ class BaseMapClient:
                 )
             ext = "png" if ctype == "image/png" else "jpg"
             files.append((cam, (f"{cam}.{ext}", data, ctype)))
-        if scales:
-            calib = scaled_calibration(calib, scales)
-        httpx_timeout = self._httpx_timeout(timeout)
-        headers = {}
-        if httpx_timeout.read is not None and 0 < httpx_timeout.read * 1000 <= C.MAX_REQUEST_TIMEOUT_MS:
-            headers[C.REQUEST_TIMEOUT_HEADER] = str(max(1, int(httpx_timeout.read * 1000)))
-        return PreparedRequest(
-            method="POST",
-            path="/v1/predict",
-            params=params,
-            data={"calibration": calib.model_dump_json()},
-            files=files,
-            headers=headers,
-            timeout=httpx_timeout,
-            sample_id=calib.sample_id,
-        )
+        return files, scales
 
     # --- light uploads: the served model's input size --------------------------------------------------------
     def _upload_size_needed(self, now: float | None = None) -> bool:

@@ -138,39 +138,33 @@ class _Handler(BaseHTTPRequestHandler):
         else:
             self._problem(404, "not-found", f"no route {path}")
 
-    def do_POST(self) -> None:
-        st = self.server.state
-        st.record(self)
-        url = urlsplit(self.path)
-        length = int(self.headers.get("Content-Length") or 0)
-        body = self.rfile.read(length)
+    def _refused_head(self, st, url) -> bool:
+        """Answer (and True) when the route, the key, an injected failure or the media type refuses the request."""
         if url.path != "/v1/predict":
-            return self._problem(404, "not-found", f"no route {url.path}")
-        if st.api_key is not None and self.headers.get("Authorization") != f"Bearer {st.api_key}":
-            return self._problem(
+            self._problem(404, "not-found", f"no route {url.path}")
+        elif st.api_key is not None and self.headers.get("Authorization") != f"Bearer {st.api_key}":
+            self._problem(
                 401,
                 "unauthorized",
                 "a valid API key is required (Authorization: Bearer <key>)",
                 [field_error("header.Authorization", "missing or invalid bearer token")],
                 headers={"WWW-Authenticate": 'Bearer realm="scalablemap"'},
             )
-        forced = st.next_forced_status()
-        if forced is not None:
-            return self._problem(forced, "injected", "injected failure", headers={"Retry-After": "0.01"})
-        ctype = self.headers.get("Content-Type", "")
-        if not ctype.startswith("multipart/form-data"):
-            return self._problem(
+        elif (forced := st.next_forced_status()) is not None:
+            self._problem(forced, "injected", "injected failure", headers={"Retry-After": "0.01"})
+        elif not self.headers.get("Content-Type", "").startswith("multipart/form-data"):
+            self._problem(
                 415,
                 "unsupported-media-type",
                 "Content-Type must be multipart/form-data",
                 [field_error("header.Content-Type", "expected multipart/form-data")],
             )
-        try:
-            parts = _parse_multipart(ctype, body)
-        except ValueError as e:
-            return self._problem(
-                400, "malformed-multipart", f"malformed multipart body: {e}", [field_error("body", str(e))]
-            )
+        else:
+            return False
+        return True
+
+    def _refused_parts(self, parts: dict) -> bool:
+        """Answer (and True) unless the parts are the six decodable images and the calibration."""
         errors = [field_error(c, "missing image part") for c in CAMERA_ORDER if c not in parts]
         if "calibration" not in parts:
             errors.append(field_error("calibration", "missing calibration part (JSON)"))
@@ -179,9 +173,9 @@ class _Handler(BaseHTTPRequestHandler):
             for n in sorted(set(parts) - set(CAMERA_ORDER) - {"calibration"})
         ]
         if errors:
-            return self._problem(
-                422, "invalid-parts", "the request's parts are not exactly the six cameras and the calibration", errors
-            )
+            msg = "the request's parts are not exactly the six cameras and the calibration"
+            self._problem(422, "invalid-parts", msg, errors)
+            return True
         for cam in CAMERA_ORDER:
             data = parts[cam][1]
             if not (data[:3] == b"\xff\xd8\xff" or data[:8] == b"\x89PNG\r\n\x1a\n"):
@@ -193,7 +187,25 @@ class _Handler(BaseHTTPRequestHandler):
             except (OSError, ValueError) as e:
                 errors.append(field_error(cam, f"corrupt or unsupported image data: {e}"))
         if errors:
-            return self._problem(422, "invalid-image", f"{errors[0]['field']} could not be decoded", errors)
+            self._problem(422, "invalid-image", f"{errors[0]['field']} could not be decoded", errors)
+        return bool(errors)
+
+    def do_POST(self) -> None:
+        st = self.server.state
+        st.record(self)
+        url = urlsplit(self.path)
+        length = int(self.headers.get("Content-Length") or 0)
+        body = self.rfile.read(length)
+        if self._refused_head(st, url):
+            return None
+        try:
+            parts = _parse_multipart(self.headers.get("Content-Type", ""), body)
+        except ValueError as e:
+            return self._problem(
+                400, "malformed-multipart", f"malformed multipart body: {e}", [field_error("body", str(e))]
+            )
+        if self._refused_parts(parts):
+            return None
         try:
             calib = Calibration.model_validate_json(parts["calibration"][1])
         except ValidationError as e:
@@ -204,14 +216,13 @@ class _Handler(BaseHTTPRequestHandler):
                 "calibration failed validation: " + "; ".join(f"{x['field']}: {x['message']}" for x in errs[:5]),
                 errs,
             )
-        sample_id = calib.sample_id
         q = parse_qs(url.query)
         thr = float(q.get("score_threshold", ["0"])[0])
         mx = int(q["max_elements"][0]) if "max_elements" in q else None
         t0 = time.perf_counter()
         if st.delay:
             time.sleep(st.delay)
-        doc = fake_prediction(sample_id, thr, mx)
+        doc = fake_prediction(calib.sample_id, thr, mx)
         ms = (time.perf_counter() - t0) * 1000
         st.count_prediction()
         self._send(200, doc, headers={"Server-Timing": f"infer;dur={ms:.3f}, total;dur={ms + 0.1:.3f}"})

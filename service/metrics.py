@@ -44,7 +44,18 @@ class Metrics:
     def __init__(self, max_batch_size: int = 64):
         disable_created_metrics()  # no `*_created` series: half the scrape size, nothing we alert on
         self.registry = CollectorRegistry(auto_describe=True)
-        r = self.registry
+        self._request_metrics(self.registry, max_batch_size)
+        self._state_metrics(self.registry)
+        # Create every label set up front: series exist (at 0) before the first request.
+        for st in STAGES:
+            self.stage.labels(st)
+        for reason in REJECT_REASONS:
+            self.rejected.labels(reason)
+        for route in ("/v1/predict",):
+            self.request_latency.labels(route)
+
+    def _request_metrics(self, r: CollectorRegistry, max_batch_size: int) -> None:
+        """Requests, their latency and stages, and the batches they ran in."""
         self.requests = Counter(
             "scalablemap_http_requests",
             "HTTP requests by route, method and status",
@@ -75,6 +86,10 @@ class Metrics:
         self.batch_exec = Histogram(
             "scalablemap_batch_exec_seconds", "Execution time of one batch", buckets=_LAT_BUCKETS, registry=r
         )
+
+    def _state_metrics(self, r: CollectorRegistry) -> None:
+        """What the service holds now: queue, requests and uploads in flight, memory bound, readiness, rejections,
+        the loaded model."""
         self.queue_depth = Gauge(
             "scalablemap_queue_depth", "Prediction requests waiting in the batcher queue", registry=r
         )
@@ -102,14 +117,6 @@ class Metrics:
             ["preset", "checkpoint_sha256", "device", "batch_mode"],
             registry=r,
         )
-
-        # Create every label set up front: series exist (at 0) before the first request.
-        for st in STAGES:
-            self.stage.labels(st)
-        for reason in REJECT_REASONS:
-            self.rejected.labels(reason)
-        for route in ("/v1/predict",):
-            self.request_latency.labels(route)
 
     def observe_stages(self, **seconds: float) -> None:
         for k, v in seconds.items():

@@ -370,7 +370,12 @@ def project_polyline_to_image(
         return []
     M = np.asarray(ego2img, dtype=np.float64)
     Hm = np.concatenate([P, np.ones((len(P), 1))], axis=1) @ M.T  # (N, 4): (u*d, v*d, d, 1)
-    W_img, H_img = float(image_size[0]), float(image_size[1])
+    return _visible_pieces(Hm, float(image_size[0]), float(image_size[1]), z_near)
+
+
+def _visible_pieces(Hm: np.ndarray, W_img: float, H_img: float, z_near: float) -> list[np.ndarray]:
+    """Homogeneous image points (N, 4) of a polyline -> its connected pieces within depth >= z_near and the image
+    rectangle, as (K, 2) pixel arrays."""
     pieces: list[list[np.ndarray]] = []
     current: list[np.ndarray] = []
 

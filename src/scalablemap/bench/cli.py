@@ -7,8 +7,7 @@ import json
 import sys
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="what", required=True)
+def _add_model_parser(sub) -> None:
     m = sub.add_parser("model", help="model forward latency per stage")
     m.add_argument("--preset", action="append", help="preset (repeatable); default: every preset")
     m.add_argument("--batch-size", type=int, action="append", help="batch size (repeatable); default 1")
@@ -20,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--checkpoint", help="load weights (and preset) from a checkpoint")
     m.add_argument("--json", help="write the results here")
 
+
+def _add_serve_parser(sub) -> None:
     s = sub.add_parser("serve", help="HTTP latency/throughput against a real server")
     s.add_argument("--preset")
     s.add_argument("--checkpoint")
@@ -56,6 +57,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--json", help="write the results here")
     s.add_argument("--plot", help="also write a latency-vs-throughput PNG here")
 
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="what", required=True)
+    _add_model_parser(sub)
+    _add_serve_parser(sub)
+
     from scalablemap.bench.label_bench import add_parser as add_label_parser
 
     add_label_parser(sub)  # `bench label`: --engine ray against the HTTP labeler
@@ -87,6 +94,89 @@ def _model_usage_problem(args) -> str | None:
     return None
 
 
+def _run_model(args, log) -> dict:
+    from scalablemap.bench.model_bench import bench_model, format_table
+    from scalablemap.model.config import PRESETS
+
+    results = []
+    for p in args.preset or list(PRESETS):
+        for b in args.batch_size or [1]:
+            log(f"bench model {p} batch {b} on {args.device} ({args.dtype})...")
+            results.append(
+                bench_model(p, b, args.device, args.repeats, args.warmup, args.dtype, args.compile, args.checkpoint)
+            )
+    print(format_table(results))
+    print(
+        "stages: backbone (+FPN), position-aware encoder, instance branch + SGFF fusion, decoder + heads, "
+        "post-processing; medians in ms"
+    )
+    return {"results": results}
+
+
+def _run_light(args, log) -> dict:
+    from scalablemap.bench.serve_bench import bench_light
+
+    out = bench_light(
+        args.preset,
+        args.checkpoint,
+        samples=args.light_samples,
+        seed=args.light_seed,
+        image_format=args.light_format,
+        quality=args.light_quality,
+        model_repeats=args.model_repeats,
+        rounds=args.rounds,
+        workdir=args.workdir,
+        device=args.device,
+        extra_server_args=tuple(args.server_arg),
+        log=log,
+    )
+    print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "ratios", "agreement")}, indent=2))
+    print(json.dumps({k: {m: out[k][m] for m in ("mAP", "overhead_ratio")} for k in ("full", "light")}, indent=2))
+    return out
+
+
+def _run_serve(args, log) -> dict:
+    from scalablemap.bench.serve_bench import bench_serve
+
+    out = bench_serve(
+        args.preset,
+        args.checkpoint,
+        tuple(args.concurrency),
+        args.max_batch_size,
+        args.max_wait_ms,
+        args.requests_per_worker,
+        open_loop_rates=tuple(args.open_loop),
+        open_loop_duration=args.open_loop_duration,
+        model_repeats=args.model_repeats,
+        rounds=args.rounds,
+        workdir=args.workdir,
+        device=args.device,
+        extra_server_args=tuple(args.server_arg),
+        log=log,
+    )
+    print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain")}, indent=2))
+    return out
+
+
+def _runner(args):
+    """The function that runs `bench <what>`: (args, log) -> the JSON-able result."""
+    if args.what == "model":
+        return _run_model
+    if args.what == "soak":
+        from scalablemap.bench.soak import run
+
+        return run
+    if args.what == "train":
+        from scalablemap.bench.train_bench import run
+
+        return run
+    if args.what == "label":
+        from scalablemap.bench.label_bench import run
+
+        return run
+    return _run_light if getattr(args, "light", False) else _run_serve
+
+
 def main(args) -> int:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -101,75 +191,7 @@ def main(args) -> int:
         if problem:
             log(f"scalablemap bench model: {problem}")
             return 2
-        from scalablemap.bench.model_bench import bench_model, format_table
-        from scalablemap.model.config import PRESETS
-
-        presets = args.preset or list(PRESETS)
-        sizes = args.batch_size or [1]
-        results = []
-        for p in presets:
-            for b in sizes:
-                log(f"bench model {p} batch {b} on {args.device} ({args.dtype})...")
-                results.append(
-                    bench_model(p, b, args.device, args.repeats, args.warmup, args.dtype, args.compile, args.checkpoint)
-                )
-        print(format_table(results))
-        print(
-            "stages: backbone (+FPN), position-aware encoder, instance branch + SGFF fusion, decoder + heads, "
-            "post-processing; medians in ms"
-        )
-        out = {"results": results}
-    elif args.what == "soak":
-        from scalablemap.bench.soak import run as run_soak
-
-        out = run_soak(args, log)
-    elif args.what == "train":
-        from scalablemap.bench.train_bench import run as run_train
-
-        out = run_train(args, log)
-    elif args.what == "label":
-        from scalablemap.bench.label_bench import run as run_label
-
-        out = run_label(args, log)
-    elif getattr(args, "light", False):
-        from scalablemap.bench.serve_bench import bench_light
-
-        out = bench_light(
-            args.preset,
-            args.checkpoint,
-            samples=args.light_samples,
-            seed=args.light_seed,
-            image_format=args.light_format,
-            quality=args.light_quality,
-            model_repeats=args.model_repeats,
-            rounds=args.rounds,
-            workdir=args.workdir,
-            device=args.device,
-            extra_server_args=tuple(args.server_arg),
-            log=log,
-        )
-        print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "ratios", "agreement")}, indent=2))
-        print(json.dumps({k: {m: out[k][m] for m in ("mAP", "overhead_ratio")} for k in ("full", "light")}, indent=2))
-    else:
-        from scalablemap.bench.serve_bench import bench_serve
-
-        out = bench_serve(
-            args.preset,
-            args.checkpoint,
-            tuple(args.concurrency),
-            args.max_batch_size,
-            args.max_wait_ms,
-            args.requests_per_worker,
-            open_loop_rates=tuple(args.open_loop),
-            open_loop_duration=args.open_loop_duration,
-            model_repeats=args.model_repeats,
-            rounds=args.rounds,
-            workdir=args.workdir,
-            device=args.device,
-            extra_server_args=tuple(args.server_arg),
-            log=log,
-        )
-        print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain")}, indent=2))
+    out = _runner(args)(args, log)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)

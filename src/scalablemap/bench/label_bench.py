@@ -154,20 +154,8 @@ def object_store_figures(session_dir: Path) -> dict:
     }
 
 
-def bench_label(
-    samples: int = 200,
-    image_size: str = "1600x900",
-    seed: int = 424242,
-    workdir: str | Path | None = None,
-    data: str | Path | None = None,
-    ray_args: tuple[str, ...] = (),
-    log=print,
-) -> dict:
-    """Run the comparison (see the module docstring) and return its figures."""
-    import httpx
-
-    work = Path(workdir) if workdir else Path.cwd() / f"bench-label-{datetime.now():%Y%m%d-%H%M%S}"
-    work.mkdir(parents=True, exist_ok=True)
+def _dataset(data, work: Path, samples: int, image_size: str, seed: int, log) -> Path:
+    """The manifest to label: `data`'s, or a synthetic set written into `work/data` (once)."""
     if data is None:
         data = work / "data"
         if not (data / "manifest.jsonl").exists():
@@ -175,11 +163,28 @@ def bench_label(
             cmd = [sys.executable, "-m", "scalablemap.cli", "synth", "--out", str(data), "--samples", str(samples)]
             cmd += ["--seed", str(seed), "--image-size", image_size, "--workers", str(min(2, os.cpu_count() or 1))]
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    manifest = Path(data) / "manifest.jsonl"
-    n = sum(1 for line in manifest.read_text().splitlines() if line.strip())
-    result: dict = {"machine": _machine(), "samples": n, "image_size": image_size, "manifest": str(manifest)}
+    return Path(data) / "manifest.jsonl"
 
-    # --- HTTP labeler against a local server --------------------------------------------------------------------
+
+def _wait_ready(server: subprocess.Popen, url: str, log_path: Path, timeout_s: float = 300.0) -> None:
+    import httpx
+
+    t0 = time.monotonic()
+    while True:
+        if server.poll() is not None:
+            raise RuntimeError(f"server exited; see {log_path}")
+        try:
+            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() - t0 > timeout_s:
+            raise RuntimeError(f"server not ready after {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def _http_run(manifest: Path, work: Path, log) -> tuple[dict, Path]:
+    """The HTTP labeler against a local `scalablemap serve` -> (its figures, its output folder)."""
     import socket
 
     with socket.socket() as s:
@@ -194,21 +199,11 @@ def bench_label(
         stderr=subprocess.STDOUT,
         env=dict(os.environ, SCALABLEMAP_LOG_LEVEL="WARNING"),
     )
+    http_out = work / "labels-http"
     try:
-        while True:
-            if server.poll() is not None:
-                raise RuntimeError(f"server exited; see {work / 'serve.log'}")
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() - t0 > 300:
-                raise RuntimeError("server not ready after 300 s")
-            time.sleep(0.2)
+        _wait_ready(server, url, work / "serve.log")
         server_start = time.monotonic() - t0
         log(f"http: server ready in {server_start:.1f} s; labelling")
-        http_out = work / "labels-http"
         load0 = os.getloadavg()
         http = _run_driver(
             ["label", "--manifest", str(manifest), "--server", url, "--out", str(http_out), "--quiet"],
@@ -226,22 +221,21 @@ def bench_label(
             server.kill()
             server.wait()
         server_log.close()
-    http["samples_per_s"] = n / http["wall_s"]
-    http["steady_samples_per_s"] = _steady_rate(http_out)
-    result["http"] = http
-    log(f"http: {http['samples_per_s']:.2f} samples/s")
+    return http, http_out
 
-    # --- Ray engine on a local cluster -----------------------------------------------------------------------
+
+def _ray_run(manifest: Path, work: Path, ray_args: tuple[str, ...], log) -> tuple[dict, Path]:
+    """`label --engine ray` on a local Ray cluster started here -> (its figures, its output folder)."""
     import ray
 
     t0 = time.monotonic()
     ray.init(include_dashboard=False, logging_level="WARNING", log_to_driver=False)
+    ray_out = work / "labels-ray"
     try:
         address = ray.get_runtime_context().gcs_address
         ray_start = time.monotonic() - t0
         store_capacity = ray.cluster_resources().get("object_store_memory", 0.0)
         log(f"ray: cluster up in {ray_start:.1f} s ({ray.cluster_resources().get('CPU', 0):g} CPUs); labelling")
-        ray_out = work / "labels-ray"
         load0 = os.getloadavg()
         rres = _run_driver(
             ["label", "--engine", "ray", "--manifest", str(manifest), "--out", str(ray_out), "--quiet"]
@@ -249,7 +243,7 @@ def bench_label(
             work / "ray-driver.json",
             work / "label-ray.log",
         )
-        try:  # the session folder of the cluster started above (no public API names it)
+        try:  # the session folder of the cluster started above (no public API names it; a benchmark-only read)
             session_dir = Path(ray._private.worker._global_node.get_session_dir_path())
         except AttributeError:
             session_dir = Path("/tmp/ray/session_latest")
@@ -257,13 +251,36 @@ def bench_label(
         ray.shutdown()
     rres["loadavg_1min_before_after"] = [load0[0], os.getloadavg()[0]]
     rres["cluster_start_s"] = ray_start
-    rres["samples_per_s"] = n / rres["wall_s"]
-    rres["steady_samples_per_s"] = _steady_rate(ray_out)
     rres["ray_args"] = list(ray_args)
     rres["object_store"] = {"capacity_mb": store_capacity / 2**20, **object_store_figures(session_dir)}
+    return rres, ray_out
+
+
+def bench_label(
+    samples: int = 200,
+    image_size: str = "1600x900",
+    seed: int = 424242,
+    workdir: str | Path | None = None,
+    data: str | Path | None = None,
+    ray_args: tuple[str, ...] = (),
+    log=print,
+) -> dict:
+    """Run the comparison (see the module docstring) and return its figures."""
+    work = Path(workdir) if workdir else Path.cwd() / f"bench-label-{datetime.now():%Y%m%d-%H%M%S}"
+    work.mkdir(parents=True, exist_ok=True)
+    manifest = _dataset(data, work, samples, image_size, seed, log)
+    n = sum(1 for line in manifest.read_text().splitlines() if line.strip())
+    result: dict = {"machine": _machine(), "samples": n, "image_size": image_size, "manifest": str(manifest)}
+    http, http_out = _http_run(manifest, work, log)
+    http["samples_per_s"] = n / http["wall_s"]
+    http["steady_samples_per_s"] = _steady_rate(http_out)
+    result["http"] = http
+    log(f"http: {http['samples_per_s']:.2f} samples/s")
+    rres, ray_out = _ray_run(manifest, work, ray_args, log)
+    rres["samples_per_s"] = n / rres["wall_s"]
+    rres["steady_samples_per_s"] = _steady_rate(ray_out)
     result["ray"] = rres
     log(f"ray: {rres['samples_per_s']:.2f} samples/s")
-
     result["ratio_samples_per_s"] = rres["samples_per_s"] / http["samples_per_s"]
     if rres["steady_samples_per_s"] and http["steady_samples_per_s"]:
         result["ratio_steady_samples_per_s"] = rres["steady_samples_per_s"] / http["steady_samples_per_s"]

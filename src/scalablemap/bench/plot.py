@@ -9,6 +9,30 @@ from pathlib import Path
 _SETTING_LABEL = {"max_batch_size_1": "max_batch_size 1", "batched": "batched"}
 
 
+def _plot_setting(ax, res: dict, label: str, col: str) -> bool:
+    """One setting's closed-loop line (p50 solid, p99 dotted, c=N annotated) and open-loop crosses; False when
+    it has no closed-loop run (nothing drawn)."""
+    closed = sorted(((int(c), r) for c, r in res.items() if c.isdigit()), key=lambda t: t[0])
+    if not closed:
+        return False
+    xs = [r["samples_per_s"] for _, r in closed]
+    p50 = [r["latency_ms"].get("p50", float("nan")) for _, r in closed]
+    p99 = [r["latency_ms"].get("p99", float("nan")) for _, r in closed]
+    ax.plot(xs, p50, "o-", color=col, label=f"{label} p50")
+    ax.plot(xs, p99, "o:", color=col, alpha=0.6, label=f"{label} p99")
+    for (c, _), x, y in zip(closed, xs, p50):
+        ax.annotate(f"c={c}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=col)
+    for key, r in res.items():
+        if key.startswith("open@") and r.get("ok"):
+            lat = r["latency_ms"]
+            ax.plot([r["samples_per_s"]] * 2, [lat["p50"], lat["p99"]], "x--", color=col, alpha=0.8)
+            ax.annotate(
+                f"open {key[5:]}/s", (r["samples_per_s"], lat["p99"]),
+                textcoords="offset points", xytext=(4, 0), fontsize=7, color=col,
+            )  # fmt: skip
+    return True
+
+
 def plot_serve(sources: Sequence[str | Path | dict], out_png: str | Path, title: str | None = None) -> Path:
     """One line per (result, setting): p50 latency (solid) and p99 (dotted) against samples/s, one point per
     closed-loop concurrency (annotated c=N); open-loop runs as crosses (p50 and p99 at the offered rate).
@@ -29,36 +53,8 @@ def plot_serve(sources: Sequence[str | Path | dict], out_png: str | Path, title:
         named = len(sources) > 1 and not isinstance(src, dict)
         tag = f"{doc.get('preset', '?')}" + (f" [{Path(src).stem}]" if named else "")
         for setting, res in doc.get("results", {}).items():
-            closed = sorted(((int(c), r) for c, r in res.items() if c.isdigit()), key=lambda t: t[0])
-            if not closed:
-                continue
-            col = colors[k % len(colors)]
-            k += 1
-            xs = [r["samples_per_s"] for _, r in closed]
-            p50 = [r["latency_ms"].get("p50", float("nan")) for _, r in closed]
-            p99 = [r["latency_ms"].get("p99", float("nan")) for _, r in closed]
-            label = f"{tag} {_SETTING_LABEL.get(setting, setting)}"
-            ax.plot(xs, p50, "o-", color=col, label=f"{label} p50")
-            ax.plot(xs, p99, "o:", color=col, alpha=0.6, label=f"{label} p99")
-            for (c, _), x, y in zip(closed, xs, p50):
-                ax.annotate(f"c={c}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=col)
-            for key, r in res.items():
-                if key.startswith("open@") and r.get("ok"):
-                    ax.plot(
-                        [r["samples_per_s"]] * 2,
-                        [r["latency_ms"]["p50"], r["latency_ms"]["p99"]],
-                        "x--",
-                        color=col,
-                        alpha=0.8,
-                    )
-                    ax.annotate(
-                        f"open {key[5:]}/s",
-                        (r["samples_per_s"], r["latency_ms"]["p99"]),
-                        textcoords="offset points",
-                        xytext=(4, 0),
-                        fontsize=7,
-                        color=col,
-                    )
+            if _plot_setting(ax, res, f"{tag} {_SETTING_LABEL.get(setting, setting)}", colors[k % len(colors)]):
+                k += 1
     ax.set_xlabel("throughput (samples/s)")
     ax.set_ylabel("end-to-end HTTP latency (ms)")
     ax.set_yscale("log")

@@ -30,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -184,6 +185,121 @@ class DecodeTimer:
         return out
 
 
+@dataclass
+class _Rounds:
+    """The interleaved rounds' samples: bare forwards, decodes and HTTP latencies at concurrency 1 (seconds)."""
+
+    fwd_s: list = field(default_factory=list)
+    dec_s: list = field(default_factory=list)
+    http_s: list = field(default_factory=list)
+    per_round: list = field(default_factory=list)
+
+
+def _interleaved_rounds(url, sample, timer, decoder, rounds: int, repeats: int, acc: _Rounds, log) -> dict:
+    """`rounds` times: a block of bare forwards, of decodes, then of HTTP requests at concurrency 1, so a machine
+    that slows down mid-run slows every side alike. -> the concurrency-1 result of the max_batch_size 1 server."""
+    from scalablemap.bench.stats import summarize_ms
+
+    for k in range(rounds):
+        f = timer.measure(repeats)
+        acc.dec_s += decoder.measure(repeats)
+        r = drive(url, sample, "closed", concurrency=1, requests=repeats, warmup=2 if k == 0 else 1)
+        acc.fwd_s += f
+        acc.http_s += r["latencies_s"]
+        acc.per_round.append(
+            {
+                "forward_p50_ms": float(np.median(f) * 1e3),
+                "http_p50_ms": r["latency_ms"].get("p50"),
+                "samples_per_s": r["samples_per_s"],
+                "server_stages_ms": r.get("server_stages_ms", {}),
+            }
+        )
+        log(
+            f"round {k + 1}/{rounds}: model forward p50 {acc.per_round[-1]['forward_p50_ms']:.1f} ms, "
+            f"HTTP concurrency 1 p50 {r['latency_ms'].get('p50', float('nan')):.1f} ms"
+        )
+    per_round = acc.per_round
+    stage_names = sorted({k for x in per_round for k in x["server_stages_ms"]})
+    res = {
+        "mode": "closed",
+        "concurrency": 1,
+        "ok": len(acc.http_s),
+        "latency_ms": summarize_ms(acc.http_s),
+        "samples_per_s": float(np.median([x["samples_per_s"] for x in per_round])),
+        # where the time goes, by the server's X-Timing: median over the rounds
+        "server_stages_ms": {
+            k: float(np.median([x["server_stages_ms"][k] for x in per_round if k in x["server_stages_ms"]]))
+            for k in stage_names
+        },
+        "rounds": per_round,
+    }
+    log(
+        "server stages at concurrency 1 (ms): "
+        + ", ".join(f"{k[:-3]} {v:.1f}" for k, v in res["server_stages_ms"].items())
+    )
+    return res
+
+
+def _load_runs(url, name: str, sample, concurrency, requests_per_worker, min_requests, rates, duration, log) -> dict:
+    """The closed-loop runs at each concurrency (1 is the rounds' on the max_batch_size 1 server) and, on the
+    batched server, the open-loop runs at each rate."""
+    res = {}
+    for c in concurrency:
+        if name == "max_batch_size_1" and c == 1:
+            continue
+        n = max(min_requests, requests_per_worker * c)
+        r = drive(url, sample, "closed", concurrency=c, requests=n, warmup=max(2, c))
+        r.pop("latencies_s", None)
+        log(
+            f"{name:18s} concurrency {c:3d}: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} ms  "
+            f"{r['samples_per_s']:6.2f} samples/s  status {r['status']}"
+        )
+        res[str(c)] = r
+    for rate in rates if name == "batched" else ():
+        r = drive(url, sample, "open", rate=rate, duration=duration)
+        r.pop("latencies_s", None)
+        log(
+            f"{name:18s} open loop {rate:5.2f}/s: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} "
+            f"ms  p99 {r['latency_ms'].get('p99', float('nan')):8.1f} ms"
+        )
+        res[f"open@{rate}"] = r
+    return res
+
+
+def _serve_summary(results: dict, acc: _Rounds, fwd: dict, concurrency, decode_threads: int) -> dict:
+    """overhead_ratio (HTTP p50 at concurrency 1 over the bare forward's), its floor (decoding alone) and the
+    batching gain (samples/s of the batched server over the max_batch_size 1 one)."""
+    from scalablemap.bench.stats import summarize_ms
+
+    http_c1 = results["max_batch_size_1"].get("1", {}).get("latency_ms", {}).get("p50")
+    c_hi = str(8 if 8 in concurrency else max(concurrency))
+    sps_b = results["batched"].get(c_hi, {}).get("samples_per_s")
+    sps_1 = results["max_batch_size_1"].get(c_hi, {}).get("samples_per_s")
+    dec_s = acc.dec_s
+    return {
+        "overhead_ratio": (http_c1 / fwd["p50"]) if http_c1 else None,
+        "overhead_ratio_per_round": [
+            r["http_p50_ms"] / r["forward_p50_ms"] for r in acc.per_round if r.get("http_p50_ms")
+        ],
+        # decoding + resizing the six JPEGs alone (no HTTP), same rounds: the ratio no server can go below
+        "decode_ms": {**summarize_ms(dec_s), "threads": decode_threads} if dec_s else None,
+        "overhead_floor_ratio": (1.0 + float(np.median(dec_s)) * 1e3 / fwd["p50"]) if dec_s else None,
+        "batching_gain": (sps_b / sps_1) if sps_b and sps_1 else None,
+        "batching_gain_concurrency": int(c_hi),
+    }
+
+
+def _server_args(preset, checkpoint, device: str, extra: tuple) -> tuple[list[str], str | None]:
+    """(`scalablemap serve` arguments, the checkpoint the bare-forward baseline loads: the embedded one for nano)."""
+    from scalablemap.model.checkpoint import default_checkpoint_path
+
+    args = ["--device", device, *extra]
+    args += ["--preset", preset] if preset else []
+    args += ["--checkpoint", checkpoint] if checkpoint else []
+    ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
+    return args, str(ckpt) if ckpt else None
+
+
 def bench_serve(
     preset: str | None = None,
     checkpoint: str | None = None,
@@ -209,102 +325,27 @@ def bench_serve(
     """
     from scalablemap.bench.model_bench import ForwardTimer
     from scalablemap.bench.stats import summarize_ms
-    from scalablemap.model.checkpoint import default_checkpoint_path
 
     tmp = Path(workdir or tempfile.mkdtemp(prefix="smbench-"))
     tmp.mkdir(parents=True, exist_ok=True)
     sample = make_sample(tmp / "sample")
-    server_args: list[str] = ["--device", device, *extra_server_args]
-    if preset:
-        server_args += ["--preset", preset]
-    if checkpoint:
-        server_args += ["--checkpoint", checkpoint]
-    ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
-    ckpt = str(ckpt) if ckpt else None
+    server_args, ckpt = _server_args(preset, checkpoint, device, extra_server_args)
     timer = ForwardTimer(preset or "nano", device, checkpoint=ckpt)
     decoder = DecodeTimer(sample, timer.cfg)
-    dec_s: list[float] = []
-
     settings = {"max_batch_size_1": 1, "batched": batched_max_batch_size}
     results: dict = {}
-    fwd_s: list[float] = []
-    http_s: list[float] = []
-    per_round: list[dict] = []
+    acc = _Rounds()
     for name, mbs in settings.items():
-        res = {}
-        with Server(
-            server_args + ["--max-batch-size", str(mbs), "--max-wait-ms", str(max_wait_ms)],
-            log_path=tmp / f"server-{name}.log",
-        ) as srv:
+        args = server_args + ["--max-batch-size", str(mbs), "--max-wait-ms", str(max_wait_ms)]
+        with Server(args, log_path=tmp / f"server-{name}.log") as srv:
             srv.wait_ready()
+            res = {}
             if name == "max_batch_size_1" and 1 in concurrency:
-                for k in range(rounds):
-                    f = timer.measure(model_repeats)
-                    dec_s += decoder.measure(model_repeats)
-                    r = drive(
-                        srv.url, sample, "closed", concurrency=1, requests=model_repeats, warmup=2 if k == 0 else 1
-                    )
-                    fwd_s += f
-                    http_s += r["latencies_s"]
-                    per_round.append(
-                        {
-                            "forward_p50_ms": float(np.median(f) * 1e3),
-                            "http_p50_ms": r["latency_ms"].get("p50"),
-                            "samples_per_s": r["samples_per_s"],
-                            "server_stages_ms": r.get("server_stages_ms", {}),
-                        }
-                    )
-                    log(
-                        f"round {k + 1}/{rounds}: model forward p50 {per_round[-1]['forward_p50_ms']:.1f} ms, "
-                        f"HTTP concurrency 1 p50 {r['latency_ms'].get('p50', float('nan')):.1f} ms"
-                    )
-                lat = summarize_ms(http_s)
-                stage_names = sorted({k for x in per_round for k in x["server_stages_ms"]})
-                res["1"] = {
-                    "mode": "closed",
-                    "concurrency": 1,
-                    "ok": len(http_s),
-                    "latency_ms": lat,
-                    "samples_per_s": float(np.median([x["samples_per_s"] for x in per_round])),
-                    # where the time goes, by the server's X-Timing: median over the rounds
-                    "server_stages_ms": {
-                        k: float(np.median([x["server_stages_ms"][k] for x in per_round if k in x["server_stages_ms"]]))
-                        for k in stage_names
-                    },
-                    "rounds": per_round,
-                }
-                log(
-                    "server stages at concurrency 1 (ms): "
-                    + ", ".join(f"{k[:-3]} {v:.1f}" for k, v in res["1"]["server_stages_ms"].items())
-                )
-            for c in concurrency:
-                if name == "max_batch_size_1" and c == 1:
-                    continue
-                n = max(min_requests, requests_per_worker * c)
-                r = drive(srv.url, sample, "closed", concurrency=c, requests=n, warmup=max(2, c))
-                r.pop("latencies_s", None)
-                log(
-                    f"{name:18s} concurrency {c:3d}: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} ms  "
-                    f"{r['samples_per_s']:6.2f} samples/s  status {r['status']}"
-                )
-                res[str(c)] = r
-            if name == "batched":
-                for rate in open_loop_rates:
-                    r = drive(srv.url, sample, "open", rate=rate, duration=open_loop_duration)
-                    r.pop("latencies_s", None)
-                    log(
-                        f"{name:18s} open loop {rate:5.2f}/s: p50 {r['latency_ms'].get('p50', float('nan')):8.1f} "
-                        f"ms  p99 {r['latency_ms'].get('p99', float('nan')):8.1f} ms"
-                    )
-                    res[f"open@{rate}"] = r
+                res["1"] = _interleaved_rounds(srv.url, sample, timer, decoder, rounds, model_repeats, acc, log)
+            runs = (requests_per_worker, min_requests, open_loop_rates, open_loop_duration, log)
+            res.update(_load_runs(srv.url, name, sample, concurrency, *runs))
         results[name] = res
-
-    fwd = summarize_ms(fwd_s) if fwd_s else summarize_ms(timer.measure(model_repeats))
-    http_c1 = results["max_batch_size_1"].get("1", {}).get("latency_ms", {}).get("p50")
-    c_hi = str(8 if 8 in concurrency else max(concurrency))
-    sps_b = results["batched"].get(c_hi, {}).get("samples_per_s")
-    sps_1 = results["max_batch_size_1"].get(c_hi, {}).get("samples_per_s")
-    ratios = [r["http_p50_ms"] / r["forward_p50_ms"] for r in per_round if r.get("http_p50_ms")]
+    fwd = summarize_ms(acc.fwd_s) if acc.fwd_s else summarize_ms(timer.measure(model_repeats))
     return {
         "preset": preset or "nano",
         "checkpoint": ckpt,
@@ -312,13 +353,7 @@ def bench_serve(
         "model_forward_ms": {**fwd, "rounds": rounds, "per_round": model_repeats},
         "settings": {k: {"max_batch_size": v, "max_wait_ms": max_wait_ms} for k, v in settings.items()},
         "results": results,
-        "overhead_ratio": (http_c1 / fwd["p50"]) if http_c1 else None,
-        "overhead_ratio_per_round": ratios,
-        # decoding + resizing the six JPEGs alone (no HTTP), same rounds: the ratio no server can go below
-        "decode_ms": {**summarize_ms(dec_s), "threads": decoder.threads} if dec_s else None,
-        "overhead_floor_ratio": (1.0 + float(np.median(dec_s)) * 1e3 / fwd["p50"]) if dec_s else None,
-        "batching_gain": (sps_b / sps_1) if sps_b and sps_1 else None,
-        "batching_gain_concurrency": int(c_hi),
+        **_serve_summary(results, acc, fwd, concurrency, decoder.threads),
     }
 
 
@@ -419,6 +454,97 @@ def in_request_ratio(rounds: list[dict], name: str) -> float | None:
     return float(np.median(r)) if r else None
 
 
+def _predict_every_sample(url: str, data: Path, image_format: str, quality: int, per_path: dict):
+    """Every sample of `data` through a full-resolution and a light-upload client (a warm-up call first each),
+    recording upload bytes, server decode times and elements into `per_path`; -> the light upload size (H, W)."""
+    from scalablemap.client import MapClient
+    from scalablemap.formats.manifest import read_manifest
+
+    sizes: list[int] = []
+
+    def hook(request):
+        if request.url.path.endswith("/v1/predict"):
+            n = request.headers.get("content-length")
+            sizes.append(int(n) if n else len(request.read()))
+
+    with (
+        httpx.Client(event_hooks={"request": [hook]}, timeout=120.0) as http,
+        MapClient(url, http_client=http) as full,
+        MapClient(url, http_client=http, light_uploads=True, light_image_format=image_format,
+                  light_jpeg_quality=quality) as light,
+    ):  # fmt: skip
+        for _, sample in read_manifest(data / "manifest.jsonl"):
+            imgs = {cam: data / rel for cam, rel in sample.images.items()}
+            for name, client in (("full", full), ("light", light)):
+                for _k in range(2 if not per_path[name]["preds"] else 1):  # a warm-up call first
+                    sizes.clear()
+                    pred = client.predict(imgs, sample.calibration())
+                per_path[name]["bytes"].append(sizes[-1])
+                per_path[name]["decode_ms"].append(pred.timings.get("decode_ms", float("nan")))
+                per_path[name]["preds"][sample.sample_id] = pred.elements
+        return light.upload_size
+
+
+def _light_rounds(url: str, timer, dirs: dict, rounds: int, repeats: int, log):
+    """Interleaved rounds of bare forwards and HTTP requests at concurrency 1 on one full and one light sample
+    -> (forward seconds, {path: HTTP seconds}, per-round rows)."""
+    fwd_s: list[float] = timer.measure(repeats) if rounds < 1 else []
+    http_s: dict = {"full": [], "light": []}
+    per_round = []
+    for k in range(rounds):
+        f = timer.measure(repeats)
+        fwd_s += f
+        row = {"forward_p50_ms": float(np.median(f) * 1e3)}
+        for name, d in dirs.items():
+            r = drive(url, d, "closed", concurrency=1, requests=repeats, warmup=2 if k == 0 else 1)
+            http_s[name] += r["latencies_s"]
+            row[f"{name}_http_p50_ms"] = r["latency_ms"].get("p50")
+            row[f"{name}_server_stages_ms"] = r.get("server_stages_ms", {})
+        per_round.append(row)
+        log(
+            f"round {k + 1}/{rounds}: forward p50 {row['forward_p50_ms']:.1f} ms, HTTP c1 p50 full "
+            f"{row['full_http_p50_ms']:.1f} ms, light {row['light_http_p50_ms']:.1f} ms"
+        )
+    return fwd_s, http_s, per_round
+
+
+def _agreement(per_path: dict, thr: float) -> dict:
+    """How close the light path's elements are to the full path's (chamfer metres), at a score threshold."""
+    dists, unmatched, total = [], 0, 0
+    for sid, full_els in per_path["full"]["preds"].items():
+        fe = [e for e in full_els if e.score >= thr]
+        le = [e for e in per_path["light"]["preds"][sid] if e.score >= thr]
+        dd, un = _match_distance(fe, le)
+        dists += dd
+        unmatched += un
+        total += len(fe) + len(le)
+    return {
+        "score_threshold": thr,
+        "matched_elements": len(dists),
+        "mean_chamfer_m": float(np.mean(dists)) if dists else None,
+        "median_chamfer_m": float(np.median(dists)) if dists else None,
+        "p90_chamfer_m": float(np.percentile(dists, 90)) if dists else None,
+        "unmatched_fraction": unmatched / total if total else None,
+    }
+
+
+def _path_result(data: Path, d: dict, http_s: list, fwd: dict, per_round: list, name: str, tmp: Path) -> dict:
+    """One path's figures: upload bytes, server decode, HTTP latency and overhead ratio, held-out mAP."""
+    from scalablemap.bench.stats import summarize_ms
+
+    lat = summarize_ms(http_s) if http_s else {"p50": float("nan")}
+    ev = _evaluate(data, d["preds"], tmp / f"predictions-{name}.jsonl")
+    return {
+        "upload_bytes_per_sample": float(np.median(d["bytes"])),
+        "decode_ms_p50": float(np.nanmedian(d["decode_ms"])),
+        "http_c1_ms": lat,
+        "overhead_ratio": lat["p50"] / fwd["p50"],
+        "http_over_server_inference": in_request_ratio(per_round, name),
+        "mAP": ev["mAP"],
+        "AP": {c: v["mean"] for c, v in ev["AP"].items()},
+    }
+
+
 def bench_light(
     preset: str | None = None,
     checkpoint: str | None = None,
@@ -436,71 +562,25 @@ def bench_light(
     """Light uploads against full-resolution ones, in one run (see the module docstring)."""
     from scalablemap.bench.model_bench import ForwardTimer
     from scalablemap.bench.stats import summarize_ms
-    from scalablemap.client import MapClient
-    from scalablemap.formats.manifest import read_manifest
-    from scalablemap.model.checkpoint import default_checkpoint_path
 
     tmp = Path(workdir or tempfile.mkdtemp(prefix="smbench-light-"))
     tmp.mkdir(parents=True, exist_ok=True)
     data = make_dataset(tmp / f"heldout-{seed}-{samples}", samples, seed)
-    server_args: list[str] = ["--device", device, *extra_server_args, "--max-batch-size", "1"]
-    if preset:
-        server_args += ["--preset", preset]
-    if checkpoint:
-        server_args += ["--checkpoint", checkpoint]
-    ckpt = checkpoint or (None if preset not in (None, "nano") else default_checkpoint_path())
-    ckpt = str(ckpt) if ckpt else None
+    server_args, ckpt = _server_args(preset, checkpoint, device, (*extra_server_args, "--max-batch-size", "1"))
     timer = ForwardTimer(preset or "nano", device, checkpoint=ckpt)
-    sizes: list[int] = []
-
-    def hook(request):
-        if request.url.path.endswith("/v1/predict"):
-            n = request.headers.get("content-length")
-            sizes.append(int(n) if n else len(request.read()))
-
-    paths = {"full": {}, "light": {}}
-    per_path: dict = {k: {"bytes": [], "decode_ms": [], "preds": {}} for k in paths}
+    per_path: dict = {k: {"bytes": [], "decode_ms": [], "preds": {}} for k in ("full", "light")}
     with Server(server_args, log_path=tmp / "server-light.log") as srv:
         srv.wait_ready()
-        with (
-            httpx.Client(event_hooks={"request": [hook]}, timeout=120.0) as http,
-            MapClient(srv.url, http_client=http) as full,
-            MapClient(srv.url, http_client=http, light_uploads=True, light_image_format=image_format,
-                      light_jpeg_quality=quality) as light,
-        ):  # fmt: skip
-            for _, sample in read_manifest(data / "manifest.jsonl"):
-                imgs = {cam: data / rel for cam, rel in sample.images.items()}
-                for name, client in (("full", full), ("light", light)):
-                    for _k in range(2 if not per_path[name]["preds"] else 1):  # a warm-up call first
-                        sizes.clear()
-                        pred = client.predict(imgs, sample.calibration())
-                    per_path[name]["bytes"].append(sizes[-1])
-                    per_path[name]["decode_ms"].append(pred.timings.get("decode_ms", float("nan")))
-                    per_path[name]["preds"][sample.sample_id] = pred.elements
-            upload_size = light.upload_size
+        upload_size = _predict_every_sample(srv.url, data, image_format, quality, per_path)
         if upload_size is None:
             raise RuntimeError("the server's GET /v1/model has no input_size: light uploads cannot be measured")
         log(f"light uploads at {upload_size[1]}x{upload_size[0]} ({image_format}, quality {quality})")
         # overhead ratio of each path: the load generator on one sample of each, interleaved with the bare forward
-        light_dir = write_light_sample(data, tmp / "light-sample", upload_size, image_format, quality)
-        full_dir = make_sample(tmp / "sample")
-        fwd_s: list[float] = timer.measure(model_repeats) if rounds < 1 else []
-        http_s: dict = {"full": [], "light": []}
-        per_round = []
-        for k in range(rounds):
-            f = timer.measure(model_repeats)
-            fwd_s += f
-            row = {"forward_p50_ms": float(np.median(f) * 1e3)}
-            for name, d in (("full", full_dir), ("light", light_dir)):
-                r = drive(srv.url, d, "closed", concurrency=1, requests=model_repeats, warmup=2 if k == 0 else 1)
-                http_s[name] += r["latencies_s"]
-                row[f"{name}_http_p50_ms"] = r["latency_ms"].get("p50")
-                row[f"{name}_server_stages_ms"] = r.get("server_stages_ms", {})
-            per_round.append(row)
-            log(
-                f"round {k + 1}/{rounds}: forward p50 {row['forward_p50_ms']:.1f} ms, HTTP c1 p50 full "
-                f"{row['full_http_p50_ms']:.1f} ms, light {row['light_http_p50_ms']:.1f} ms"
-            )
+        dirs = {
+            "full": make_sample(tmp / "sample"),
+            "light": write_light_sample(data, tmp / "light-sample", upload_size, image_format, quality),
+        }
+        fwd_s, http_s, per_round = _light_rounds(srv.url, timer, dirs, rounds, model_repeats, log)
     fwd = summarize_ms(fwd_s)
     out: dict = {
         "preset": preset or "nano",
@@ -514,41 +594,14 @@ def bench_light(
         "model_forward_ms": fwd,
         "rounds": per_round,
     }
-    for name in paths:
-        d = per_path[name]
-        lat = summarize_ms(http_s[name]) if http_s[name] else {"p50": float("nan")}
-        ev = _evaluate(data, d["preds"], tmp / f"predictions-{name}.jsonl")
-        out[name] = {
-            "upload_bytes_per_sample": float(np.median(d["bytes"])),
-            "decode_ms_p50": float(np.nanmedian(d["decode_ms"])),
-            "http_c1_ms": lat,
-            "overhead_ratio": lat["p50"] / fwd["p50"],
-            "http_over_server_inference": in_request_ratio(per_round, name),
-            "mAP": ev["mAP"],
-            "AP": {c: v["mean"] for c, v in ev["AP"].items()},
-        }
-    for key, thr in (("agreement", 0.0), ("agreement_score_0.3", 0.3)):
-        dists, unmatched, total = [], 0, 0
-        for sid, full_els in per_path["full"]["preds"].items():
-            fe = [e for e in full_els if e.score >= thr]
-            le = [e for e in per_path["light"]["preds"][sid] if e.score >= thr]
-            dd, un = _match_distance(fe, le)
-            dists += dd
-            unmatched += un
-            total += len(fe) + len(le)
-        out[key] = {
-            "score_threshold": thr,
-            "matched_elements": len(dists),
-            "mean_chamfer_m": float(np.mean(dists)) if dists else None,
-            "median_chamfer_m": float(np.median(dists)) if dists else None,
-            "p90_chamfer_m": float(np.percentile(dists, 90)) if dists else None,
-            "unmatched_fraction": unmatched / total if total else None,
-        }
+    for name in ("full", "light"):
+        out[name] = _path_result(data, per_path[name], http_s[name], fwd, per_round, name, tmp)
+    out["agreement"], out["agreement_score_0.3"] = _agreement(per_path, 0.0), _agreement(per_path, 0.3)
+    full, light = out["full"], out["light"]
     out["ratios"] = {
-        "upload_bytes_light_over_full": out["light"]["upload_bytes_per_sample"]
-        / out["full"]["upload_bytes_per_sample"],
-        "decode_ms_light_over_full": out["light"]["decode_ms_p50"] / out["full"]["decode_ms_p50"],
-        "http_c1_p50_light_over_full": out["light"]["http_c1_ms"]["p50"] / out["full"]["http_c1_ms"]["p50"],
+        "upload_bytes_light_over_full": light["upload_bytes_per_sample"] / full["upload_bytes_per_sample"],
+        "decode_ms_light_over_full": light["decode_ms_p50"] / full["decode_ms_p50"],
+        "http_c1_p50_light_over_full": light["http_c1_ms"]["p50"] / full["http_c1_ms"]["p50"],
     }
-    out["overhead_ratio"] = out["light"]["overhead_ratio"]
+    out["overhead_ratio"] = light["overhead_ratio"]
     return out

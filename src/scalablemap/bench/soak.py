@@ -315,6 +315,37 @@ def trim_forward(rounds: int, log) -> dict:
     return res
 
 
+def _cap_payloads(info: dict) -> Payloads:
+    """The payloads, their over-cap images at the model's aspect ratio and the full-size decode cap."""
+    h, w = info["input_size"]["height"], info["input_size"]["width"]
+    cap = info["service"]["max_decode_pixels"]
+    side = int((cap * w / h) ** 0.5)  # an image of the model's aspect ratio at the full-size decode cap
+    return Payloads((side, cap // side))
+
+
+def _soak(server, args, kinds: list, log) -> dict:
+    """The warm-up and the soak against a ready server: the answers by kind, and RSS / descriptors at each stage."""
+    pid = server.proc.pid
+    info = httpx.get(server.url + "/v1/model").json()
+    payloads = _cap_payloads(info)
+    m = {"svc": info["service"], "rss_ready": _status_field(pid, "VmRSS"), "fds_ready": _fds(pid)}
+    m["t0"] = time.monotonic()
+    warm, errs1 = _drive(server.url, server.port, payloads, kinds[: args.warmup], args.concurrency)
+    time.sleep(2.0)
+    m["rss_warm"], m["fds_warm"] = _status_field(pid, "VmRSS"), _fds(pid)
+    log(f"warm: RSS {m['rss_warm'] / MiB:.1f} MiB, {m['fds_warm']} fds; soaking...")
+    m["t1"] = time.monotonic()
+    rest, errs2 = _drive(server.url, server.port, payloads, kinds[args.warmup :], args.concurrency)
+    m["t2"] = time.monotonic()
+    time.sleep(2.0)
+    m["rss_end"], m["fds_end"], m["hwm"] = _status_field(pid, "VmRSS"), _fds(pid), _status_field(pid, "VmHWM")
+    m["still_ok"] = httpx.post(
+        server.url + "/v1/predict", content=payloads.valid[0], headers={"content-type": payloads.valid[1]}
+    ).status_code
+    m["by_kind"], m["client_errors"] = _merge(warm, rest), (errs1 + errs2)[:20]
+    return m
+
+
 def run(args, log) -> dict:
     if getattr(args, "trim_forward", False):
         return trim_forward(args.rounds, log)
@@ -325,62 +356,40 @@ def run(args, log) -> dict:
     rng = random.Random(args.seed)
     names, weights = zip(*KINDS.items())
     kinds = rng.choices(names, weights=weights, k=args.requests)
-    server_args = ["--device", "cpu", *args.server_arg]
     log(f"bench soak: {args.requests} requests ({args.warmup} warm-up), concurrency {args.concurrency}")
-    with Server(server_args, log_path=workdir / "server.log") as server:
+    with Server(["--device", "cpu", *args.server_arg], log_path=workdir / "server.log") as server:
         server.wait_ready()
-        pid = server.proc.pid
-        info = httpx.get(server.url + "/v1/model").json()
-        svc = info["service"]
-        h, w = info["input_size"]["height"], info["input_size"]["width"]
-        cap = svc["max_decode_pixels"]
-        side = int((cap * w / h) ** 0.5)  # an image of the model's aspect ratio at the full-size decode cap
-        cap_size = (side, cap // side)
-        payloads = Payloads(cap_size)
-        rss_ready, fds_ready = _status_field(pid, "VmRSS"), _fds(pid)
-        t0 = time.monotonic()
-        warm, errs1 = _drive(server.url, server.port, payloads, kinds[: args.warmup], args.concurrency)
-        time.sleep(2.0)
-        rss_warm, fds_warm = _status_field(pid, "VmRSS"), _fds(pid)
-        log(f"warm: RSS {rss_warm / MiB:.1f} MiB, {fds_warm} fds; soaking...")
-        t1 = time.monotonic()
-        rest, errs2 = _drive(server.url, server.port, payloads, kinds[args.warmup :], args.concurrency)
-        t2 = time.monotonic()
-        time.sleep(2.0)
-        rss_end, fds_end, hwm = _status_field(pid, "VmRSS"), _fds(pid), _status_field(pid, "VmHWM")
-        still_ok = httpx.post(
-            server.url + "/v1/predict", content=payloads.valid[0], headers={"content-type": payloads.valid[1]}
-        ).status_code
-    by_kind = _merge(warm, rest)
+        m = _soak(server, args, kinds, log)
     statuses = Counter()
-    for c in by_kind.values():
+    for c in m["by_kind"].values():
         statuses.update(c)
-    server_errors = {s: n for s, n in statuses.items() if s.startswith("5") and s not in ("503", "504")}
-    growth_mb = (rss_end - rss_warm) / 1e6
+    growth_mb = (m["rss_end"] - m["rss_warm"]) / 1e6
     out = {
         "machine": machine_info(),
         "requests": args.requests,
         "warmup": args.warmup,
         "concurrency": args.concurrency,
         "seed": args.seed,
-        "wall_s": round(t2 - t0, 1),
-        "soak_s": round(t2 - t1, 1),
-        "rss_ready_mb": round(rss_ready / 1e6, 1),
-        "rss_after_warmup_mb": round(rss_warm / 1e6, 1),
-        "rss_end_mb": round(rss_end / 1e6, 1),
+        "wall_s": round(m["t2"] - m["t0"], 1),
+        "soak_s": round(m["t2"] - m["t1"], 1),
+        "rss_ready_mb": round(m["rss_ready"] / 1e6, 1),
+        "rss_after_warmup_mb": round(m["rss_warm"] / 1e6, 1),
+        "rss_end_mb": round(m["rss_end"] / 1e6, 1),
         "rss_growth_after_warmup_mb": round(growth_mb, 1),
         "growth_goal_mb": GOAL_GROWTH_MB,
         "growth_within_goal": growth_mb < GOAL_GROWTH_MB,
-        "vm_hwm_mb": round(hwm / 1e6, 1),
-        "memory_bound_mb": round((svc.get("memory_bound_bytes") or 0) / 1e6, 1),
-        "fds_ready": fds_ready,
-        "fds_after_warmup": fds_warm,
-        "fds_end": fds_end,
+        "vm_hwm_mb": round(m["hwm"] / 1e6, 1),
+        "memory_bound_mb": round((m["svc"].get("memory_bound_bytes") or 0) / 1e6, 1),
+        "fds_ready": m["fds_ready"],
+        "fds_after_warmup": m["fds_warm"],
+        "fds_end": m["fds_end"],
         "statuses": dict(sorted(statuses.items())),
-        "server_errors_other_than_503_504": server_errors,
-        "valid_request_after_soak": still_ok,
-        "by_kind": by_kind,
-        "client_errors": (errs1 + errs2)[:20],
+        "server_errors_other_than_503_504": {
+            s: n for s, n in statuses.items() if s.startswith("5") and s not in ("503", "504")
+        },
+        "valid_request_after_soak": m["still_ok"],
+        "by_kind": m["by_kind"],
+        "client_errors": m["client_errors"],
         "frame": "answers in the nuScenes ego frame (x forward, y left, metres)",
     }
     print(json.dumps({k: v for k, v in out.items() if k != "by_kind"}, indent=2))

@@ -19,6 +19,12 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    _add_what_arguments(p)
+    _add_how_arguments(p)
+
+
+def _add_what_arguments(p: argparse.ArgumentParser) -> None:
+    """What is trained: preset, data, output, length, batch, config overrides, ablation row, backbone weights."""
     from scalablemap.model.config import ABLATION_ROWS
 
     p.add_argument("--preset", required=True, help="preset name (nano, paper-r50-long, paper-r50-regular)")
@@ -53,6 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         ".safetensors), checked key by key and shape by shape; with them the config's frozen_stages / freeze_bn "
         "apply, without them every stage and BatchNorm trains",
     )
+
+
+def _add_how_arguments(p: argparse.ArgumentParser) -> None:
+    """How it runs: resume, device, seed, workers, checkpoints and logs, precision, EMA, progress."""
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.safetensors")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (under torchrun: cuda = cuda:LOCAL_RANK)")
     p.add_argument("--seed", type=int, default=0)
@@ -61,7 +71,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--lr", type=float, help="override the preset's base learning rate (= --set optim.lr=...)")
     p.add_argument("--warmup", type=int, help="override the warm-up iterations (= --set optim.warmup_iters=...)")
-    p.add_argument("--init", help="warm-start weights from this checkpoint")
+    p.add_argument(
+        "--init", help="warm-start weights from this checkpoint (`embedded`: the default one inside the package)"
+    )
     p.add_argument("--no-augment", action="store_true", help="disable photometric jitter and GridMask")
     p.add_argument(
         "--save-dtype",
@@ -141,6 +153,10 @@ def check_args(args) -> None:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise TrainUsageError(f"--out {out} is a file, not a folder")
+    if args.init is not None:
+        from scalablemap.model.checkpoint import checkpoint_argument
+
+        args.init = str(checkpoint_argument(args.init))  # `embedded`: the package's own checkpoint
     for flag, value in (("--init", args.init), ("--backbone-weights", args.backbone_weights)):
         if value is not None and not Path(value).is_file():
             raise TrainUsageError(f"{flag} {value}: no such file")

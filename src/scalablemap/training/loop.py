@@ -297,11 +297,67 @@ def train(cfg: ModelConfig, opts: TrainOptions) -> dict:
         ctx.close()
 
 
-def _train(cfg: ModelConfig, opts: TrainOptions, ctx, device: torch.device) -> dict:
-    from scalablemap.model.checkpoint import load_checkpoint, save_checkpoint
+@dataclass
+class _Run:
+    """What the stages of one training run share: the set-up (model, data, optimiser, batch plan) and the state
+    that the steps move on (step, EMA, the logging window)."""
+
+    cfg: ModelConfig
+    opts: TrainOptions
+    ctx: object  # scalablemap.training.distributed's process context
+    device: torch.device
+    out: Path
+    net: torch.nn.Module  # the module that is saved
+    model: torch.nn.Module  # `net`, or its DistributedDataParallel wrapper
+    criterion: object
+    dtype: torch.dtype
+    dataset: object
+    batch_size: int
+    steps_per_epoch: int
+    total_steps: int
+    optimizer: torch.optim.Optimizer
+    backbone_tag: str | None
+    step: int = 0
+    ema: WeightEMA | None = None
+    last_loss: float = float("nan")
+    t_window: float = 0.0
+    n_window: int = 0
+    metrics_f: object = None
+    pbar: object = None
+
+    @property
+    def ckpt_meta(self) -> dict:
+        return {"backbone_weights": self.backbone_tag} if self.backbone_tag else {}
+
+
+def _batch_plan(cfg: ModelConfig, opts: TrainOptions, n: int, world: int) -> tuple[int, int, int]:
+    """(batch per process, steps per epoch, total steps) for `n` samples on `world` processes."""
+    if n == 0:
+        raise ValueError(f"{opts.data}: the dataset has no samples")
+    if opts.batch_size is None:
+        if cfg.optim.batch_size % world:
+            raise ValueError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by the {world} processes")
+        bs = min(max(cfg.optim.batch_size // world, 1), max(n // world, 1))
+    else:
+        if opts.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {opts.batch_size}")
+        bs = min(opts.batch_size, max(n // world, 1))
+    if bs * world > n:
+        raise ValueError(f"{opts.data}: {n} samples cannot fill one global batch of {bs} x {world} processes")
+    steps_per_epoch = max(n // (bs * world), 1)
+    if opts.steps is not None:
+        return bs, steps_per_epoch, int(opts.steps)
+    epochs = cfg.optim.epochs if opts.epochs is None else opts.epochs
+    return bs, steps_per_epoch, int(math.ceil(epochs * steps_per_epoch))
+
+
+def _set_up(cfg: ModelConfig, opts: TrainOptions, ctx, device: torch.device) -> _Run:
+    """The output folder, the model (--init, --backbone-weights, precision, BatchNorm across ranks), the data and
+    its batch plan, and the optimiser; the seeded order of these is part of a run's determinism."""
+    from scalablemap.model.checkpoint import load_checkpoint
     from scalablemap.model.network import build_model
     from scalablemap.training.augment import TrainDataset
-    from scalablemap.training.distributed import convert_batchnorm, global_count, shard_indices
+    from scalablemap.training.distributed import convert_batchnorm, global_count
 
     out = Path(opts.out)
     if ctx.is_main:
@@ -323,163 +379,198 @@ def _train(cfg: ModelConfig, opts: TrainOptions, ctx, device: torch.device) -> d
     criterion.to(device) if isinstance(criterion, torch.nn.Module) else None
 
     dataset = TrainDataset(opts.data, cfg, augment=opts.augment, seed=opts.seed)
-    n = len(dataset)
-    if n == 0:
-        raise ValueError(f"{opts.data}: the dataset has no samples")
-    W = ctx.world_size
-    if opts.batch_size is None:
-        if cfg.optim.batch_size % W:
-            raise ValueError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by the {W} processes")
-        bs = min(max(cfg.optim.batch_size // W, 1), max(n // W, 1))
-    else:
-        if opts.batch_size < 1:
-            raise ValueError(f"--batch-size must be >= 1, got {opts.batch_size}")
-        bs = min(opts.batch_size, max(n // W, 1))
-    if bs * W > n:
-        raise ValueError(f"{opts.data}: {n} samples cannot fill one global batch of {bs} x {W} processes")
-    steps_per_epoch = max(n // (bs * W), 1)
-    if opts.steps is not None:
-        total_steps = int(opts.steps)
-    else:
-        epochs = cfg.optim.epochs if opts.epochs is None else opts.epochs
-        total_steps = int(math.ceil(epochs * steps_per_epoch))
-
+    bs, steps_per_epoch, total_steps = _batch_plan(cfg, opts, len(dataset), ctx.world_size)
     optimizer = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
-    step, saved_ema = 0, None
-    state_path = out / STATE_FILE
+    return _Run(
+        cfg, opts, ctx, device, out, model, model, criterion, dtype, dataset, bs, steps_per_epoch, total_steps,
+        optimizer, backbone_tag,
+    )  # fmt: skip
+
+
+def _resume(run: _Run) -> None:
+    """--resume: the last weights, the optimiser, the step and the EMA of the run in the output folder; then the
+    EMA and the data-parallel wrapper for the steps."""
+    from scalablemap.model.checkpoint import load_checkpoint
+
+    opts, out, ctx = run.opts, run.out, run.ctx
+    state_path, saved_ema = out / STATE_FILE, None
     if opts.resume and state_path.exists():
-        resumed = load_checkpoint(out / LAST_MODEL, cfg=cfg)[0]
-        model.load_state_dict(resumed.state_dict())
-        step, _extra, saved_ema = load_train_state(state_path, optimizer)
+        resumed = load_checkpoint(out / LAST_MODEL, cfg=run.cfg)[0]
+        run.net.load_state_dict(resumed.state_dict())
+        run.step, _extra, saved_ema = load_train_state(state_path, run.optimizer)
         if ctx.is_main:
-            print(f"resumed from {out / LAST_MODEL} at step {step}", file=sys.stderr)
+            print(f"resumed from {out / LAST_MODEL} at step {run.step}", file=sys.stderr)
     elif opts.resume and ctx.is_main:
         print(f"--resume: no training state in {out}, starting from scratch", file=sys.stderr)
-    ema = WeightEMA(model, opts.ema_decay) if opts.ema_decay is not None else None
-    if ema is not None and step > 0:
+    run.ema = WeightEMA(run.net, opts.ema_decay) if opts.ema_decay is not None else None
+    if run.ema is not None and run.step > 0:
         if saved_ema is None:
             raise ValueError(f"{state_path}: --ema was given but the run being resumed kept no weight EMA")
-        ema.load_state_dict(saved_ema)
-
-    net = model  # the module that is saved; `model` below may be its DistributedDataParallel wrapper
+        run.ema.load_state_dict(saved_ema)
     if ctx.enabled:
-        model = torch.nn.parallel.DistributedDataParallel(
-            net, device_ids=[device.index] if device.type == "cuda" else None
+        device = run.device
+        run.model = torch.nn.parallel.DistributedDataParallel(
+            run.net, device_ids=[device.index] if device.type == "cuda" else None
         )
-    ckpt_meta = {"backbone_weights": backbone_tag} if backbone_tag else {}
 
-    if ctx.is_main:
-        (out / "config.json").write_text(cfg.to_json())
-    metrics_f = open(out / "metrics.jsonl", "a" if step > 0 else "w") if ctx.is_main else None
-    try:
-        collate = _Collate(cfg)
-        use_amp = use_bf16_autocast(opts.precision, device)
-        o = cfg.optim
 
-        pbar = None
-        if opts.progress and ctx.is_main:
-            from tqdm import tqdm
+def _epoch_loader(run: _Run, collate) -> tuple[int, torch.utils.data.DataLoader]:
+    """(epoch, the loader of this process's share of the epoch from the current step on)."""
+    from scalablemap.training.distributed import shard_indices
 
-            pbar = tqdm(total=total_steps, initial=step, desc="train", dynamic_ncols=True, file=sys.stderr)
+    opts, ctx = run.opts, run.ctx
+    epoch, within = divmod(run.step, run.steps_per_epoch)
+    run.dataset.set_epoch(epoch)
+    indices = shard_indices(len(run.dataset), run.batch_size, ctx.world_size, ctx.rank, opts.seed, epoch, within)
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(run.dataset, indices),
+        batch_size=run.batch_size,
+        shuffle=False,
+        drop_last=True,
+        num_workers=opts.workers,
+        collate_fn=collate,
+        generator=torch.Generator().manual_seed(opts.seed + epoch),
+        persistent_workers=False,
+    )
+    return epoch, loader
 
-        t_window, n_window = time.perf_counter(), 0
-        last_loss = float("nan")
-        model.train()
-        while step < total_steps:
-            epoch, within = divmod(step, steps_per_epoch)
-            dataset.set_epoch(epoch)
-            indices = shard_indices(n, bs, W, ctx.rank, opts.seed, epoch, within)
-            loader = torch.utils.data.DataLoader(
-                torch.utils.data.Subset(dataset, indices),
-                batch_size=bs,
-                shuffle=False,
-                drop_last=True,
-                num_workers=opts.workers,
-                collate_fn=collate,
-                generator=torch.Generator().manual_seed(opts.seed + epoch),
-                persistent_workers=False,
-            )
-            for images, ego2img, targets, drivable, _ids in loader:
-                factor = lr_factor(step, total_steps, o.warmup_iters, o.warmup_ratio, o.min_lr_ratio)
-                for grp in optimizer.param_groups:
-                    grp["lr"] = grp["base_lr"] * factor
-                images = images.to(device, dtype, non_blocking=True)
-                ego2img = ego2img.to(device, dtype)
-                targets = _move_targets(targets, device)
-                drivable = drivable.to(device) if drivable is not None else None
-                with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-                    outputs = model(images, ego2img)
-                if dtype == torch.float32:
-                    outputs = as_float32(outputs)
-                loss, terms = criterion(outputs, targets, drivable)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), o.grad_clip)
-                optimizer.step()
-                if ema is not None:
-                    ema.update(net)
-                step += 1
-                n_window += images.shape[0] * W
 
-                if step % opts.log_every == 0 or step == total_steps or step == 1:
-                    names = sorted(terms)
-                    vals = ctx.mean(torch.stack([loss.detach().float()] + [terms[k].float() for k in names]))
-                    last_loss = float(vals[0])
-                    dt = time.perf_counter() - t_window
-                    sps = n_window / dt if dt > 0 else 0.0
-                    t_window, n_window = time.perf_counter(), 0
-                    rec = {
-                        "step": step,
-                        "epoch": epoch,
-                        "loss": last_loss,
-                        "lr": optimizer.param_groups[-1]["lr"],
-                        "grad_norm": float(grad_norm),
-                        "samples_per_s": float(f"{sps:.4g}"),
-                        "terms": {k: round(float(v), 6) for k, v in zip(names, vals[1:])},
-                    }
-                    if W > 1:
-                        rec["processes"] = W
-                    if metrics_f is not None:
-                        metrics_f.write(json.dumps(rec) + "\n")
-                        metrics_f.flush()
-                    if pbar is not None:
-                        pbar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{rec['lr']:.2e}", sps=f"{sps:.2f}")
-                if pbar is not None:
-                    pbar.update(1)
-                if (step % opts.ckpt_every == 0 or step == total_steps) and ctx.is_main:
-                    save_checkpoint(out / LAST_MODEL, net, cfg, meta={"step": str(step), **ckpt_meta})
-                    if ema is not None:
-                        save_checkpoint(
-                            out / EMA_LAST_MODEL,
-                            ema.module,
-                            cfg,
-                            meta={"step": str(step), "ema": str(ema.decay), **ckpt_meta},
-                        )
-                    save_train_state(
-                        state_path,
-                        net,
-                        optimizer,
-                        step,
-                        opts.seed,
-                        {"total_steps": total_steps, "backbone_weights": backbone_tag, "processes": W},
-                        ema=ema.state_dict() if ema is not None else None,
-                    )
-                    plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
-                if step >= total_steps:
-                    break
-        if pbar is not None:
-            pbar.close()
-    finally:
-        if metrics_f is not None:
-            metrics_f.close()
-    if ctx.is_main:
+def _step(run: _Run, batch, use_amp: bool):
+    """One optimiser step on `batch` -> (loss, named loss terms, gradient norm)."""
+    o, device, dtype = run.cfg.optim, run.device, run.dtype
+    images, ego2img, targets, drivable, _ids = batch
+    factor = lr_factor(run.step, run.total_steps, o.warmup_iters, o.warmup_ratio, o.min_lr_ratio)
+    for grp in run.optimizer.param_groups:
+        grp["lr"] = grp["base_lr"] * factor
+    images = images.to(device, dtype, non_blocking=True)
+    ego2img = ego2img.to(device, dtype)
+    targets = _move_targets(targets, device)
+    drivable = drivable.to(device) if drivable is not None else None
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+        outputs = run.model(images, ego2img)
+    if dtype == torch.float32:
+        outputs = as_float32(outputs)
+    loss, terms = run.criterion(outputs, targets, drivable)
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(run.net.parameters(), o.grad_clip)
+    run.optimizer.step()
+    if run.ema is not None:
+        run.ema.update(run.net)
+    run.step += 1
+    run.n_window += images.shape[0] * run.ctx.world_size
+    return loss, terms, grad_norm
+
+
+def _log(run: _Run, epoch: int, loss, terms: dict, grad_norm) -> None:
+    """A metrics line (losses averaged over the processes) and the progress bar's figures."""
+    W = run.ctx.world_size
+    names = sorted(terms)
+    vals = run.ctx.mean(torch.stack([loss.detach().float()] + [terms[k].float() for k in names]))
+    run.last_loss = float(vals[0])
+    dt = time.perf_counter() - run.t_window
+    sps = run.n_window / dt if dt > 0 else 0.0
+    run.t_window, run.n_window = time.perf_counter(), 0
+    rec = {
+        "step": run.step,
+        "epoch": epoch,
+        "loss": run.last_loss,
+        "lr": run.optimizer.param_groups[-1]["lr"],
+        "grad_norm": float(grad_norm),
+        "samples_per_s": float(f"{sps:.4g}"),
+        "terms": {k: round(float(v), 6) for k, v in zip(names, vals[1:])},
+    }
+    if W > 1:
+        rec["processes"] = W
+    if run.metrics_f is not None:
+        run.metrics_f.write(json.dumps(rec) + "\n")
+        run.metrics_f.flush()
+    if run.pbar is not None:
+        run.pbar.set_postfix(loss=f"{run.last_loss:.3f}", lr=f"{rec['lr']:.2e}", sps=f"{sps:.2f}")
+
+
+def _checkpoint(run: _Run) -> None:
+    """The last weights (and EMA), the training state for --resume and the loss curve (rank 0)."""
+    from scalablemap.model.checkpoint import save_checkpoint
+
+    out, step, ema, meta = run.out, run.step, run.ema, run.ckpt_meta
+    save_checkpoint(out / LAST_MODEL, run.net, run.cfg, meta={"step": str(step), **meta})
+    if ema is not None:
+        ema_meta = {"step": str(step), "ema": str(ema.decay), **meta}
+        save_checkpoint(out / EMA_LAST_MODEL, ema.module, run.cfg, meta=ema_meta)
+    save_train_state(
+        out / STATE_FILE,
+        run.net,
+        run.optimizer,
+        step,
+        run.opts.seed,
+        {"total_steps": run.total_steps, "backbone_weights": run.backbone_tag, "processes": run.ctx.world_size},
+        ema=ema.state_dict() if ema is not None else None,
+    )
+    plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+
+
+def _loop(run: _Run) -> None:
+    """Steps until `total_steps`, epoch by epoch, logging every `log_every` and checkpointing every `ckpt_every`."""
+    opts, ctx = run.opts, run.ctx
+    collate = _Collate(run.cfg)
+    use_amp = use_bf16_autocast(opts.precision, run.device)
+    if opts.progress and ctx.is_main:
+        from tqdm import tqdm
+
+        run.pbar = tqdm(total=run.total_steps, initial=run.step, desc="train", dynamic_ncols=True, file=sys.stderr)
+    run.t_window, run.n_window = time.perf_counter(), 0
+    run.model.train()
+    while run.step < run.total_steps:
+        epoch, loader = _epoch_loader(run, collate)
+        for batch in loader:
+            loss, terms, grad_norm = _step(run, batch, use_amp)
+            step, total = run.step, run.total_steps
+            if step % opts.log_every == 0 or step == total or step == 1:
+                _log(run, epoch, loss, terms, grad_norm)
+            if run.pbar is not None:
+                run.pbar.update(1)
+            if (step % opts.ckpt_every == 0 or step == total) and ctx.is_main:
+                _checkpoint(run)
+            if step >= total:
+                break
+    if run.pbar is not None:
+        run.pbar.close()
+
+
+def _finish(run: _Run) -> dict:
+    """The final weights (and EMA) in the --save-dtype, the loss curve, and the run's summary."""
+    from scalablemap.model.checkpoint import save_checkpoint
+
+    opts, out, ema = run.opts, run.out, run.ema
+    if run.ctx.is_main:
         save_dtype = torch.float16 if opts.save_dtype == "float16" else torch.float32
-        meta = {"step": str(step), "seed": str(opts.seed), **ckpt_meta}
-        save_checkpoint(out / FINAL_MODEL, net, cfg, meta=meta, dtype=save_dtype)
+        meta = {"step": str(run.step), "seed": str(opts.seed), **run.ckpt_meta}
+        save_checkpoint(out / FINAL_MODEL, run.net, run.cfg, meta=meta, dtype=save_dtype)
         if ema is not None:
-            save_checkpoint(
-                out / EMA_FINAL_MODEL, ema.module, cfg, meta={**meta, "ema": str(ema.decay)}, dtype=save_dtype
-            )
+            ema_meta = {**meta, "ema": str(ema.decay)}
+            save_checkpoint(out / EMA_FINAL_MODEL, ema.module, run.cfg, meta=ema_meta, dtype=save_dtype)
         plot_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
-    ctx.barrier()
-    return {"steps": step, "final_loss": last_loss, "out": str(out), "processes": W, "batch_per_process": bs}
+    run.ctx.barrier()
+    return {
+        "steps": run.step,
+        "final_loss": run.last_loss,
+        "out": str(out),
+        "processes": run.ctx.world_size,
+        "batch_per_process": run.batch_size,
+    }
+
+
+def _train(cfg: ModelConfig, opts: TrainOptions, ctx, device: torch.device) -> dict:
+    """Set-up, resume, the steps (with their logs and checkpoints), the final weights."""
+    run = _set_up(cfg, opts, ctx, device)
+    _resume(run)
+    if ctx.is_main:
+        (run.out / "config.json").write_text(cfg.to_json())
+        run.metrics_f = open(run.out / "metrics.jsonl", "a" if run.step > 0 else "w")
+    try:
+        _loop(run)
+    finally:
+        if run.metrics_f is not None:
+            run.metrics_f.close()
+    return _finish(run)
