@@ -46,6 +46,20 @@ def default_checkpoint_path() -> Path | None:
     return Path(str(res))
 
 
+EMBEDDED = "embedded"  # the command-line name of the checkpoint inside the installed package
+
+
+def checkpoint_argument(text: str | Path) -> Path:
+    """A checkpoint named on a command line: a file path, or `embedded` for the default checkpoint inside the
+    installed package (`default_checkpoint_path`), which works from any folder. Existence is not checked here."""
+    if str(text) == EMBEDDED:
+        path = default_checkpoint_path()
+        if path is None:
+            raise CheckpointError("embedded: this installation has no embedded checkpoint (assets/nano.safetensors)")
+        return path
+    return Path(text)
+
+
 def save_checkpoint(
     path: str | Path,
     model: torch.nn.Module,

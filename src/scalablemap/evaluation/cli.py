@@ -150,7 +150,7 @@ def _samples_line(result: dict) -> str:
 def format_table(result: dict) -> str:
     """Human-readable summary: AP per class and threshold, mAP and band mAPs, all as fractions in [0, 1]."""
     thr_keys = [str(float(t)) for t in result["thresholds"]]
-    head = f"{'class':14s}" + "".join(f"  AP@{k:<4s}" for k in thr_keys) + "    mean     #gt   #pred"
+    head = f"{'class':14s}" + "".join(f"  {'AP@' + k:>8s}" for k in thr_keys) + f"  {'mean':>6s}     #gt   #pred"
     lines = [
         "chamfer-distance AP (fractions, 0 to 1; AP@t: threshold t metres), ScalableMap/MapTR protocol, "
         "ego-centred patch",
@@ -183,7 +183,11 @@ def format_table(result: dict) -> str:
 def add_arguments(parser) -> None:
     parser.add_argument("--data", required=True, help="dataset folder with manifest.jsonl (GT vectors)")
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", help="run this checkpoint (.safetensors) over the dataset (needs torch)")
+    src.add_argument(
+        "--checkpoint",
+        help="run this checkpoint (.safetensors, or `embedded` for the default one inside the package) over the "
+        "dataset (needs torch)",
+    )
     src.add_argument(
         "--predictions",
         help="predictions: a label folder written by `scalablemap label` (either engine, ego or WGS 84), a JSONL "
@@ -225,6 +229,9 @@ def _check_args(args) -> Path:
     if getattr(args, "range", None):
         parse_range(args.range)
     if args.checkpoint:
+        from scalablemap.model.checkpoint import checkpoint_argument  # torch: a missing extra is reported first
+
+        args.checkpoint = str(checkpoint_argument(args.checkpoint))  # `embedded`: the package's own checkpoint
         if not Path(args.checkpoint).is_file():
             raise EvalError(f"--checkpoint {args.checkpoint}: no such checkpoint file")
         if args.batch_size < 1:
