@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str, str | None]] = {
     "eval": ("scalablemap.evaluation.cli", "chamfer-distance AP (MapTR protocol)", None),
     "label": ("scalablemap.client.label", "label a manifest through one or more servers", None),
     "render": ("scalablemap.client.render_cli", "draw a prediction (BEV, cameras, ground truth) to PNG", None),
+    "map": ("scalablemap.maps.cli", "one map from many frames' labels: build, eval, diff (map frame + WGS 84)", "geo"),
     "bench": ("scalablemap.bench.cli", "benchmarks: model speed and HTTP serving", "model"),
 }
 
