@@ -167,6 +167,17 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
     (out / "masks").mkdir(parents=True, exist_ok=True)
 
 
+def _write_documents(out: Path, prior, town, changes, origin, obj: dict) -> None:
+    from scalablemap.data.town_io import town_document, write_json
+
+    write_json(out / "town.geojson", town_document(town, origin, obj))
+    if changes is not None:
+        from scalablemap.data.town_edits import changes_document
+
+        write_json(out / "town-prior.geojson", town_document(prior, origin, obj))
+        write_json(out / "changes.geojson", changes_document(changes, origin, obj))
+
+
 def generate_town(
     out,
     seed: int,
@@ -185,7 +196,7 @@ def generate_town(
     from scalablemap.data.town import draw_plan, realise
     from scalablemap.data.town_drives import plan_drives
     from scalablemap.data.town_drives import pose_noise as noise_of
-    from scalablemap.data.town_io import TRUTH_POSES_NAME, town_document, town_member, write_json
+    from scalablemap.data.town_io import TRUTH_POSES_NAME, town_member
     from scalablemap.data.town_render import drive_look
     from scalablemap.geo import MapOrigin
 
@@ -205,12 +216,7 @@ def generate_town(
     obj = town_member(town, geo_origin, drives, frames, pose_noise, edits_seed)
     write_dataset_info(out, r["x_range"], r["y_range"], range_name, GENERATOR, town=obj,
                        image_size=list(image_size))  # fmt: skip
-    write_json(out / "town.geojson", town_document(town, geo_origin, obj))
-    if changes is not None:
-        from scalablemap.data.town_edits import changes_document
-
-        write_json(out / "town-prior.geojson", town_document(prior, geo_origin, obj))
-        write_json(out / "changes.geojson", changes_document(changes, geo_origin, obj))
+    _write_documents(out, prior, town, changes, geo_origin, obj)
     _STATE.update(town=town, drives=runs, out=out, image_size=tuple(image_size), noise=noise,
                   looks=[drive_look(town, d) for d in range(drives)], x_range=r["x_range"], y_range=r["y_range"])  # fmt: skip
     jobs = [(d, k) for d in range(drives) for k in range(frames)]

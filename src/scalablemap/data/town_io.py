@@ -116,12 +116,13 @@ def write_json(path: Path, doc: dict) -> None:
 
 
 def truth_pose_line(sample_id: str, drive_id: str, timestamp: int, translation, rotation) -> str:
-    rec = {
-        "sample_id": sample_id,
-        "drive_id": drive_id,
-        "timestamp": int(timestamp),
-        "ego_pose": {"translation": [float(v) for v in translation], "rotation": [float(v) for v in rotation]},
-    }
+    from scalablemap.schema import Pose
+
+    # through the schema's Pose, like the manifest's ego_pose (it normalises the quaternion): equal poses, equal text
+    pose = Pose.model_validate(
+        {"translation": [float(v) for v in translation], "rotation": [float(v) for v in rotation]}
+    )
+    rec = {"sample_id": sample_id, "drive_id": drive_id, "timestamp": int(timestamp), "ego_pose": pose.model_dump()}
     return json.dumps(rec, separators=(",", ":"))
 
 
