@@ -79,28 +79,68 @@ def _close(mask: np.ndarray) -> np.ndarray:
     return ero
 
 
-def line_mask(grid: TileGrid, category: str, i0: int, j0: int, n: int, opt: BuildOptions) -> np.ndarray:
-    ev = grid.block(f"ev:{category}", i0, j0, n, n)
-    obs = grid.block(f"obs:{category}", i0, j0, n, n)
-    vw = grid.block("view_w", i0, j0, n, n)
-    ratio = ev / np.maximum(vw, 1e-6)
-    return _close((ratio >= opt.min_evidence) & (obs >= opt.min_observations))
+MIN_VIEW_W = 0.5  # a cell must have been in view (range-weighted) at least this much to hold a line
 
 
-def tile_lines(grid: TileGrid, category: str, key: tuple[int, int], opt: BuildOptions) -> list[np.ndarray]:
-    """The pieces of `category` centre lines inside one tile (the unit of work of the local and Ray builds)."""
-    ti, tj = key
+@dataclass
+class Block:
+    """One tile's layers with a halo of `extract.HALO` cells: cells [i0, i0 + n) x [j0, j0 + n)."""
+
+    key: tuple[int, int]
+    i0: int
+    j0: int
+    n: int
+    layers: dict[str, np.ndarray]
+
+
+def grid_block(grid: TileGrid, key: tuple[int, int], category: str) -> Block:
     h = extract.HALO
-    i0, j0 = ti * TILE - h, tj * TILE - h
-    mask = line_mask(grid, category, i0, j0, TILE + 2 * h, opt)
+    i0, j0, n = key[0] * TILE - h, key[1] * TILE - h, TILE + 2 * h
+    names = ("view", "view_w", f"obs:{category}", f"ev:{category}")
+    return Block(key, i0, j0, n, {k: grid.block(k, i0, j0, n, n) for k in names})
+
+
+@dataclass
+class Piece:
+    """A centre line inside one tile and its evidence along it: stats = [samples, sum of fused score, sum of
+    support, sum of in-view counts] over points every 0.5 m (added up when pieces are stitched)."""
+
+    category: str
+    points: np.ndarray
+    stats: np.ndarray
+
+
+def block_pieces(block: Block, category: str, opt: BuildOptions) -> list[Piece]:
+    """The pieces of `category` centre lines inside the block's tile (the unit of work of both builds)."""
+    L = block.layers
+    ev, obs, vw, view = L[f"ev:{category}"], L[f"obs:{category}"], L["view_w"], L["view"]
+    ratio = ev / np.maximum(vw, 1e-6)
+    mask = _close((ratio >= opt.min_evidence) & (obs >= opt.min_observations) & (vw >= MIN_VIEW_W))
     if not mask.any():
         return []
-    return extract.tile_pieces(mask, i0, j0, key)
+    out = []
+    for pts in extract.tile_pieces(mask, block.i0, block.j0, block.key):
+        c = np.floor(sample_line(pts, 0.5) / CELL).astype(np.int64) - [block.i0, block.j0]
+        c = np.clip(c, 0, block.n - 1)
+        r, v = ratio[c[:, 0], c[:, 1]], np.maximum(view[c[:, 0], c[:, 1]], 1.0)
+        sup = obs[c[:, 0], c[:, 1]] / v
+        stats = np.array([len(c), np.clip(r, 0, 1).sum(), np.clip(sup, 0, 1).sum(), v.sum()], dtype=np.float64)
+        out.append(Piece(category, pts, stats))
+    return out
 
 
-def lines_from_pieces(pieces: list[np.ndarray], opt: BuildOptions) -> list[np.ndarray]:
-    lines = [_simplify(ln) for ln in extract.stitch(pieces)]
-    return [ln for ln in lines if LineString(ln).length >= opt.min_length]
+def lines_from_pieces(pieces: list[Piece], opt: BuildOptions) -> list[BuiltElement]:
+    """Stitched, simplified lines with their properties (pieces in tile order, as both builds give them)."""
+    out = []
+    for line, members in extract.stitch_groups([p.points for p in pieces]):
+        line = _simplify(line)
+        if LineString(line).length < opt.min_length:
+            continue
+        st = sum(pieces[k].stats for k in members)
+        closed = len(line) >= 4 and np.array_equal(line[0], line[-1])
+        n = max(st[0], 1.0)
+        out.append(BuiltElement(pieces[members[0]].category, line, closed, st[1] / n, st[2] / n, set(), st[3] / n))
+    return out
 
 
 def _simplify(line: np.ndarray, tol: float = 0.03) -> np.ndarray:
@@ -109,34 +149,6 @@ def _simplify(line: np.ndarray, tol: float = 0.03) -> np.ndarray:
     if closed and not np.array_equal(out[0], out[-1]):
         out = np.concatenate([out, out[:1]])
     return out
-
-
-def _cells(points: np.ndarray) -> np.ndarray:
-    return np.floor(np.asarray(points) / CELL).astype(np.int64)
-
-
-def grid_values(grid: TileGrid, layer: str, cells: np.ndarray) -> np.ndarray:
-    out = np.zeros(len(cells), np.float32)
-    ti, tj = np.floor_divide(cells[:, 0], TILE), np.floor_divide(cells[:, 1], TILE)
-    for k in {(int(a), int(b)) for a, b in zip(ti, tj)}:
-        t = grid.tiles.get(k)
-        if t is None:
-            continue
-        sel = (ti == k[0]) & (tj == k[1])
-        out[sel] = t[layer][cells[sel, 0] - k[0] * TILE, cells[sel, 1] - k[1] * TILE]
-    return out
-
-
-def line_element(grid: TileGrid, category: str, line: np.ndarray) -> BuiltElement:
-    c = _cells(sample_line(line, 0.5))
-    view = np.maximum(grid_values(grid, "view", c), 1.0)
-    vw = np.maximum(grid_values(grid, "view_w", c), 1e-6)
-    obs = grid_values(grid, f"obs:{category}", c)
-    ev = grid_values(grid, f"ev:{category}", c)
-    closed = len(line) >= 4 and np.array_equal(line[0], line[-1])
-    score = float(np.clip(ev / vw, 0.0, 1.0).mean())
-    support = float(np.clip(obs / view, 0.0, 1.0).mean())
-    return BuiltElement(category, line, closed, score, support, set(), float(view.mean()))
 
 
 # --- crossings --------------------------------------------------------------------------------------------------
@@ -267,15 +279,25 @@ def associate(elements: list[BuiltElement], frames: Sequence[Frame], opt: BuildO
 
 
 def build_elements(frames: Sequence[Frame], opt: BuildOptions, grid: TileGrid | None = None) -> list[BuiltElement]:
-    """Frames (already aligned) -> the map's elements, best-supported first within each category."""
+    """Frames (already aligned) -> the map's elements (the local build: one grid in this process)."""
     if grid is None:
         grid = new_grid()
         for f in frames:
             accumulate(grid, f)
+    pieces = [
+        p
+        for cat in LINE_CATEGORIES
+        for key in sorted(grid.tiles)
+        for p in block_pieces(grid_block(grid, key, cat), cat, opt)
+    ]
+    return build_elements_from_pieces(frames, pieces, opt)
+
+
+def build_elements_from_pieces(frames: Sequence[Frame], pieces: list[Piece], opt: BuildOptions) -> list[BuiltElement]:
+    """Pieces in (category, tile, position) order -> stitched lines, fused crossings, associated, filtered."""
     out: list[BuiltElement] = []
     for cat in LINE_CATEGORIES:
-        pieces = [p for key in sorted(grid.tiles) for p in tile_lines(grid, cat, key, opt)]
-        out.extend(line_element(grid, cat, ln) for ln in lines_from_pieces(pieces, opt))
+        out.extend(lines_from_pieces([p for p in pieces if p.category == cat], opt))
     out.extend(crossings(frames, opt))
     associate(out, frames, opt)
     kept = [e for e in out if e.support >= opt.min_support and e.frames]

@@ -147,36 +147,48 @@ def _direction(line: np.ndarray, at_start: bool, reach: float = 3.0) -> np.ndarr
 
 
 def stitch(pieces: list[np.ndarray], tol: float = 0.3, max_turn_deg: float = 50.0) -> list[np.ndarray]:
+    """Join pieces whose end points meet (see `stitch_groups`); the joined lines only."""
+    return [line for line, _ in stitch_groups(pieces, tol, max_turn_deg)]
+
+
+def _best_joint(lines, tol: float, cos_max: float):
+    ends = [(i, s) for i in range(len(lines)) for s in (True, False)]
+    pts = np.array([lines[i][0] if s else lines[i][-1] for i, s in ends]).reshape(-1, 2)
+    tree = shapely.STRtree(shapely.points(pts))
+    pairs = tree.query(shapely.points(pts), predicate="dwithin", distance=tol)
+    best = None
+    for a, b in zip(*pairs):
+        (ia, sa), (ib, sb) = ends[a], ends[b]
+        if a >= b or ia == ib:
+            continue
+        cos = float(np.dot(_direction(lines[ia], sa), _direction(lines[ib], sb)))
+        if cos <= cos_max and (best is None or (cos, ia, ib) < best[:3]):
+            best = (cos, ia, ib, sa, sb)
+    return best
+
+
+def stitch_groups(
+    pieces: list[np.ndarray], tol: float = 0.3, max_turn_deg: float = 50.0
+) -> list[tuple[np.ndarray, list[int]]]:
     """Join pieces whose end points meet (within `tol` metres) and continue each other (turn below
-    `max_turn_deg`); a chain that meets itself becomes a closed ring (first point repeated)."""
+    `max_turn_deg`), best-aligned joint first; a chain that meets itself becomes a closed ring (first point
+    repeated). Returns (line, indices of its pieces)."""
     lines = [p.copy() for p in pieces if len(p) >= 2]
+    members = [[k] for k, p in enumerate(pieces) if len(p) >= 2]
     cos_max = np.cos(np.radians(180.0 - max_turn_deg))
-    changed = True
-    while changed:
-        changed = False
-        ends = [(i, s) for i in range(len(lines)) for s in (True, False)]
-        pts = np.array([lines[i][0] if s else lines[i][-1] for i, s in ends]).reshape(-1, 2)
-        if len(pts) == 0:
+    while len(lines) > 1:
+        best = _best_joint(lines, tol, cos_max)
+        if best is None:
             break
-        tree = shapely.STRtree(shapely.points(pts))
-        pairs = tree.query(shapely.points(pts), predicate="dwithin", distance=tol)
-        best = None
-        for a, b in zip(*pairs):
-            ia, sa = ends[a]
-            ib, sb = ends[b]
-            if a >= b or ia == ib:
-                continue
-            cos = float(np.dot(_direction(lines[ia], sa), _direction(lines[ib], sb)))
-            if cos <= cos_max and (best is None or cos < best[0]):
-                best = (cos, ia, sa, ib, sb)
-        if best is not None:
-            _, ia, sa, ib, sb = best
-            la = lines[ia][::-1] if sa else lines[ia]  # la ends at the joint
-            lb = lines[ib] if sb else lines[ib][::-1]  # lb starts at the joint
-            joined = np.concatenate([la, lb[1:]]) if np.allclose(la[-1], lb[0]) else np.concatenate([la, lb])
-            lines = [ln for k, ln in enumerate(lines) if k not in (ia, ib)] + [joined]
-            changed = True
-    return [_close_if_loop(ln, tol) for ln in lines]
+        _, ia, ib, sa, sb = best
+        la = lines[ia][::-1] if sa else lines[ia]  # la ends at the joint
+        lb = lines[ib] if sb else lines[ib][::-1]  # lb starts at the joint
+        joined = np.concatenate([la, lb[1:]]) if np.allclose(la[-1], lb[0]) else np.concatenate([la, lb])
+        group = members[ia] + members[ib]
+        keep = [k for k in range(len(lines)) if k not in (ia, ib)]
+        lines = [lines[k] for k in keep] + [joined]
+        members = [members[k] for k in keep] + [group]
+    return [(_close_if_loop(ln, tol), sorted(m)) for ln, m in zip(lines, members)]
 
 
 def _close_if_loop(line: np.ndarray, tol: float) -> np.ndarray:

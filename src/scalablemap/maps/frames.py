@@ -18,7 +18,7 @@ import numpy as np
 
 from scalablemap.formats.manifest import ManifestError, read_manifest
 from scalablemap.geometry import quat_to_rot
-from scalablemap.labelfolder import LabelFolderError, LabelRecord, read_label_folder
+from scalablemap.labelfolder import LabelFolderError, LabelRecord
 
 WINDOW_X = (-60.0, 60.0)  # the per-frame perception window (the long range of the model), ego metres
 WINDOW_Y = (-15.0, 15.0)
@@ -143,35 +143,62 @@ def _record_frame(rec: LabelRecord, info: ManifestInfo | None, manifest: Path | 
     return Frame(rec.sample_id, drive, ts, t, yaw, elements, rec.origin)
 
 
-def load_frames(label_dirs: Sequence[Path | str], manifest: Path | str | None = None) -> list[Frame]:
-    """Every labelled sample of the folders as a Frame, in drive then time (then id) order.
+def label_jobs(label_dirs: Sequence[Path | str]) -> list[tuple[str, str | None]]:
+    """(file, the sample id the folder's index gives it) of every labelled sample, folder by folder; an empty
+    or missing folder is a MapInputError naming it."""
+    from scalablemap.labelfolder import index_entries, label_files
 
-    A sample in two folders is kept once (the first folder wins). With a manifest, every labelled sample must be
-    one of its lines (else the manifest does not match the labels) and drive ids / timestamps come from it."""
     if not label_dirs:
         raise MapInputError("--labels", "give at least one label folder")
-    info = read_manifest_info(manifest) if manifest is not None else {}
-    frames: dict[str, Frame] = {}
-    unknown: list[str] = []
+    jobs = []
     for d in label_dirs:
         try:
-            records = read_label_folder(d)
+            files = label_files(d)
         except LabelFolderError as e:
             raise MapInputError(e.path, e.message) from None
-        for rec in records:
-            if rec.sample_id in frames:
-                continue
-            if manifest is not None and rec.sample_id not in info:
-                unknown.append(rec.sample_id)
-                continue
-            frames[rec.sample_id] = _record_frame(rec, info.get(rec.sample_id), manifest)
+        if not files:
+            raise MapInputError(d, "no labelled samples (*.geojson) in this folder; run `scalablemap label` first")
+        by_file = {e.get("file"): e["sample_id"] for e in index_entries(d)}
+        jobs.extend((str(f), by_file.get(f.name)) for f in files)
+    return jobs
+
+
+def read_frame_file(path: str, index_id: str | None, info: dict | None, manifest) -> tuple[str, Frame | None]:
+    """One label file -> (sample id, Frame); the Frame is None when a manifest is given and lacks the sample."""
+    from scalablemap.labelfolder import read_record
+
+    try:
+        rec = read_record(Path(path), index_id)
+    except LabelFolderError as e:
+        raise MapInputError(e.path, e.message) from None
+    if info is not None and rec.sample_id not in info:
+        return rec.sample_id, None
+    return rec.sample_id, _record_frame(rec, None if info is None else info[rec.sample_id], manifest)
+
+
+def finish_frames(read: Sequence[tuple[str, Frame | None]], manifest) -> list[Frame]:
+    """Drop repeats (the first folder wins), refuse samples the manifest lacks, sort by drive and time."""
+    frames: dict[str, Frame] = {}
+    unknown = [sid for sid, f in read if f is None]
     if unknown:
         raise MapInputError(
             manifest,
             f"the manifest does not match the labels: {len(unknown)} labelled sample(s) are not in it "
             f"(first: {', '.join(repr(s) for s in unknown[:3])})",
         )
+    for sid, f in read:
+        frames.setdefault(sid, f)
     return sort_frames(frames.values())
+
+
+def load_frames(label_dirs: Sequence[Path | str], manifest: Path | str | None = None) -> list[Frame]:
+    """Every labelled sample of the folders as a Frame, in drive then time (then id) order.
+
+    A sample in two folders is kept once (the first folder wins). With a manifest, every labelled sample must be
+    one of its lines (else the manifest does not match the labels) and drive ids / timestamps come from it."""
+    jobs = label_jobs(label_dirs)
+    info = read_manifest_info(manifest) if manifest is not None else None
+    return finish_frames([read_frame_file(p, sid, info, manifest) for p, sid in jobs], manifest)
 
 
 def sort_frames(frames: Iterable[Frame]) -> list[Frame]:

@@ -21,6 +21,8 @@ TILE = 256  # cells per tile side (64 m)
 SPLAT_RADIUS = 0.5  # metres: an observed line marks the cells within this distance
 SAMPLE_STEP = 0.1  # metres between the points at which an observed line is sampled
 LINE_CATEGORIES = ("divider", "boundary")
+QUANTUM = 1.0 / 1024  # weights are multiples of this: float32 sums are then exact in any order (< 16384 frames
+# per cell), so a build split by tile (Ray) adds up to the same grid as the local one
 
 
 def range_weight(x_ego: np.ndarray) -> np.ndarray:
@@ -28,6 +30,10 @@ def range_weight(x_ego: np.ndarray) -> np.ndarray:
     60 m (the model's far predictions are the least accurate)."""
     ax = np.abs(np.asarray(x_ego, dtype=np.float64))
     return np.clip(1.0 - 0.7 * (ax - 15.0) / 45.0, 0.3, 1.0)
+
+
+def quantize(w: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(w, dtype=np.float64) / QUANTUM) * QUANTUM
 
 
 def _disc_offsets(radius: float) -> np.ndarray:
@@ -149,8 +155,8 @@ def accumulate(grid: TileGrid, frame) -> None:
     """Add one frame's view and observations to the grid."""
     cells, x_ego = window_cells(frame)
     grid.add("view", cells, 1.0)
-    grid.add("view_w", cells, range_weight(x_ego))
+    grid.add("view_w", cells, quantize(range_weight(x_ego)))
     for cat in LINE_CATEGORIES:
         c, w = frame_line_cells(frame, cat)
         grid.add(f"obs:{cat}", c, 1.0)
-        grid.add(f"ev:{cat}", c, w)
+        grid.add(f"ev:{cat}", c, quantize(w))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +99,36 @@ def to_features(elements: Sequence[BuiltElement], frames: Sequence[Frame]) -> li
     return out
 
 
+def assemble(frames: Sequence[Frame], origin, manifest, opt: BuildOptions):
+    """(aligned frames, the map origin, the alignment summary) of frames read from label files."""
+    map_origin = resolve_origin(frames, origin, manifest)
+    summary: dict = {}
+    if opt.align:
+        frames, summary = align_drives(frames)
+    return list(frames), map_origin, summary
+
+
+def to_document(elements, frames, map_origin, summary, label_dirs, manifest, opt, engine="local") -> MapDocument:
+    drive_ids = sorted({f.drive_id for f in frames})
+    members = {
+        "map": {
+            "frames": len(frames),
+            "drives": drive_ids,
+            "labels": [str(d) for d in label_dirs],
+            "manifest": None if manifest is None else str(manifest),
+            "engine": engine,
+            "options": opt.to_json(),
+            "tracks": {d: [np.round(f.translation, 1).tolist() for f in frames if f.drive_id == d] for d in drive_ids},
+            "alignment": {"per_drive_mean_correction": summary, "units": "[east m, north m, yaw deg]"},
+            "properties": "observations: frames that saw the element; in_view: frames that had its place in "
+            "view; support = observed / in view; score: fused evidence per view in [0, 1]; first_seen / "
+            "last_seen: timestamps (microseconds) of the first and last frame that saw it",
+        },
+        "coverage": coverage_member(coverage(frames)),
+    }
+    return MapDocument(MAP_PROFILE, map_origin, to_features(elements, frames), members)
+
+
 def build_map(
     label_dirs: Sequence[Path | str],
     *,
@@ -109,30 +138,6 @@ def build_map(
 ) -> tuple[MapDocument, list[Frame]]:
     """The map of the labelled frames, and the (aligned) frames it was built from."""
     opt = options or BuildOptions()
-    frames = load_frames(label_dirs, manifest)
-    map_origin = resolve_origin(frames, origin, manifest)
-    summary: dict = {}
-    if opt.align:
-        frames, summary = align_drives(frames)
+    frames, map_origin, summary = assemble(load_frames(label_dirs, manifest), origin, manifest, opt)
     elements = build_elements(frames, opt)
-    area = coverage(frames)
-    members = {
-        "map": {
-            "frames": len(frames),
-            "drives": sorted({f.drive_id for f in frames}),
-            "labels": [str(d) for d in label_dirs],
-            "manifest": None if manifest is None else str(manifest),
-            "built": datetime.now(UTC).isoformat(timespec="seconds"),
-            "options": opt.to_json(),
-            "tracks": {
-                d: [np.round(f.translation, 1).tolist() for f in frames if f.drive_id == d]
-                for d in sorted({f.drive_id for f in frames})
-            },
-            "alignment": {"per_drive_mean_correction": summary, "units": "[east m, north m, yaw deg]"},
-            "properties": "observations: frames that saw the element; in_view: frames that had its place in "
-            "view; support = observed / in view; score: fused evidence per view in [0, 1]; first_seen / "
-            "last_seen: timestamps (microseconds) of the first and last frame that saw it",
-        },
-        "coverage": coverage_member(area),
-    }
-    return MapDocument(MAP_PROFILE, map_origin, to_features(elements, frames), members), frames
+    return to_document(elements, frames, map_origin, summary, label_dirs, manifest, opt), frames
