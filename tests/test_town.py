@@ -114,6 +114,13 @@ def test_drives_run_at_street_speed_every_half_second_on_the_road(town):
     assert [d.timestamps[0] for d in drives] == sorted({d.timestamps[0] for d in drives})
 
 
+def test_a_drive_does_not_depend_on_how_many_drives_there_are(town):
+    few, many = plan_drives(town, 4, 30, 2), plan_drives(town, 9, 30, 2)
+    for a, b in zip(few, many):
+        assert np.array_equal(a.xy, b.xy) and np.array_equal(a.yaw, b.yaw) and a.timestamps == b.timestamps
+    assert [d.direction for d in many[:4]] == ["forward", "backward", "forward", "branch"]
+
+
 def test_three_drives_overlap_in_both_directions(town):
     drives = plan_drives(town, 3, 40, 0)
     seen = []

@@ -197,7 +197,7 @@ def generate_town(
     from scalablemap.data.town_drives import plan_drives
     from scalablemap.data.town_drives import pose_noise as noise_of
     from scalablemap.data.town_io import TRUTH_POSES_NAME, town_member
-    from scalablemap.data.town_render import drive_look
+    from scalablemap.data.town_render import drive_look, prepare
     from scalablemap.geo import MapOrigin
 
     out = Path(out)
@@ -219,6 +219,7 @@ def generate_town(
     _write_documents(out, prior, town, changes, geo_origin, obj)
     _STATE.update(town=town, drives=runs, out=out, image_size=tuple(image_size), noise=noise,
                   looks=[drive_look(town, d) for d in range(drives)], x_range=r["x_range"], y_range=r["y_range"])  # fmt: skip
+    prepare(town)
     jobs = [(d, k) for d in range(drives) for k in range(frames)]
     t0 = time.perf_counter()
     tmp, poses = out / (MANIFEST_NAME + ".tmp"), out / (TRUTH_POSES_NAME + ".tmp")

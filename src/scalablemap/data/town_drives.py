@@ -73,8 +73,9 @@ def lane_offset(road, direction: int) -> float:
     return max(lanes) if direction > 0 else min(lanes)
 
 
-def route_path(town, route) -> np.ndarray:
-    """The ego's path (N, 2) along a route, every 0.25 m: lane centres, joined by Hermite curves at the nodes."""
+def route_path(town, route, step: float | None = 0.25) -> np.ndarray:
+    """The ego's path (N, 2) along a route, every `step` metres from its start (None: as built): lane centres,
+    joined by Hermite curves at the nodes."""
     pieces = []
     for sid, d in route:
         s = town.plan.streets[sid]
@@ -87,7 +88,7 @@ def route_path(town, route) -> np.ndarray:
         out.append(_hermite(a[-1], a[-1] - a[-2], b[0], b[1] - b[0]))
         out.append(b)
     path = np.concatenate(out)
-    return _resample(path, 0.25)
+    return path if step is None else _resample(path, step)
 
 
 def _hermite(p0, t0, p1, t1, n: int = 40) -> np.ndarray:
@@ -134,26 +135,28 @@ def plan_drives(town, drives: int, frames: int, seed: int) -> list[Drive]:
     need = max(START_S + (d // 2) * shift + profiles[d][0][-1] for d in range(drives)) + 40.0
     centre = np.array(town.plan.size) / 2
     start = int(np.argmin(np.linalg.norm(town.plan.nodes - centre, axis=1)))
-    used: dict = {}
-    corridor = _walk(town, np.random.default_rng([int(seed), 4]), start, need, used)
+    corridor = _walk(town, np.random.default_rng([int(seed), 4]), start, need, {})
     fwd = route_path(town, corridor)
     back_route = [(sid, -d) for sid, d in reversed(corridor)]
-    back = route_path(town, back_route)
+    # the backward lane measured from the corridor's start, so a drive does not depend on the corridor's length
+    back = _resample(route_path(town, back_route, None)[::-1], 0.25)
     out = []
     for d in range(drives):
         s_rel, v0 = profiles[d]
         s0 = START_S + (d // 2) * shift
+        flip = 0.0
         if d >= 3 and d % 3 == 0:
-            node = _route_nodes(town, corridor)[(d // 3) % len(corridor)]
-            route = _walk(town, rngs[d], node, s_rel[-1] + START_S + 40.0, used)
+            k = (d // 3) % len(corridor)
+            seen = {sid: 1 for sid, _ in corridor[:k]}
+            route = _walk(town, rngs[d], _route_nodes(town, corridor)[k], s_rel[-1] + START_S + 40.0, seen)
             path, s, kind = route_path(town, route), START_S + s_rel, "branch"
         elif d % 2 == 0:
             route, path, s, kind = corridor, fwd, s0 + s_rel, "forward"
         else:
-            L = float(np.sum(np.linalg.norm(np.diff(back, axis=0), axis=1)))
-            route, path, kind = back_route, back, "backward"
-            s = L - (s0 + s_rel[-1]) + s_rel
+            route, path, kind, flip = back_route, back, "backward", math.pi
+            s = s0 + s_rel[-1] - s_rel
         xy, yaw = _poses_on(path, s)
+        yaw = np.angle(np.exp(1j * (yaw + flip)))
         t0 = T0_US + d * DRIVE_SPACING_US
         ts = [t0 + k * FRAME_INTERVAL_US for k in range(frames)]
         out.append(Drive(f"drive-{d:02d}", d, xy, yaw, ts, v0, list(route), kind))

@@ -116,8 +116,8 @@ def _apply(plan: Plan, action, rng) -> dict:
                 "description": f"divider {action[2]} repainted {abs(action[3]):.1f} m to the "
                 f"{'left' if action[3] > 0 else 'right'} of street e{s.sid:03d}'s direction"}  # fmt: skip
     side = action[2]
-    widths = s.road.left_widths if side > 0 else s.road.right_widths
-    extra = round(float(np.clip(np.mean(widths) + rng.normal(0, 0.1), 3.0, 3.6)), 2)
+    widths = (s.road.left_widths if side > 0 else s.road.right_widths) or s.road.left_widths + s.road.right_widths
+    extra = round(float(np.clip(np.mean(widths) + rng.normal(0, 0.1), 3.0, 3.6)), 2)  # a lane width
     s.kerb_extra[side] = extra
     return {"change": "moved", "category": "boundary", "street": s.sid, "side": side, "distance_m": extra,
             "description": f"kerb on the {'left' if side > 0 else 'right'} of street e{s.sid:03d} moved out by "

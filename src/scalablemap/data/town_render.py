@@ -72,6 +72,11 @@ def _cache(town) -> _Cache:
     return hit[1]
 
 
+def prepare(town) -> None:
+    """Build the town's derived geometry now (before worker processes fork, so they share it)."""
+    _cache(town)
+
+
 def to_ego(geom, x: float, y: float, yaw: float):
     """Map-frame geometry (or an array of them) -> the ego frame of pose (x, y, yaw)."""
     c, s = math.cos(yaw), math.sin(yaw)
@@ -227,6 +232,7 @@ __all__ = [
     "frame_drivable",
     "frame_parts",
     "frame_vectors",
+    "prepare",
     "render_frame",
     "to_ego",
 ]
