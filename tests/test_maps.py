@@ -211,3 +211,147 @@ def test_crossings_are_fused_polygons():
     assert np.linalg.norm(cr[0].points[:-1].mean(axis=0) - truth) < 0.5
     with pytest.raises(MapInputError):
         load_frames([])
+
+
+def _edited_world(root):
+    """The town of map_util with three edits, and a street far away that the drives never see."""
+    from map_util import _offset, street
+
+    from scalablemap.maps.mapfile import CHANGES_PROFILE, TOWN_PROFILE, MapDocument, MapFeature, write_document
+
+    prior = town_features()
+    far = MapFeature("divider", street(y0=400.0), False, {"element_id": "far"})
+    prior_doc = MapDocument(TOWN_PROFILE, ORIGIN, [*prior, far], {})
+    c = street()
+    moved = MapFeature("boundary", _offset(c, -10.0), False, {"element_id": "e3"})
+    added = MapFeature("divider", _offset(c, -3.5), False, {"element_id": "new0"})
+    now = [prior[0], prior[1], prior[2], moved, added]  # the crossing e4 is gone
+    write_world(root, feats=now, frames=drives(now))
+    write_document(root / "town-prior.geojson", prior_doc)
+    truth = [
+        MapFeature("ped_crossing", prior[4].points, True, {"change": "removed", "element_id": "e4"}),
+        MapFeature("boundary", moved.points, False, {"change": "moved", "element_id": "e3", "distance_m": 3.0}),
+        MapFeature("divider", added.points, False, {"change": "added", "element_id": "new0"}),
+    ]
+    write_document(root / "changes.geojson", MapDocument(CHANGES_PROFILE, ORIGIN, truth, {}))
+
+
+def test_diff_finds_the_edits_and_never_calls_unseen_removed(tmp_path):
+    _edited_world(tmp_path)
+    r = run(
+        "map",
+        "build",
+        "--labels",
+        tmp_path / "labels",
+        "--manifest",
+        tmp_path / "manifest.jsonl",
+        "--out",
+        tmp_path / "map.geojson",
+    )
+    assert r.returncode == 0, r.stderr
+    r = run(
+        "map",
+        "diff",
+        "--prior",
+        tmp_path / "town-prior.geojson",
+        "--map",
+        tmp_path / "map.geojson",
+        "--manifest",
+        tmp_path / "manifest.jsonl",
+        "--out",
+        tmp_path / "changes-found.geojson",
+        "--truth-changes",
+        tmp_path / "changes.geojson",
+        "--json",
+        tmp_path / "score.json",
+    )
+    assert r.returncode == 0, r.stderr
+    score = json.loads((tmp_path / "score.json").read_text())
+    assert score["precision"] >= 0.9 and score["recall"] == 1.0, score
+    found = json.loads((tmp_path / "changes-found.geojson").read_text())["features"]
+    kinds = {(f["properties"]["change"], f["properties"]["category"]) for f in found}
+    assert {("removed", "ped_crossing"), ("moved", "boundary"), ("added", "divider")} <= kinds
+    assert not any(f["properties"].get("element_id") == "far" for f in found)  # never seen: never removed
+    moved = [f for f in found if f["properties"]["change"] == "moved"]
+    assert all(2.5 <= f["properties"]["distance_m"] <= 3.5 for f in moved)
+    assert all("observations" in f["properties"]["evidence"] for f in found)
+    # without a manifest the map's own coverage bounds what is judged
+    r = run(
+        "map",
+        "diff",
+        "--prior",
+        tmp_path / "town-prior.geojson",
+        "--map",
+        tmp_path / "map.geojson",
+        "--out",
+        tmp_path / "c2.geojson",
+    )
+    assert r.returncode == 0 and "far" not in (tmp_path / "c2.geojson").read_text()
+    # the picture
+    r = run(
+        "render",
+        "--map",
+        tmp_path / "map.geojson",
+        "--changes",
+        tmp_path / "changes-found.geojson",
+        "--out",
+        tmp_path / "changes.png",
+    )
+    assert r.returncode == 0, r.stderr
+    from PIL import Image
+
+    with Image.open(tmp_path / "changes.png") as im:
+        px = np.asarray(im.convert("RGB")).reshape(-1, 3)
+    assert ((px == (220, 0, 0)).all(axis=1)).sum() > 50  # removed, drawn red
+
+
+def test_diff_refuses_what_is_not_a_map(world, tmp_path):
+    r = run(
+        "map",
+        "diff",
+        "--prior",
+        world / "manifest.jsonl",
+        "--map",
+        world / "map.geojson",
+        "--out",
+        tmp_path / "c.geojson",
+    )
+    assert r.returncode == 2 and "not JSON" in r.stderr and "Traceback" not in r.stderr
+    other = json.loads((world / "map.geojson").read_text())
+    other["map_frame"]["origin"] = {"lat": 1.0, "lon": 2.0, "ellipsoid": "wgs84"}
+    (tmp_path / "other.geojson").write_text(json.dumps(other))
+    r = run(
+        "map",
+        "diff",
+        "--prior",
+        tmp_path / "other.geojson",
+        "--map",
+        world / "map.geojson",
+        "--out",
+        tmp_path / "c.geojson",
+    )
+    assert r.returncode == 2 and "different origins" in r.stderr
+
+
+def test_ray_build_equals_local(world, tmp_path):
+    pytest.importorskip("ray")
+    r = run(
+        "map",
+        "build",
+        "--engine",
+        "ray",
+        "--labels",
+        world / "labels",
+        "--manifest",
+        world / "manifest.jsonl",
+        "--out",
+        tmp_path / "ray.geojson",
+    )
+    assert r.returncode == 0, r.stderr
+    a = json.loads((world / "map.geojson").read_text())["features"]
+    b = json.loads((tmp_path / "ray.geojson").read_text())["features"]
+    assert len(a) == len(b)
+    for fa, fb in zip(a, b):
+        assert fa["properties"] == fb["properties"]
+        pa, pb = fa["map_geometry"]["coordinates"], fb["map_geometry"]["coordinates"]
+        assert np.abs(np.asarray(pa, dtype=float) - np.asarray(pb, dtype=float)).max() <= 0.01

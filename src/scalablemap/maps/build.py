@@ -193,6 +193,8 @@ def _crossing_observations(frames: Sequence[Frame]) -> list[tuple[int, Polygon, 
 
 
 def _clusters(polys: list[Polygon], iou: float) -> list[list[int]]:
+    if not polys:
+        return []
     parent = list(range(len(polys)))
 
     def find(a):
