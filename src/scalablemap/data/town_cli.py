@@ -34,7 +34,7 @@ from scalablemap.formats.manifest import MANIFEST_NAME, sample_to_json
 from scalablemap.geometry import CAMERA_ORDER
 
 log = logging.getLogger("scalablemap.synth")
-GENERATOR = "scalablemap.synth.town"
+GENERATOR = "scalablemap.data.town"
 TOWN_ENTRIES = ("samples", "masks", MANIFEST_NAME, MANIFEST_NAME + ".tmp", "dataset.json", "truth-poses.jsonl",
                 "town.geojson", "town-prior.geojson", "changes.geojson")  # fmt: skip
 MAX_DRIVES, MAX_FRAMES = 1000, 100_000
