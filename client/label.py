@@ -203,16 +203,19 @@ async def label_manifest(
     options.validate()
     manifest = Path(manifest)
     if not manifest.is_file():
-        raise LabelUsageError(f"manifest {manifest} does not exist or is not a file")
+        raise LabelUsageError(f"--manifest {manifest} does not exist or is not a file")
     own_client = client is None
     if client is None:  # before the output folder: a bad --server raises here and leaves nothing open
-        client = AsyncMapClient(
-            list(servers),
-            api_key=options.api_key,
-            timeout=options.timeout,
-            max_retries=options.retries,
-            light_uploads=options.light_uploads,
-        )
+        try:
+            client = AsyncMapClient(
+                list(servers),
+                api_key=options.api_key,
+                timeout=options.timeout,
+                max_retries=options.retries,
+                light_uploads=options.light_uploads,
+            )
+        except InvalidInputError as e:
+            raise LabelUsageError(f"--server: {e}") from None
     try:
         with open_label_run(out_dir, options, progress=progress, stop=stop or asyncio.Event()) as run:
             run.set_total(await asyncio.to_thread(count_manifest_lines, manifest))

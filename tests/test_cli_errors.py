@@ -73,7 +73,12 @@ CASES = {
     ("eval", "missing"): (["eval", "--data", DATA, "--predictions", "nope.jsonl"], "--predictions", None, None),
     ("eval", "mistyped"): (["eval", "--data", DATA, "--predictons", PRED], "--predictons", None, "--predictions"),
     ("eval", "invalid"): (["eval", "--data", DATA, "--predictions", PRED, "--range", "abc"], "--range", None, None),
-    ("label", "missing"): (["label", "--manifest", "nope.jsonl", "--server", SRV, "--out", "l"], "manifest", "l", None),
+    ("label", "missing"): (
+        ["label", "--manifest", "nope.jsonl", "--server", SRV, "--out", "l"],
+        "--manifest",
+        "l",
+        None,
+    ),
     ("label", "mistyped"): (
         ["label", "--manifest", M, "--server", SRV, "--out", "l", "--concurency", "2"],
         "--concurency",
@@ -88,7 +93,7 @@ CASES = {
     ),
     ("label --engine ray", "missing"): (
         ["label", "--engine", "ray", "--manifest", "nope.jsonl", "--out", "l"],
-        "manifest",
+        "--manifest",
         "l",
         None,
     ),
@@ -99,8 +104,8 @@ CASES = {
         "--num-actors",
     ),
     ("label --engine ray", "invalid"): (
-        ["label", "--engine", "ray", "--manifest", M, "--out", "l", "--num-actors", "0"],
-        "--num-actors",
+        ["label", "--engine", "ray", "--manifest", M, "--out", "l", "--server", "notaurl"],
+        "--server",
         "l",
         None,
     ),

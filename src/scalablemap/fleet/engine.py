@@ -351,6 +351,16 @@ def _deliver(d: _Driver, batch: dict, i: int, jobs: dict[str, Job], written: set
     d.run.record_ok(job, server=server, ms=float(batch["ms"][i]), elements=int(batch["elements"][i]))
 
 
+def _check_servers(servers: Sequence[str]) -> None:
+    """A --server URL the client cannot use is a usage error before Ray starts (not an actor's traceback)."""
+    from scalablemap.client import InvalidInputError, MapClient
+
+    try:
+        MapClient(list(servers)).close()  # checks every base URL; no request is sent
+    except InvalidInputError as e:
+        raise LabelUsageError(f"--server: {e}") from None
+
+
 def label_manifest_ray(
     manifest: str | Path,
     out_dir: str | Path,
@@ -376,6 +386,8 @@ def label_manifest_ray(
     ro = ray_options or RayOptions()
     ro.validate()
     model = None if servers else resolve_model(checkpoint, preset)
+    if servers:
+        _check_servers(servers)
     stage = StageOptions(
         model.cfg_json if model else None,
         options.max_image_bytes,
@@ -384,7 +396,7 @@ def label_manifest_ray(
         light=options.light_uploads,
     )
     if not (isinstance(manifest, str) and is_uri(manifest)) and not Path(manifest).is_file():
-        raise LabelUsageError(f"manifest {manifest} does not exist or is not a file")
+        raise LabelUsageError(f"--manifest {manifest} does not exist or is not a file")
     with open_label_run(out_dir, options, progress=progress, stop=stop or threading.Event()) as run:
         source = _Source(manifest, run.out_dir, options.allow_outside_paths)
         try:
