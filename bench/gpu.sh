@@ -32,22 +32,4 @@ timeout 300 scalablemap bench serve --preset $P --device cuda --concurrency 1 16
 timeout 300 scalablemap bench train --device cuda --preset $P --processes 1 --steps 5 --warmup 2 \
   --batch-size $P=2 --workdir "$OUT/train" --json "$OUT/train.json" || echo "train run failed or timed out"
 
-python - "$OUT" <<'PY'
-import json, sys, pathlib
-out = pathlib.Path(sys.argv[1])
-print(f"\n{'setting':34s} {'B':>3s} {'p50 ms':>9s} {'samples/s':>10s}")
-for name in ("model_fp32", "model_bf16", "model_bf16_compile"):
-    f = out / f"{name}.json"
-    if not f.exists():
-        continue
-    for r in json.loads(f.read_text())["results"]:
-        print(f"{name:34s} {r['batch_size']:>3d} {r['latency_ms']['p50']:9.2f} {r['samples_per_s']:10.1f}")
-f = out / "serve_bf16.json"
-if f.exists():
-    s = json.loads(f.read_text())
-    for setting, res in s["results"].items():
-        for c, r in res.items():
-            print(f"{'http ' + setting + ' c=' + c:34s} {'':>3s} {r['latency_ms'].get('p50', float('nan')):9.2f} "
-                  f"{r['samples_per_s']:10.1f}")
-    print("overhead_ratio", s["overhead_ratio"], "batching_gain", s["batching_gain"])
-PY
+python -m scalablemap.bench.summary "$OUT"  # the table (the benchmark code lives in scalablemap.bench)

@@ -181,3 +181,26 @@ def test_decode_timer_does_the_servers_image_work(tmp_path):
         d._one(b, i)
     assert b.source_sizes == [(1600, 900)] * 6 and b.image_sizes == [(400, 225)] * 6  # decoded at 1/4 scale
     assert float(np.abs(b.buffer).mean()) > 0.1  # real pixels landed in the input
+
+
+def test_gpu_run_table_reads_the_runs_that_finished(tmp_path):
+    """bench/gpu.sh's closing table (scalablemap.bench.summary): a line per model run and batch size, a line per
+    HTTP setting and concurrency, the ratios; a run whose JSON is missing (failed, timed out) is left out."""
+    import json
+
+    from scalablemap.bench.summary import gpu_table
+
+    rows = [{"batch_size": b, "latency_ms": {"p50": 10.0 * b}, "samples_per_s": 100.0 / b} for b in (1, 8)]
+    (tmp_path / "model_fp32.json").write_text(json.dumps({"results": rows}))
+    serve = {
+        "results": {"batched": {"1": {"latency_ms": {"p50": 12.5}, "samples_per_s": 80.0}}},
+        "overhead_ratio": 1.25,
+        "batching_gain": 3.5,
+    }
+    (tmp_path / "serve_bf16.json").write_text(json.dumps(serve))
+    lines = gpu_table(tmp_path).splitlines()
+    assert lines[1].split() == ["model_fp32", "1", "10.00", "100.0"]
+    assert lines[2].split() == ["model_fp32", "8", "80.00", "12.5"]
+    assert lines[3].split() == ["http", "batched", "c=1", "12.50", "80.0"]
+    assert lines[4] == "overhead_ratio 1.25 batching_gain 3.5" and len(lines) == 5
+    assert not any("model_bf16" in line for line in lines)

@@ -3,13 +3,20 @@
 Every user-facing coordinate is in the nuScenes vehicle (ego) frame: x forward, y left, z up, metres,
 origin at the centre of the rear axle projected onto the ground.
 
-Subpackages:
-    scalablemap.model       the network, presets, targets, losses, matching, post-processing (needs torch)
-    scalablemap.service     the FastAPI inference service (needs the `serve` extra)
-    scalablemap.client      typed HTTP client, labeling pipeline, rendering (base install only)
-    scalablemap.data        dataset manifest, synthetic scenes, nuScenes conversion
-    scalablemap.evaluation  chamfer-distance AP (MapTR protocol); numpy only
-    scalablemap.training    the training loop
+Folders and what they need (the README's layout table and docs/architecture.md say the same):
+    scalablemap (src/scalablemap/*.py)  the core: frames and geometry, schema, image decoding and its limits
+                            (imaging), the label-folder rules (labelfolder), georeferencing (geo), pictures
+                            (render), extras, the CLI; torch-free
+    scalablemap.formats     the wire formats: manifest, GeoJSON (ego and WGS 84), problem+json; torch-free
+    scalablemap.client      typed HTTP client, the HTTP labeler, rendering (client/); torch-free
+    scalablemap.model       the network, presets, preprocessing, losses, post-processing (model/); needs torch
+    scalablemap.service     the FastAPI inference service (service/); needs torch and FastAPI (`serve` extra)
+    scalablemap.data        synthetic scenes, nuScenes conversion; torch-free but the training dataset
+    scalablemap.evaluation  chamfer-distance AP (MapTR protocol); torch-free but `eval --checkpoint`
+    scalablemap.maps        the map builder (label folders -> one map per area); torch-free
+    scalablemap.training    the training loop; needs torch
+    scalablemap.fleet       labeling on Ray Data (`label --engine ray`); needs torch and Ray
+    scalablemap.bench       every benchmark (`scalablemap bench`; bench/gpu.sh is its GPU entry point); needs torch
 """
 
 __version__ = "0.1.0"

@@ -1,0 +1,45 @@
+"""The table `bench/gpu.sh` prints at the end: the model-only and HTTP figures of one GPU run's JSON files.
+
+    python -m scalablemap.bench.summary OUT_DIR
+
+Reads OUT_DIR/model_fp32.json, model_bf16.json, model_bf16_compile.json (`scalablemap bench model --json`) and
+serve_bf16.json (`scalablemap bench serve --json`); a file that is missing (a run that failed or timed out) is
+left out of the table.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+MODEL_RUNS = ("model_fp32", "model_bf16", "model_bf16_compile")
+SERVE_RUN = "serve_bf16"
+
+
+def gpu_table(out_dir: str | Path) -> str:
+    """One line per (model run, batch size) and per (HTTP setting, concurrency): p50 latency and samples/s."""
+    out = Path(out_dir)
+    lines = [f"{'setting':34s} {'B':>3s} {'p50 ms':>9s} {'samples/s':>10s}"]
+    for name in MODEL_RUNS:
+        f = out / f"{name}.json"
+        if f.exists():
+            for r in json.loads(f.read_text())["results"]:
+                lines.append(
+                    f"{name:34s} {r['batch_size']:>3d} {r['latency_ms']['p50']:9.2f} {r['samples_per_s']:10.1f}"
+                )
+    f = out / f"{SERVE_RUN}.json"
+    if f.exists():
+        s = json.loads(f.read_text())
+        for setting, res in s["results"].items():
+            for c, r in res.items():
+                p50 = r["latency_ms"].get("p50", float("nan"))
+                lines.append(f"{'http ' + setting + ' c=' + c:34s} {'':>3s} {p50:9.2f} {r['samples_per_s']:10.1f}")
+        lines.append(f"overhead_ratio {s['overhead_ratio']} batching_gain {s['batching_gain']}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
+        sys.exit("usage: python -m scalablemap.bench.summary OUT_DIR (the folder bench/gpu.sh wrote)")
+    print("\n" + gpu_table(sys.argv[1]))
