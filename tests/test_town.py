@@ -111,7 +111,8 @@ def test_drives_run_at_street_speed_every_half_second_on_the_road(town):
         assert speed.min() >= 7.5 and speed.max() <= 14.5
         assert all(town.world_area.contains(Point(p)) for p in d.xy)
         assert all(bounds.contains(window(x, y, a, XR, YR)) for (x, y), a in zip(d.xy, d.yaw))
-    assert [d.timestamps[0] for d in drives] == sorted({d.timestamps[0] for d in drives})
+    stamps = [t for d in plan_drives(town, 3, 2000, 0) for t in d.timestamps]
+    assert all(np.diff(stamps) > 0)  # through the manifest's order, even for drives longer than their spacing
 
 
 def test_a_drive_does_not_depend_on_how_many_drives_there_are(town):
@@ -276,6 +277,7 @@ def test_edited_run_writes_prior_truth_and_changes(runs):
         (["--origin", "95,0"], "--origin"),
         (["--town-size", "10x10"], "--town-size"),
         (["--town-edits", "x"], "--town-edits"),
+        (["--seed", "5"], "--seed"),
     ],
 )
 def test_bad_values_exit_2_naming_the_option(tmp_path, capsys, caplog, args, option):

@@ -252,6 +252,11 @@ def main_town(args) -> int:
         if not lo <= value <= hi:
             log.error("synth: %s must be in %d..%d, got %d", flag, lo, hi, value)
             return 2
+    for flag, used in (("--seed", args.seed != 0), ("--samples", args.samples != 100), ("--start", args.start != 0),
+                       ("--jitter", args.jitter), ("--preview", args.preview)):  # fmt: skip
+        if used:
+            log.error("synth: %s does not apply to town mode (--town SEED seeds the town and its drives)", flag)
+            return 2
     try:
         require("pyproj", extra="geo", what="synth --town (town.geojson is in WGS 84)")
     except MissingDependency as e:

@@ -22,7 +22,7 @@ from shapely.geometry import Polygon
 FRAME_INTERVAL_US = 500_000  # 2 Hz, like nuScenes key frames
 SPEED_RANGE = (8.0, 14.0)  # m/s
 T0_US = 1_700_000_000_000_000  # the first drive's first frame (2023-11-14T22:13:20Z)
-DRIVE_SPACING_US = 900_000_000  # drives start 15 minutes apart
+DRIVE_SPACING_US = 900_000_000  # drives start 15 minutes apart (more for drives longer than 14 minutes)
 START_S = 10.0
 
 
@@ -140,6 +140,8 @@ def plan_drives(town, drives: int, frames: int, seed: int) -> list[Drive]:
     back_route = [(sid, -d) for sid, d in reversed(corridor)]
     # the backward lane measured from the corridor's start, so a drive does not depend on the corridor's length
     back = _resample(route_path(town, back_route, None)[::-1], 0.25)
+    minute = 60_000_000
+    spacing = max(DRIVE_SPACING_US, -(-(frames * FRAME_INTERVAL_US + minute) // minute) * minute)
     out = []
     for d in range(drives):
         s_rel, v0 = profiles[d]
@@ -157,7 +159,7 @@ def plan_drives(town, drives: int, frames: int, seed: int) -> list[Drive]:
             s = s0 + s_rel[-1] - s_rel
         xy, yaw = _poses_on(path, s)
         yaw = np.angle(np.exp(1j * (yaw + flip)))
-        t0 = T0_US + d * DRIVE_SPACING_US
+        t0 = T0_US + d * spacing
         ts = [t0 + k * FRAME_INTERVAL_US for k in range(frames)]
         out.append(Drive(f"drive-{d:02d}", d, xy, yaw, ts, v0, list(route), kind))
     return out
