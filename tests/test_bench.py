@@ -204,3 +204,77 @@ def test_gpu_run_table_reads_the_runs_that_finished(tmp_path):
     assert lines[3].split() == ["http", "batched", "c=1", "12.50", "80.0"]
     assert lines[4] == "overhead_ratio 1.25 batching_gain 3.5" and len(lines) == 5
     assert not any("model_bf16" in line for line in lines)
+
+
+def test_bench_light_puts_each_path_through_the_same_rounds(monkeypatch, tmp_path):
+    """bench serve --light: both paths predict every sample, then interleaved rounds of bare forwards and HTTP
+    requests on one full and one light sample; the ratios compare the light path with the full one."""
+    from types import SimpleNamespace
+
+    from scalablemap.bench import model_bench, serve_bench
+
+    calls = []
+
+    class FakeTimer:
+        cfg = None
+
+        def __init__(self, *a, **k):
+            pass
+
+        def measure(self, n):
+            calls.append("forward")
+            return [0.100] * n
+
+    class FakeServer:
+        url = "http://fake"
+
+        def __init__(self, args, **kw):
+            assert args[args.index("--max-batch-size") + 1] == "1"
+
+        def wait_ready(self):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            pass
+
+    def fake_predict_every_sample(url, data, image_format, quality, per_path):
+        for name, nbytes in (("full", 1000.0), ("light", 100.0)):
+            el = SimpleNamespace(score=0.9, name=name)
+            per_path[name].update(bytes=[nbytes], decode_ms=[nbytes / 100], preds={"s0": [el]})
+        return (216, 384)
+
+    def fake_drive(url, sample, mode, concurrency=1, requests=20, warmup=2, **kw):
+        calls.append(f"http {sample.name}")
+        lat = 0.150 if sample.name == "sample" else 0.120
+        return {
+            "latencies_s": [lat] * requests,
+            "latency_ms": {"p50": lat * 1e3},
+            "server_stages_ms": {"inference_ms": 100.0},
+        }
+
+    monkeypatch.setattr(model_bench, "ForwardTimer", FakeTimer)
+    monkeypatch.setattr(serve_bench, "Server", FakeServer)
+    monkeypatch.setattr(serve_bench, "drive", fake_drive)
+    monkeypatch.setattr(serve_bench, "make_dataset", lambda d, n, s: d)
+    monkeypatch.setattr(serve_bench, "make_sample", lambda d: d)
+    monkeypatch.setattr(serve_bench, "write_light_sample", lambda src, d, size, fmt, q: d)
+    monkeypatch.setattr(serve_bench, "_predict_every_sample", fake_predict_every_sample)
+    monkeypatch.setattr(
+        serve_bench, "_evaluate", lambda data, preds, path: {"mAP": 0.5, "AP": {"divider": {"mean": 0.4}}}
+    )
+    monkeypatch.setattr(serve_bench, "_match_distance", lambda a, b: ([0.25] * len(a), 0))
+    out = serve_bench.bench_light(
+        "nano", "x.safetensors", model_repeats=3, rounds=2, workdir=str(tmp_path), log=lambda *a: None
+    )
+    assert calls == ["forward", "http sample", "http light-sample"] * 2
+    assert out["upload_size"] == {"height": 216, "width": 384} and len(out["rounds"]) == 2
+    assert out["full"]["overhead_ratio"] == pytest.approx(1.5) and out["light"]["overhead_ratio"] == pytest.approx(1.2)
+    assert out["overhead_ratio"] == out["light"]["overhead_ratio"]
+    assert out["ratios"]["upload_bytes_light_over_full"] == pytest.approx(0.1)
+    assert out["ratios"]["http_c1_p50_light_over_full"] == pytest.approx(0.8)
+    assert out["light"]["http_over_server_inference"] == pytest.approx(1.2)
+    assert out["agreement"]["matched_elements"] == 1 and out["agreement"]["mean_chamfer_m"] == pytest.approx(0.25)
+    assert out["agreement_score_0.3"]["score_threshold"] == 0.3 and out["light"]["mAP"] == 0.5
