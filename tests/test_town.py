@@ -193,8 +193,8 @@ def test_runs_are_deterministic_and_independent_of_workers(runs):
     for rec_a, rec_w in zip(_lines(a / "manifest.jsonl"), _lines(w / "manifest.jsonl")):
         for rel in rec_a["images"].values():
             assert (a / rel).read_bytes() == (w / rel).read_bytes()  # noise never touches the images
-        assert rec_a["vectors"] == rec_w["vectors"]
-        assert rec_a["ego_pose"] != rec_w["ego_pose"]
+        assert rec_a.pop("ego_pose") != rec_w.pop("ego_pose")  # the recorded pose is the only difference
+        assert rec_a == rec_w
     assert (a / "truth-poses.jsonl").read_bytes() == (w / "truth-poses.jsonl").read_bytes()
 
 

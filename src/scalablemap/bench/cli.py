@@ -81,16 +81,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pl.add_argument("--title")
 
 
-def _model_usage_problem(args) -> str | None:
-    """The first bad path or value of `bench model`, naming the option (checked before any work)."""
+def _usage_problem(args) -> str | None:
+    """The first bad path or value of a `bench` command line, naming the option (checked before any work)."""
     from pathlib import Path
 
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        return f"--checkpoint {args.checkpoint}: no such checkpoint file"
-    if args.repeats < 1 or args.warmup < 0:
-        return f"--repeats must be at least 1 and --warmup at least 0, got {args.repeats} and {args.warmup}"
-    if any(b < 1 for b in args.batch_size or []):
-        return f"--batch-size must be at least 1, got {args.batch_size}"
+    checkpoint = getattr(args, "checkpoint", None)
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        return f"--checkpoint {checkpoint}: no such checkpoint file"
+    if args.what == "train" and args.data is not None and not (Path(args.data) / "manifest.jsonl").is_file():
+        return f"--data {args.data}: no manifest.jsonl there (a dataset folder is expected)"
+    missing = [f for f in getattr(args, "json_files", None) or [] if not Path(f).is_file()]
+    if missing:
+        return f"{missing[0]}: no such file (bench plot reads the files of `bench serve --json`)"
+    if args.what == "model":
+        if args.repeats < 1 or args.warmup < 0:
+            return f"--repeats must be at least 1 and --warmup at least 0, got {args.repeats} and {args.warmup}"
+        if any(b < 1 for b in args.batch_size or []):
+            return f"--batch-size must be at least 1, got {args.batch_size}"
     return None
 
 
@@ -181,16 +188,15 @@ def main(args) -> int:
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    problem = _usage_problem(args)
+    if problem:
+        log(f"scalablemap bench {args.what}: {problem}")
+        return 2
     if args.what == "plot":
         from scalablemap.bench.plot import plot_serve
 
         print(plot_serve(args.json_files, args.out, args.title))
         return 0
-    if args.what == "model":
-        problem = _model_usage_problem(args)
-        if problem:
-            log(f"scalablemap bench model: {problem}")
-            return 2
     out = _runner(args)(args, log)
     if args.json:
         with open(args.json, "w") as f:
