@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -374,10 +375,13 @@ def main(args) -> int:
         from scalablemap.data.synth_target import clear_dataset
 
         clear_dataset(args.out)  # the old dataset's manifest and masks: none is left behind
+    made = not Path(args.out).exists()
     try:
         n = convert(args.dataroot, args.version, args.split, args.out, args.range, skip_empty=args.skip_empty)
     except (NuScenesFormatError, RuntimeError, ValueError) as e:
         log.error("convert-nuscenes: %s", e)
+        if made and not any(p.is_file() for p in Path(args.out).rglob("*")):
+            shutil.rmtree(args.out, ignore_errors=True)  # leave no empty output folder behind
         return 2
     log.info("wrote %d samples to %s (GT in the nuScenes ego frame: x forward, y left, z up, metres)", n, args.out)
     return 0

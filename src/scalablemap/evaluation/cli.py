@@ -226,6 +226,8 @@ def _check_args(args) -> Path:
     root = Path(args.data)
     if not root.is_dir():
         raise EvalError(f"--data {root}: no such folder (expected a dataset folder with manifest.jsonl)")
+    if not (root / "manifest.jsonl").is_file():
+        raise EvalError(f"--data {root}: no manifest.jsonl in this folder (a dataset folder is expected)")
     if getattr(args, "range", None):
         parse_range(args.range)
     if args.checkpoint:
