@@ -53,9 +53,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import os
 import signal
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -79,6 +77,7 @@ from scalablemap.labeling import (
     resolve_sample_images,
     run_label_command,
     safe_str,
+    stop_on_signal,
 )
 
 
@@ -243,7 +242,7 @@ def main(args: argparse.Namespace) -> int:
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                    loop.add_signal_handler(sig, _on_signal, stop, loop, sig)
+                    loop.add_signal_handler(sig, stop_on_signal, stop, sig, "finishing the samples in flight")
             return await label_manifest(args.manifest, args.server, args.out, options, progress=progress, stop=stop)
 
         try:
@@ -252,18 +251,6 @@ def main(args: argparse.Namespace) -> int:
             raise LabelUsageError(str(e)) from None
 
     return run_label_command(args, label)
-
-
-def _on_signal(stop: asyncio.Event, loop: asyncio.AbstractEventLoop, sig: int) -> None:
-    """First SIGINT/SIGTERM: finish the samples in flight, then stop. Second: exit at once (temp files are
-    cleaned up by the next run)."""
-    if stop.is_set():
-        os._exit(130)
-    print(
-        f"\nscalablemap label: {signal.Signals(sig).name}: finishing the samples in flight (again to abort)",
-        file=sys.stderr,
-    )
-    stop.set()
 
 
 __all__ = [

@@ -830,6 +830,17 @@ def options_from_args(args: argparse.Namespace, environ=os.environ) -> LabelOpti
     return options
 
 
+def stop_on_signal(stop, sig: int, what: str) -> None:
+    """The labelers' SIGINT/SIGTERM rule. First: say `what` happens now (e.g. "finishing the samples in flight")
+    and set `stop`. Second: exit at once (status 130; temp files are cleaned up by the next run)."""
+    import signal
+
+    if stop.is_set():
+        os._exit(130)
+    print(f"\nscalablemap label: {signal.Signals(sig).name}: {what} (again to abort)", file=sys.stderr)
+    stop.set()
+
+
 def run_label_command(args: argparse.Namespace, label: Callable[[LabelOptions, Progress], LabelSummary]) -> int:
     """A label command from parsed arguments to exit status: options (usage errors: one sentence, exit 2), a
     near-miss key variable pointed out, `label(options, progress)` run, its summary printed; 0 only when every
@@ -885,5 +896,6 @@ __all__ = [
     "run_label_command",
     "safe_str",
     "safe_text",
+    "stop_on_signal",
     "type_name",
 ]

@@ -14,9 +14,7 @@ job failed), 2 on usage errors or a missing [ray] extra.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
-import sys
 import threading
 
 from scalablemap._extras import require
@@ -56,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     require("ray", "torch", "safetensors", extra="ray", what="scalablemap label --engine ray")
     from scalablemap.fleet.engine import RayOptions, label_manifest_ray
-    from scalablemap.labeling import LabelJobError, LabelUsageError, run_label_command
+    from scalablemap.labeling import LabelJobError, LabelUsageError, run_label_command, stop_on_signal
 
     ray_options = RayOptions(
         address=args.ray_address,
@@ -70,10 +68,7 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def on_signal(sig, _frame):
-        if stop.is_set():
-            os._exit(130)
-        print(f"\nscalablemap label: {signal.Signals(sig).name}: stopping (again to abort)", file=sys.stderr)
-        stop.set()
+        stop_on_signal(stop, sig, "stopping after the batch being written")
 
     def label(options, progress):
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
