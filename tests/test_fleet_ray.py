@@ -364,3 +364,22 @@ def test_the_ray_engine_refuses_an_over_cap_image_as_the_service_does(tmp_path):
     assert record["status"] == service.value.status == 413
     assert record["reason"] == service.value.detail and "full size" in record["reason"]
     assert record["field"] == "images.CAM_FRONT" and record["error"] == "ImageTooLarge"
+
+
+def test_a_401_stops_the_ray_engine_early_and_a_rerun_resumes(cluster, tmp_path):
+    """--server with a refused key: the driver stops after the first 401 it receives (not after every sample),
+    names the reason, and the rerun with the key labels every sample."""
+    from scalablemap.client.testing import StandInServer, write_synthetic_manifest
+    from scalablemap.fleet.engine import label_manifest_ray
+
+    key, n = "k1-secret-key-123", 12
+    m = write_synthetic_manifest(tmp_path / "ds", n)
+    out = tmp_path / "labels"
+    with StandInServer(api_key=key) as srv:
+        opts = _opts(window=4, batch_size=1)
+        s = label_manifest_ray(str(m), out, servers=[srv.url], ray_options=opts, retries=0, light_uploads=False)
+        sent = len([r for r in srv.requests if r["method"] == "POST"])
+        assert s.stopped and "401" in s.stopped and not s.success, s.text(out)
+        assert s.ok == 0 and s.failed <= 4 and sent <= 4, (s.failed, sent)
+        again = label_manifest_ray(str(m), out, servers=[srv.url], api_key=key, ray_options=opts, light_uploads=False)
+    assert again.ok == n and again.success, again.text(out)
