@@ -28,13 +28,13 @@ from scalablemap import __version__
 
 from .admission import UploadAdmissionMiddleware
 from .config import Settings
-from .contract import finish_openapi
+from .contract import add_components
 from .deps import BEARER_SCHEME, AuthMiddleware, secure_openapi
 from .errors import install_handlers
 from .logs import request_id_var
 from .metrics import Metrics
 from .parsing import Limits
-from .predict import router as predict_router
+from .predict import predict_router
 from .protocol import Predictor
 from .routes import JSONResponse, health, info
 from .routes import metrics as metrics_routes
@@ -143,16 +143,17 @@ def create_app(
     if settings.api_keys:  # every route but /healthz and /readyz needs a key (checked before the body is read)
         app.add_middleware(AuthMiddleware, keys=settings.api_keys, metrics=metrics)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
-    for router in (predict_router, health.router, metrics_routes.router, info.router):
+    predict = predict_router(app.state.limits, settings.max_request_timeout_ms)
+    for router in (predict, health.router, metrics_routes.router, info.router):
         app.include_router(router)
     _base_openapi = app.openapi
 
     def _openapi() -> dict:
-        """FastAPI's document made the service's contract (service/contract.py), once; with keys, the bearer
-        scheme too (named only when it is enforced)."""
+        """FastAPI's document of the routes' declared facts (service/contract.py), the schemas they name by
+        reference only, and with keys the bearer scheme (named only when it is enforced); built once."""
         if app.openapi_schema is not None:
             return app.openapi_schema
-        schema = finish_openapi(_base_openapi(), app.state.limits, settings.max_request_timeout_ms)
+        schema = add_components(_base_openapi())
         if settings.api_keys and BEARER_SCHEME not in schema.get("components", {}).get("securitySchemes", {}):
             secure_openapi(schema)
         app.openapi_schema = schema

@@ -1,5 +1,5 @@
-"""The service's HTTP contract: pydantic models of every response body, and the OpenAPI document made to say
-exactly what the service does (`finish_openapi`).
+"""The service's HTTP contract: pydantic models of every response body, and the OpenAPI facts each route declares
+(`responses=`, `openapi_extra`), so that FastAPI's document says exactly what the service does.
 
 - Bodies: `Liveness` / `LivenessFailed` (/healthz), `Ready` / `NotReady` (/readyz), `ModelInfo` (/v1/model),
   `FeatureCollection` (/v1/predict, `application/json`: the ego frame is not RFC 7946's WGS 84, so the answer
@@ -25,7 +25,16 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from scalablemap.formats.problem import MAX_ERRORS, PROBLEM_MEDIA_TYPE
 from scalablemap.geometry import CAMERA_ORDER
-from scalablemap.schema import MAX_GLOBAL_TRANSLATION_M, MAX_PIXEL_VALUE, MAX_RIG_TRANSLATION_M, MIN_FOCAL_PX
+from scalablemap.schema import (
+    FOCAL_RANGE_X_SIZE,
+    MAX_GLOBAL_TRANSLATION_M,
+    MAX_PIXEL_VALUE,
+    MAX_RIG_TRANSLATION_M,
+    MIN_FOCAL_PX,
+    PRINCIPAL_POINT_MARGIN,
+    QUATERNION_NORM_TOLERANCE,
+    Calibration,
+)
 
 METRICS_MEDIA_TYPE = "text/plain"  # Prometheus text exposition; the answer adds version= and charset=utf-8
 
@@ -207,8 +216,9 @@ def _pose_schema(max_t: float, what: str) -> dict:
             },
             "rotation": {
                 "type": "array",
-                "description": "unit quaternion [w, x, y, z] (norm within 1e-2 of 1; it is normalised)",
-                "items": _num(-1.01, 1.01),
+                "description": f"unit quaternion [w, x, y, z] (norm within {QUATERNION_NORM_TOLERANCE:g} of 1; "
+                "it is normalised)",
+                "items": _num(-1 - QUATERNION_NORM_TOLERANCE, 1 + QUATERNION_NORM_TOLERANCE),
                 "minItems": 4,
                 "maxItems": 4,
             },
@@ -216,17 +226,23 @@ def _pose_schema(max_t: float, what: str) -> dict:
     }
 
 
+def _sample_id_schema() -> dict:
+    """`Calibration.sample_id` as the schema declares it (a string of bounded length, or null)."""
+    return {"anyOf": Calibration.model_json_schema()["properties"]["sample_id"]["anyOf"]}
+
+
 def calibration_schema() -> dict:
     """JSON Schema of the `calibration` part: the bounds of `scalablemap.schema` that JSON Schema can state (the
     rest, such as focal lengths and principal points plausible for each image's size, are in the descriptions
     and answered 422)."""
     big = MAX_PIXEL_VALUE
+    lo, hi = FOCAL_RANGE_X_SIZE
     row = {"type": "array", "minItems": 3, "maxItems": 3}
     intrinsics = {
         "type": "array",
         "description": "3x3 pinhole matrix of the image as sent, pixels: [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]; "
-        f"fx, fy in [{MIN_FOCAL_PX:g}, {big:g}] and within 0.05-50x the image size, |skew| <= fx, the principal "
-        "point within half an image of the image",
+        f"fx, fy in [{MIN_FOCAL_PX:g}, {big:g}] and within {lo:g}-{hi:g}x the image size, |skew| <= fx, the "
+        f"principal point within {PRINCIPAL_POINT_MARGIN:g} of an image's size outside the image",
         "minItems": 3,
         "maxItems": 3,
         "prefixItems": [
@@ -261,7 +277,7 @@ def calibration_schema() -> dict:
             "ego_pose": {
                 "anyOf": [_pose_schema(MAX_GLOBAL_TRANSLATION_M, "optional ego -> global pose"), {"type": "null"}]
             },
-            "sample_id": {"anyOf": [{"type": "string", "maxLength": 512}, {"type": "null"}]},
+            "sample_id": _sample_id_schema(),
         },
     }
 
@@ -303,8 +319,8 @@ def predict_request_body(limits) -> dict:
     }
 
 
-# --- the document ----------------------------------------------------------------------------------------------------
-_PROBLEM_REF = {"$ref": "#/components/schemas/Problem"}
+# --- what each route declares (`responses=`, `openapi_extra`) ------------------------------------------------------
+PROBLEM_REF = {"$ref": "#/components/schemas/Problem"}
 _RETRY_AFTER = {
     "Retry-After": {"description": "seconds to wait before retrying", "required": True, "schema": {"type": "string"}}
 }
@@ -321,112 +337,97 @@ PREDICT_ERRORS = {
     503: ("uploads full, queue full, deadline unmeetable, not ready or draining", True),
     504: ("X-Request-Timeout-Ms passed before execution", False),
 }
-ERRORS = {
-    "/v1/predict": PREDICT_ERRORS,
-    "/v1/model": {503: ("the model is not ready", True)},
-    "/metrics": {},
-    "/healthz": {},
-    "/readyz": {},
-}
 
 
-def _problem_response(description: str, retry_after: bool) -> dict:
-    out: dict = {"description": description, "content": {PROBLEM_MEDIA_TYPE: {"schema": _PROBLEM_REF}}}
-    if retry_after:
-        out["headers"] = dict(_RETRY_AFTER)
+def problem_responses(errors: dict[int, tuple[str, bool]]) -> dict:
+    """`responses=` entries of the problem+json answers (a declared 422 also replaces FastAPI's default one,
+    `HTTPValidationError` as application/json, which the service never sends)."""
+    out = {}
+    for status, (description, retry_after) in errors.items():
+        r: dict = {"description": description, "content": {PROBLEM_MEDIA_TYPE: {"schema": PROBLEM_REF}}}
+        if retry_after:
+            r["headers"] = dict(_RETRY_AFTER)
+        out[status] = r
     return out
 
 
-def _drop_null(schema: dict) -> dict:
-    """anyOf [X, null] -> X (a query parameter cannot be null; leaving it out means 'the default')."""
-    alts = schema.get("anyOf")
-    if isinstance(alts, list) and len(alts) == 2 and {"type": "null"} in alts:
-        kept = dict(next(a for a in alts if a != {"type": "null"}))
-        for k in ("description", "title", "default"):
-            if k in schema:
-                kept[k] = schema[k]
-        return kept
-    return schema
+def _json(model: type[BaseModel], description: str | None = None, retry_after: bool = False) -> dict:
+    r: dict = {"model": model, "description": description or (model.__doc__ or "").strip()}
+    if retry_after:
+        r["headers"] = dict(_RETRY_AFTER)
+    return r
 
 
-def _schema_of(model: type[BaseModel], components: dict) -> dict:
-    """`model`'s JSON schema with its definitions moved into `components` (OpenAPI refs)."""
-    s = model.model_json_schema(ref_template="#/components/schemas/{model}")
-    for name, d in s.pop("$defs", {}).items():
-        components.setdefault(name, d)
-    components[model.__name__] = s
-    return {"$ref": f"#/components/schemas/{model.__name__}"}
-
-
-def finish_openapi(schema: dict, limits, max_request_timeout_ms: int) -> dict:
-    """Make FastAPI's document the service's contract (changed in place and returned)."""
-    comps = schema.setdefault("components", {}).setdefault("schemas", {})
-    for name in ("HTTPValidationError", "ValidationError"):
-        comps.pop(name, None)
-    _schema_of(Problem, comps)
-    json_ok = {
-        "/healthz": (Liveness, {503: ("the model load failed or the inference worker stopped", LivenessFailed)}),
-        "/readyz": (Ready, {503: ("not ready: loading, warming, failed or draining", NotReady)}),
-        "/v1/model": (ModelInfo, {}),
+HEALTHZ_RESPONSES = {
+    200: _json(Liveness),
+    503: _json(LivenessFailed, "the model load failed or the inference worker stopped"),
+}
+READYZ_RESPONSES = {
+    200: _json(Ready),
+    503: _json(NotReady, "not ready: loading, warming, failed or draining", retry_after=True),
+}
+MODEL_RESPONSES = {200: _json(ModelInfo), **problem_responses({503: ("the model is not ready", True)})}
+METRICS_RESPONSES = {
+    200: {
+        "description": "Prometheus text exposition format (text/plain; version=...; charset=utf-8)",
+        "content": {METRICS_MEDIA_TYPE: {"schema": {"type": "string"}}},
     }
-    for path, item in schema.get("paths", {}).items():
-        for method, op in item.items():
-            if method not in ("get", "post", "put", "delete", "patch"):
-                continue
-            responses = op.setdefault("responses", {})
-            responses.pop("422", None)  # FastAPI's HTTPValidationError: never sent
-            if path in json_ok:
-                model, others = json_ok[path]
-                responses["200"] = {
-                    "description": (model.__doc__ or "").strip(),
-                    "content": {"application/json": {"schema": _schema_of(model, comps)}},
-                }
-                for status, (desc, m) in others.items():
-                    r = {"description": desc, "content": {"application/json": {"schema": _schema_of(m, comps)}}}
-                    if path == "/readyz":
-                        r["headers"] = dict(_RETRY_AFTER)
-                    responses[str(status)] = r
-            if path == "/metrics":
-                responses["200"] = {
-                    "description": "Prometheus text exposition format (text/plain; version=...; charset=utf-8)",
-                    "content": {METRICS_MEDIA_TYPE: {"schema": {"type": "string"}}},
-                }
-            if path == "/v1/predict":
-                responses["200"] = {
-                    "description": "map elements in the nuScenes ego frame (x forward, y left, metres, origin at the "
-                    "rear axle on the ground) as a FeatureCollection (application/json; the ego frame is not RFC 7946's "
-                    "WGS 84); with crs=wgs84 the same elements as RFC 7946 GeoJSON in longitude/latitude "
-                    "(application/geo+json); or a PNG picture of them (ego frame) with Accept: image/png. Timings are in the last member, "
-                    "`timing` (left out with timing=false, which makes identical requests' bodies identical), and in "
-                    "the Server-Timing and X-Timing headers.",
-                    "content": {
-                        "application/json": {"schema": _schema_of(FeatureCollection, comps)},
-                        "application/geo+json": {"schema": _schema_of(WGS84FeatureCollection, comps)},
-                        "image/png": {"schema": {"type": "string", "format": "binary"}},
-                    },
-                }
-                op["requestBody"] = predict_request_body(limits)
-                params = [p for p in op.get("parameters", []) if p.get("in") != "header"]
-                for p in params:
-                    p["schema"] = _drop_null(p["schema"])
-                params.append(
-                    {
-                        "name": "X-Request-Timeout-Ms",
-                        "in": "header",
-                        "required": False,
-                        "description": "deadline in milliseconds from arrival; a request that cannot meet it is "
-                        "refused (503) or dropped from the queue (504)",
-                        "schema": {"type": "number", "exclusiveMinimum": 0, "maximum": max_request_timeout_ms},
-                    }
-                )
-                op["parameters"] = params
-            for status, (desc, retry) in ERRORS.get(path, {}).items():
-                responses[str(status)] = _problem_response(desc, retry)
+}
+PREDICT_RESPONSES = {
+    200: {
+        "model": FeatureCollection,
+        "description": "map elements in the nuScenes ego frame (x forward, y left, metres, origin at the rear axle on "
+        "the ground) as a FeatureCollection (application/json; the ego frame is not RFC 7946's WGS 84); with "
+        "crs=wgs84 the same elements as RFC 7946 GeoJSON in longitude/latitude (application/geo+json); or a PNG "
+        "picture of them (ego frame) with Accept: image/png. Timings are in the last member, `timing` (left out "
+        "with timing=false, which makes identical requests' bodies identical), and in the Server-Timing and "
+        "X-Timing headers.",
+        "content": {
+            "application/geo+json": {"schema": {"$ref": "#/components/schemas/WGS84FeatureCollection"}},
+            "image/png": {"schema": {"type": "string", "format": "binary"}},
+        },
+    },
+    **problem_responses(PREDICT_ERRORS),
+}
+COMPONENT_MODELS = (Problem, WGS84FeatureCollection)
+"""Models the routes refer to by `$ref` only (in a media type other than application/json), so FastAPI does not
+collect them: `add_components` puts them into the document."""
+
+
+def predict_openapi_extra(limits, max_request_timeout_ms: int) -> dict:
+    """POST /v1/predict's `openapi_extra`: its multipart body (the limits are the app's) and the
+    X-Request-Timeout-Ms header."""
+    header = {
+        "name": "X-Request-Timeout-Ms",
+        "in": "header",
+        "required": False,
+        "description": "deadline in milliseconds from arrival; a request that cannot meet it is refused (503) or "
+        "dropped from the queue (504)",
+        "schema": {"type": "number", "exclusiveMinimum": 0, "maximum": max_request_timeout_ms},
+    }
+    return {"requestBody": predict_request_body(limits), "parameters": [header]}
+
+
+def add_components(schema: dict) -> dict:
+    """The schemas of `COMPONENT_MODELS` (and their definitions) into the document's components (in place)."""
+    comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    for model in COMPONENT_MODELS:
+        s = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, d in s.pop("$defs", {}).items():
+            comps.setdefault(name, d)
+        comps[model.__name__] = s
     return schema
 
 
 __all__ = [
-    "ERRORS",
+    "COMPONENT_MODELS",
+    "HEALTHZ_RESPONSES",
+    "METRICS_RESPONSES",
+    "MODEL_RESPONSES",
+    "PREDICT_ERRORS",
+    "PREDICT_RESPONSES",
+    "PROBLEM_REF",
+    "READYZ_RESPONSES",
     "METRICS_MEDIA_TYPE",
     "Feature",
     "FeatureCollection",
@@ -438,7 +439,9 @@ __all__ = [
     "Ready",
     "ServiceInfo",
     "WGS84FeatureCollection",
+    "add_components",
     "calibration_schema",
-    "finish_openapi",
+    "predict_openapi_extra",
+    "problem_responses",
     "predict_request_body",
 ]

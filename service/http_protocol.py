@@ -10,8 +10,14 @@ shape, `scalablemap.formats.problem`) with `Connection: close`, and the connecti
 these requests reaches the application. (Pipelined requests fed in the same read as an earlier request's body
 are still bounded: by the header count, the head size at `on_header` / h11's incomplete-event limit.)
 
-Written against uvicorn==0.56.0 (constraints.txt); the uvicorn internals relied upon are checked at import
-(`_require`), so an upgrade that removes one fails loudly here instead of silently dropping the limits.
+Why subclasses at all: uvicorn has no public hook before its parser sees the bytes, and its plain-text 400 is
+written by the protocol itself; only `h11_max_incomplete_event_size` is a public option (set by server.py, it
+bounds h11's buffer too). So the subclasses stay, kept to what the limits need, each internal named below with
+why. Written against uvicorn==0.56.0 (`UVICORN_VERSION`, pinned in constraints.txt; tests/test_uvicorn_pin.py
+checks the pin and these names); the uvicorn internals relied upon are checked at import (`_require`), so an
+upgrade that removes one fails loudly here instead of silently dropping the limits. Each behaviour is covered by
+tests/test_http_limits.py and tests/test_hostile_matrix.py on both parsers. The limits are bound to a subclass
+by `protocol_class(http, max_header_bytes, max_headers)`, so nothing is hung on uvicorn's Config.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ except ImportError:  # h11 only
 
 log = logging.getLogger("scalablemap.service")
 
+UVICORN_VERSION = "0.56.0"
+"""The uvicorn release these subclasses are written against (constraints.txt pins it)."""
 DEFAULT_MAX_HEADER_BYTES = 32 * 1024
 DEFAULT_MAX_HEADERS = 100
 LINGER_S = 2.0  # after a refusal: at most this long reading (and dropping) the rest of the request
@@ -44,7 +52,15 @@ _SLUGS = {
 # h11 hints 501 for a transfer coding other than chunked (RFC 9112's suggestion); it is answered 400 like every
 # other framing error, as httptools does, so a client's malformed request never shows in the 5xx series.
 
-# uvicorn internals these subclasses use (checked at import: a missing one is an ImportError naming it).
+# uvicorn internals these subclasses use (checked at import: a missing one is an ImportError naming it), and why:
+# - data_received: the one entry of the bytes; wrapped to feed the head within its budget.
+# - handle_events / the parser's feed_data: what data_received does after feeding (called as uvicorn does).
+# - send_400_response: uvicorn's plain-text answer to a framing error; replaced by the problem+json one.
+# - _unset_keepalive_if_required: the keep-alive timer data_received cancels first (kept in step with it).
+# - httptools' callbacks (on_message_begin, on_url, on_header, on_headers_complete, on_message_complete) and the
+#   upgrade helpers: the head limits for heads pipelined after a body, and uvicorn's own upgrade handling.
+# - the protocol's `conn` (an h11.Connection it builds) and `cycle.disconnected` (set when a refusal cuts a
+#   request the application is running, so it sends nothing more on a connection being closed).
 _H11_NEEDS = ("data_received", "handle_events", "send_400_response", "_unset_keepalive_if_required")
 _HTTPTOOLS_NEEDS = (
     "data_received",
@@ -95,10 +111,11 @@ class _HeadLimits:
     transport: object
     cycle: object
 
-    def _limits_init(self, config) -> None:
+    max_header_bytes = DEFAULT_MAX_HEADER_BYTES  # bound per server by protocol_class()
+    max_headers = DEFAULT_MAX_HEADERS
+
+    def _limits_init(self) -> None:
         self._lingering = False
-        self.max_header_bytes = int(getattr(config, "scalablemap_max_header_bytes", DEFAULT_MAX_HEADER_BYTES))
-        self.max_headers = int(getattr(config, "scalablemap_max_headers", DEFAULT_MAX_HEADERS))
         self._head_reset()
 
     def _head_reset(self) -> None:
@@ -177,31 +194,41 @@ class _HeadLimits:
         self._reject(400, f"malformed HTTP request: {msg}")
 
 
+class _WatchedConnection(h11_impl.h11.Connection):
+    """h11's public Connection, telling its protocol where a request head ends (and counting its header lines)
+    and keeping the parser's error, which uvicorn's handle_events reduces to a message string."""
+
+    def __init__(self, protocol: H11LimitedProtocol, max_incomplete_event_size: int):
+        super().__init__(h11_impl.h11.SERVER, max_incomplete_event_size=max_incomplete_event_size)
+        self._protocol = protocol
+
+    def next_event(self):
+        p = self._protocol
+        try:
+            event = super().next_event()
+        except h11_impl.h11.RemoteProtocolError as e:
+            p._protocol_error = e
+            raise
+        if isinstance(event, h11_impl.h11.Request):
+            p._head_done()
+            try:
+                p._count_header(len(event.headers))
+            except _HeadLimitError as e:
+                p._protocol_error = e
+                raise h11_impl.h11.RemoteProtocolError(e.detail, error_status_hint=431) from None
+        elif isinstance(event, h11_impl.h11.EndOfMessage):
+            p._head_reset()
+        return event
+
+
 class H11LimitedProtocol(_HeadLimits, h11_impl.H11Protocol):
     def __init__(self, config, server_state, app_state, _loop=None) -> None:
         super().__init__(config, server_state, app_state, _loop)
-        self._limits_init(config)
+        self._limits_init()
         self._protocol_error = None
-        conn_next_event = self.conn.next_event
-
-        def next_event():
-            try:
-                event = conn_next_event()
-            except h11_impl.h11.RemoteProtocolError as e:
-                self._protocol_error = e
-                raise
-            if isinstance(event, h11_impl.h11.Request):
-                self._head_done()
-                try:
-                    self._count_header(len(event.headers))
-                except _HeadLimitError as e:
-                    self._protocol_error = e
-                    raise h11_impl.h11.RemoteProtocolError(e.detail, error_status_hint=431) from None
-            elif isinstance(event, h11_impl.h11.EndOfMessage):
-                self._head_reset()
-            return event
-
-        self.conn.next_event = next_event
+        # uvicorn's handle_events reads `self.conn`; ours is the same h11 Connection with the same event-size bound
+        size = config.h11_max_incomplete_event_size or h11_impl.DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
+        self.conn = _WatchedConnection(self, size)
 
     def _feed(self, data: bytes) -> None:  # what H11Protocol.data_received does
         self._unset_keepalive_if_required()
@@ -230,7 +257,7 @@ if httptools_impl is not None:
     class HttpToolsLimitedProtocol(_HeadLimits, httptools_impl.HttpToolsProtocol):
         def __init__(self, config, server_state, app_state, _loop=None) -> None:
             super().__init__(config, server_state, app_state, _loop)
-            self._limits_init(config)
+            self._limits_init()
             self._url_bytes = 0
             self._header_bytes = 0
 
@@ -283,13 +310,19 @@ else:  # pragma: no cover - httptools is a dependency
     HttpToolsLimitedProtocol = None
 
 
-def protocol_class(http_setting: str) -> type:
-    """The protocol class for the `http` setting (auto: httptools when installed, else h11)."""
+def protocol_class(
+    http_setting: str, max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES, max_headers: int = DEFAULT_MAX_HEADERS
+) -> type:
+    """The protocol class for the `http` setting (auto: httptools when installed, else h11), with these head
+    limits bound to it (a subclass per server; uvicorn's Config is left as uvicorn defines it)."""
     if http_setting == "h11" or (http_setting == "auto" and HttpToolsLimitedProtocol is None):
-        return H11LimitedProtocol
-    if HttpToolsLimitedProtocol is None:
+        base = H11LimitedProtocol
+    elif HttpToolsLimitedProtocol is None:
         raise ImportError("http=httptools: the httptools package is not installed (pip install httptools)")
-    return HttpToolsLimitedProtocol
+    else:
+        base = HttpToolsLimitedProtocol
+    limits = {"max_header_bytes": int(max_header_bytes), "max_headers": int(max_headers)}
+    return type(base.__name__, (base,), {**limits, "__module__": __name__})
 
 
 __all__ = [
@@ -297,5 +330,6 @@ __all__ = [
     "DEFAULT_MAX_HEADER_BYTES",
     "H11LimitedProtocol",
     "HttpToolsLimitedProtocol",
+    "UVICORN_VERSION",
     "protocol_class",
 ]

@@ -39,6 +39,7 @@ from scalablemap.schema import Calibration
 
 from .admission import release_upload
 from .batcher import BatcherStopped, DeadlineExceeded, QueueFull
+from .contract import PREDICT_RESPONSES, predict_openapi_extra
 from .deps import AuthDep, PredictorDep, RuntimeDep
 from .errors import ProblemError, field_error
 from .georef import Crs, GeoRequest, Location, geo_request
@@ -48,7 +49,6 @@ from .routes.info import model_member
 from .runtime import Runtime, WorkItem
 
 log = logging.getLogger("scalablemap.service")
-router = APIRouter()
 
 CLIENT_GONE_STATUS = 499  # nginx's "client closed request": never sent, recorded in the metrics and access log
 
@@ -115,14 +115,15 @@ def _merge_problems(problems: list[ProblemError]) -> ProblemError:
     )
 
 
-@router.post("/v1/predict", summary="Predict the vectorized map of one sample")  # contract: service/contract.py
 async def predict(
     request: Request,
     runtime: RuntimeDep,
     _auth: AuthDep,
     predictor: PredictorDep,
-    score_threshold: float | None = Query(None, ge=0.0, le=1.0, description="default: the model's"),
-    max_elements: int | None = Query(None, ge=0, le=1000, description="default: the model's max_dets"),
+    # The optional parameters are None when left out; their annotations leave None out so that the OpenAPI
+    # document does not offer a `null` a query string cannot carry.
+    score_threshold: float = Query(None, ge=0.0, le=1.0, description="default: the model's"),
+    max_elements: int = Query(None, ge=0, le=1000, description="default: the model's max_dets"),
     timing: bool = Query(
         True, description="include the `timing` member; false gives byte-identical bodies for identical requests"
     ),
@@ -132,9 +133,9 @@ async def predict(
         "longitude/latitude, application/geo+json; needs the calibration's `ego_pose` and `location` or "
         "`origin_lat` + `origin_lon`)",
     ),
-    location: Location | None = Query(None, description="crs=wgs84: the nuScenes map whose origin the pose is in"),
-    origin_lat: float | None = Query(None, ge=-90, le=90, description="crs=wgs84: map origin latitude, degrees"),
-    origin_lon: float | None = Query(None, ge=-180, le=180, description="crs=wgs84: map origin longitude, degrees"),
+    location: Location = Query(None, description="crs=wgs84: the nuScenes map whose origin the pose is in"),
+    origin_lat: float = Query(None, ge=-90, le=90, description="crs=wgs84: map origin latitude, degrees"),
+    origin_lon: float = Query(None, ge=-180, le=180, description="crs=wgs84: map origin longitude, degrees"),
 ) -> Response:
     settings = runtime.settings
     georequest = geo_request(crs, location, origin_lat, origin_lon)
@@ -163,6 +164,21 @@ async def predict(
         )
     finally:
         runtime.release()
+
+
+def predict_router(limits: Limits, max_request_timeout_ms: int) -> APIRouter:
+    """POST /v1/predict with its OpenAPI facts (service/contract.py): the answers, and the multipart body and
+    deadline header for these limits (the app's)."""
+    router = APIRouter()
+    router.add_api_route(
+        "/v1/predict",
+        predict,
+        methods=["POST"],
+        summary="Predict the vectorized map of one sample",
+        responses=PREDICT_RESPONSES,
+        openapi_extra=predict_openapi_extra(limits, max_request_timeout_ms),
+    )
+    return router
 
 
 async def _predict(
@@ -442,4 +458,4 @@ async def _render_png(loop, pool, doc: dict) -> bytes:
     return await loop.run_in_executor(pool, render_bev_png, doc)
 
 
-__all__ = ["Inferred", "Received", "infer", "negotiate", "receive", "respond", "router"]
+__all__ = ["Inferred", "Received", "infer", "negotiate", "predict", "predict_router", "receive", "respond"]

@@ -77,7 +77,7 @@ def build_server(
         lifespan="on",
         # httptools (C parser) when installed: the 1-2 MB bodies parse faster than with h11. Our subclasses add
         # one request-head limit for both parsers and problem+json framing errors (service/http_protocol.py).
-        http=protocol_class(settings.http),
+        http=protocol_class(settings.http, settings.max_header_bytes, settings.max_headers),
         h11_max_incomplete_event_size=settings.max_header_bytes,
         loop="auto",  # uvloop when installed
         timeout_keep_alive=int(settings.timeout_keep_alive_s),
@@ -88,8 +88,6 @@ def build_server(
         server_header=False,
         backlog=2048,
     )
-    config.scalablemap_max_header_bytes = settings.max_header_bytes  # read by the protocol classes
-    config.scalablemap_max_headers = settings.max_headers
     server = DrainingServer(config, app.state.runtime, settings)
     app.state.runtime.fatal_callback = server.fatal
     return server

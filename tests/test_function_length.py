@@ -30,7 +30,6 @@ EXEMPT: dict[tuple[str, str], str] = {
     ("src/scalablemap/data/synth.py", "random_scene"): _OWNER,
     ("src/scalablemap/evaluation/chamfer.py", "evaluate"): _OWNER,
     ("src/scalablemap/data/town_cli.py", "generate_town"): _OWNER,
-    ("service/contract.py", "finish_openapi"): "replaced this round by OpenAPI facts declared on the routes",
 }
 
 

@@ -1,6 +1,6 @@
 """The service's routers, one per concern; `create_app` (service/app.py) includes them in this order:
 
-- `scalablemap.service.predict.router`: POST /v1/predict;
+- `scalablemap.service.predict.predict_router(limits, ...)`: POST /v1/predict;
 - `health.router`: GET /healthz (liveness), GET /readyz (readiness);
 - `metrics.router`: GET /metrics (Prometheus);
 - `info.router`: GET /v1/model (the served model, ego frame) and GET / (a pointer to /docs).

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import orjson
-from starlette.responses import Response
+from starlette import responses
 
 
-class JSONResponse(Response):
-    media_type = "application/json"
+class JSONResponse(responses.JSONResponse):
+    """Starlette's JSONResponse rendered by orjson (a subclass, so FastAPI documents the route's declared model as
+    the application/json body)."""
 
     def render(self, content) -> bytes:
         return orjson.dumps(content)

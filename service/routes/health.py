@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..contract import Liveness, LivenessFailed, NotReady, Ready
+from ..contract import HEALTHZ_RESPONSES, READYZ_RESPONSES, Liveness, LivenessFailed, NotReady, Ready
 from ..deps import RuntimeDep
 from ._json import JSONResponse
 
@@ -16,7 +16,7 @@ def _body(model, **members) -> dict:
     return model(**members).model_dump(exclude_none=True)
 
 
-@router.get("/healthz", summary="Liveness (cheap, never blocked by the model)")
+@router.get("/healthz", summary="Liveness (cheap, never blocked by the model)", responses=HEALTHZ_RESPONSES)
 async def healthz(rt: RuntimeDep):
     b = rt.batcher
     if rt.state == "failed":
@@ -26,7 +26,7 @@ async def healthz(rt: RuntimeDep):
     return JSONResponse(_body(Liveness, status="alive", state=rt.state, draining=rt.draining))
 
 
-@router.get("/readyz", summary="Readiness: loaded, warm and not draining")
+@router.get("/readyz", summary="Readiness: loaded, warm and not draining", responses=READYZ_RESPONSES)
 async def readyz(rt: RuntimeDep):
     ok, reason = rt.readiness()
     if ok:

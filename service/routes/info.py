@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from scalablemap import __version__
 from scalablemap.geometry import EGO_FRAME
 
-from ..contract import ModelInfo
+from ..contract import MODEL_RESPONSES, ModelInfo
 from ..deps import PredictorDep, RuntimeDep
 from ..protocol import Predictor
 from ..runtime import Runtime
@@ -37,7 +37,11 @@ def model_member(rt: Runtime, predictor: Predictor) -> dict:
     return rt.model_members[key]
 
 
-@router.get("/v1/model", summary="The served model: preset, classes, ranges, cameras, checkpoint, frame")
+@router.get(
+    "/v1/model",
+    summary="The served model: preset, classes, ranges, cameras, checkpoint, frame",
+    responses=MODEL_RESPONSES,
+)
 async def model_route(rt: RuntimeDep, predictor: PredictorDep):
     info = dict(_info(rt, predictor))
     info["frame"] = EGO_FRAME

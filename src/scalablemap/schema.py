@@ -37,6 +37,8 @@ MAX_PIXEL_VALUE = 1e6
 """|fx|, |fy|, |cx|, |cy|, |skew| upper bound, pixels: 50 x the side of a 20,000-pixel image."""
 FOCAL_RANGE_X_SIZE = (0.05, 50.0)
 """fx / image width and fy / image height: a horizontal field of view from about 169 degrees to 1.1 degrees."""
+QUATERNION_NORM_TOLERANCE = 1e-2
+"""|norm - 1| of a rotation quaternion (w, x, y, z) before it is normalised: more is not a rotation."""
 PRINCIPAL_POINT_MARGIN = 0.5
 """cx in [-0.5 W, 1.5 W], cy in [-0.5 H, 1.5 H]: the image extended by half its size on every side (crops)."""
 
@@ -86,7 +88,7 @@ class Pose(BaseModel):
         n = math.sqrt(sum(c * c for c in v))
         if n < 1e-6:
             raise ValueError("rotation quaternion has zero norm")
-        if abs(n - 1.0) > 1e-2:
+        if abs(n - 1.0) > QUATERNION_NORM_TOLERANCE:
             raise ValueError(f"rotation quaternion must be unit length (w, x, y, z), got norm {n:.4f}")
         return tuple(c / n for c in v)
 
@@ -276,6 +278,7 @@ __all__ = [
     "MAX_PIXEL_VALUE",
     "MAX_RIG_TRANSLATION_M",
     "MIN_FOCAL_PX",
+    "QUATERNION_NORM_TOLERANCE",
     "PRINCIPAL_POINT_MARGIN",
     "Calibration",
     "CameraCalibration",
