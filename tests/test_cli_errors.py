@@ -161,3 +161,20 @@ def test_the_cases_cover_every_command():
     assert covered >= set(COMMANDS) - {"map"}  # `map` belongs to the maps package's own tests
     for command in {c for c, _ in CASES}:
         assert {k for c, k in CASES if c == command} == {"missing", "mistyped", "invalid"}
+
+
+def test_a_dataset_with_a_repeated_sample_id_is_refused_by_train_and_eval(workdir, tmp_path):
+    """What a duplicating `synth --start` used to leave behind: train died with a traceback, eval refused it."""
+    pytest.importorskip("torch")
+    dup = tmp_path / "dup"
+    dup.mkdir()
+    line = (workdir / DATA / "manifest.jsonl").read_text().splitlines()[0]
+    (dup / "manifest.jsonl").write_text(f"{line}\n{line}\n")
+    for argv in (
+        ["train", "--preset", "nano", "--data", str(dup), "--out", str(tmp_path / "run"), "--steps", "1"],
+        ["eval", "--data", str(dup), "--predictions", str(workdir / PRED)],
+    ):
+        res = _cli(workdir, *argv)
+        assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
+        assert "line 2" in res.stderr and "duplicate sample_id" in res.stderr, res.stderr
+    assert not (tmp_path / "run").exists()
