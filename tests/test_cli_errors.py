@@ -178,3 +178,24 @@ def test_a_dataset_with_a_repeated_sample_id_is_refused_by_train_and_eval(workdi
         assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
         assert "line 2" in res.stderr and "duplicate sample_id" in res.stderr, res.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_train_never_writes_over_an_earlier_run(workdir, tmp_path):
+    pytest.importorskip("torch")
+    from scalablemap.cli import command_parser
+    from scalablemap.training.cli import check_args
+
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("metrics.jsonl", "model_last.safetensors", "train_state.safetensors"):
+        (run / name).write_text("an earlier run")
+    (run / "notes.txt").write_text("mine")
+    base = ["--preset", "nano", "--data", str(workdir / DATA), "--out", str(run), "--steps", "1"]
+    res = _cli(workdir, "train", *base)
+    assert res.returncode == 2 and "already holds a training run" in res.stderr and "--resume" in res.stderr
+    assert "--overwrite" in res.stderr and (run / "metrics.jsonl").read_text() == "an earlier run"
+    res = _cli(workdir, "train", *base, "--resume", "--overwrite")
+    assert res.returncode == 2 and "exclude each other" in res.stderr
+    _module, parser = command_parser("train", [*base, "--overwrite"])
+    check_args(parser.parse_args([*base, "--overwrite"]))  # --overwrite clears the old run's files, only those
+    assert sorted(p.name for p in run.iterdir()) == ["notes.txt"]

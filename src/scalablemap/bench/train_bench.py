@@ -84,7 +84,7 @@ def run_setting(preset, precision, processes, batch, data, out, steps, warmup, d
     """One `scalablemap train` run; returns its logged samples/s (median over the timed steps)."""
     args = ["train", "--preset", preset, "--data", str(data), "--out", str(out), "--steps", str(steps + warmup)]
     args += ["--batch-size", str(batch), "--precision", precision, "--log-every", "1", "--no-progress"]
-    args += ["--ckpt-every", str(10**9), "--device", device]
+    args += ["--ckpt-every", str(10**9), "--device", device, "--overwrite"]  # a kept --workdir's old runs go
     if processes > 1:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}"]
         cmd += ["-m", "scalablemap.cli"] + args

@@ -64,6 +64,12 @@ def _add_what_arguments(p: argparse.ArgumentParser) -> None:
 def _add_how_arguments(p: argparse.ArgumentParser) -> None:
     """How it runs: resume, device, seed, workers, checkpoints and logs, precision, EMA, progress."""
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.safetensors")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start a new run in an --out that holds one (its checkpoints, state and metrics are removed first); "
+        "without it (or --resume) such a folder is refused",
+    )
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (under torchrun: cuda = cuda:LOCAL_RANK)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, help="data-loader worker processes")
@@ -133,6 +139,27 @@ def _check_numbers(args) -> None:
         raise TrainUsageError(f"--ema is a decay between 0 and 1 (e.g. 0.999), got {args.ema}")
 
 
+RUN_FILES = ("train_state.safetensors", "model_*.safetensors", "model_*.json", "metrics.jsonl", "loss_curve.png")
+
+
+def _check_existing_run(out: Path, args) -> None:
+    """A new run never writes over an earlier one: --resume continues it, --overwrite replaces it."""
+    found = sorted({p.name for pattern in RUN_FILES for p in out.glob(pattern)}) if out.is_dir() else []
+    if args.resume and args.overwrite:
+        raise TrainUsageError("--resume and --overwrite exclude each other: continue the run, or replace it")
+    if not found or args.resume:
+        return
+    if not args.overwrite:
+        shown = ", ".join(found[:3]) + (", ..." if len(found) > 3 else "")
+        raise TrainUsageError(
+            f"--out {out} already holds a training run ({shown}); --resume continues it, --overwrite replaces "
+            "it, or choose a new folder"
+        )
+    if _rank() == 0:  # one process clears the old run (under torchrun every rank checks, rank 0 writes)
+        for name in found:
+            (out / name).unlink(missing_ok=True)
+
+
 def check_args(args) -> None:
     """Validate the paths and options before any work (no output folder is made for a bad command line)."""
     from scalablemap.formats.manifest import MANIFEST_NAME, ManifestError, read_manifest
@@ -153,6 +180,7 @@ def check_args(args) -> None:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise TrainUsageError(f"--out {out} is a file, not a folder")
+    _check_existing_run(out, args)
     if args.init is not None:
         from scalablemap.model.checkpoint import checkpoint_argument
 
