@@ -121,7 +121,20 @@ def violations_of(path: Path, module: str) -> list[tuple[int, str]]:
         if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in bound:
             if private(node.attr):
                 found.append((node.lineno, f"{bound[node.value.id]}.{node.attr}"))
+        elif isinstance(node, ast.Attribute) and (dotted := _dotted(node)) and other(dotted):
+            if (bad := _private_part(dotted, own)) and bad.count(".") == dotted.count("."):
+                found.append((node.lineno, bad))  # `scalablemap.x._y` spelled out after `import scalablemap.x`
     return found
+
+
+def _dotted(node: ast.Attribute) -> str | None:
+    parts = [node.attr]
+    while isinstance(node.value, ast.Attribute):
+        node = node.value
+        parts.append(node.attr)
+    if isinstance(node.value, ast.Name):
+        return ".".join([node.value.id, *reversed(parts)])
+    return None
 
 
 def reason_for(rel: str, what: str) -> str | None:
@@ -160,6 +173,8 @@ def test_the_checker_sees_each_form(tmp_path):
         "geo._transformer(0, 0)\n"
         "labelfolder._ok_lines(None)\n"
         "stages._cfg('{}')\n"
+        "import scalablemap.model\n"
+        "scalablemap.model._private_helper()\n"
     )
     found = {what for _, what in violations_of(f, "scalablemap.fleet.probe")}
     assert found == {
@@ -168,6 +183,7 @@ def test_the_checker_sees_each_form(tmp_path):
         "scalablemap.geo._require_pyproj",
         "scalablemap.geo._transformer",
         "scalablemap.labelfolder._ok_lines",
+        "scalablemap.model._private_helper",
     }  # `from ._helpers` and `stages._cfg` are the importer's own package
     assert package_of("scalablemap.geo") == CORE and package_of("scalablemap.client.label") == "scalablemap.client"
     assert package_of("scalablemap.formats.geojson") == "scalablemap.formats"
