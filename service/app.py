@@ -29,7 +29,7 @@ from scalablemap import __version__
 from .admission import UploadAdmissionMiddleware
 from .config import Settings
 from .contract import add_components
-from .deps import BEARER_SCHEME, AuthMiddleware, secure_openapi
+from .deps import AuthMiddleware, bearer_declaration
 from .errors import install_handlers
 from .logs import request_id_var
 from .metrics import Metrics
@@ -144,8 +144,14 @@ def create_app(
         app.add_middleware(AuthMiddleware, keys=settings.api_keys, metrics=metrics)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
     predict = predict_router(app.state.limits, settings.max_request_timeout_ms)
-    for router in (predict, health.router, metrics_routes.router, info.router):
-        app.include_router(router)
+    protected = bearer_declaration() if settings.api_keys else {}  # the scheme is named only when enforced
+    for router, declared in (
+        (predict, protected),
+        (health.router, {}),
+        (metrics_routes.router, protected),
+        (info.router, protected),
+    ):
+        app.include_router(router, **declared)
     _base_openapi = app.openapi
 
     def _openapi() -> dict:
@@ -154,8 +160,6 @@ def create_app(
         if app.openapi_schema is not None:
             return app.openapi_schema
         schema = add_components(_base_openapi())
-        if settings.api_keys and BEARER_SCHEME not in schema.get("components", {}).get("securitySchemes", {}):
-            secure_openapi(schema)
         app.openapi_schema = schema
         return schema
 

@@ -103,30 +103,25 @@ class AuthMiddleware:
         await scope_problem_response(err, scope)(scope, receive, send)
 
 
-def secure_openapi(schema: dict) -> dict:
-    """Mark `schema` (an OpenAPI document, changed in place and returned): a bearer security scheme, and on every
-    operation except /healthz and /readyz `security` plus the 400/401 problem responses. Idempotent."""
-    comps = schema.setdefault("components", {})
-    comps.setdefault("securitySchemes", {})[BEARER_SCHEME] = {
-        "type": "http",
-        "scheme": "bearer",
-        "description": "an API key from SCALABLEMAP_API_KEYS or SCALABLEMAP_API_KEYS_FILE, sent as "
+def bearer_declaration() -> dict:
+    """`include_router` arguments that declare the bearer key on a protected router's operations in the OpenAPI
+    document: the `bearerAuth` scheme (an HTTPBearer that checks nothing itself: `AuthMiddleware` does, before
+    the body is read) and the 400/401 problem answers. /healthz and /readyz are included without them."""
+    from fastapi import Security
+    from fastapi.security import HTTPBearer
+
+    scheme = HTTPBearer(
+        scheme_name=BEARER_SCHEME,
+        auto_error=False,
+        description="an API key from SCALABLEMAP_API_KEYS or SCALABLEMAP_API_KEYS_FILE, sent as "
         "`Authorization: Bearer <key>` (exactly once); /healthz and /readyz need none",
-    }
+    )
     problem = {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
-    for path, item in schema.get("paths", {}).items():
-        if path in PUBLIC_PATHS:
-            continue
-        for method, op in item.items():
-            if method not in ("get", "put", "post", "delete", "patch", "head", "options", "trace"):
-                continue
-            op["security"] = [{BEARER_SCHEME: []}]
-            responses = op.setdefault("responses", {})
-            responses.setdefault("401", {"description": "missing or invalid bearer key", "content": problem})
-            responses.setdefault(
-                "400", {"description": "bad request (e.g. Authorization sent more than once)", "content": problem}
-            )
-    return schema
+    responses = {
+        401: {"description": "missing or invalid bearer key", "content": problem},
+        400: {"description": "bad request (e.g. Authorization sent more than once)", "content": problem},
+    }
+    return {"dependencies": [Security(scheme)], "responses": responses}
 
 
 def require_api_key(request: Request, settings: SettingsDep) -> None:
@@ -151,6 +146,6 @@ __all__ = [
     "get_predictor",
     "get_runtime",
     "get_settings",
+    "bearer_declaration",
     "require_api_key",
-    "secure_openapi",
 ]
