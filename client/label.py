@@ -3,7 +3,7 @@
     scalablemap label --manifest data/manifest.jsonl --server http://gpu-a:8000 --server http://gpu-b:8000 \\
         --out labels/ [--concurrency 8] [--api-key-file FILE] [--retries 5] [--timeout 60] \\
         [--max-image-bytes 16777216] [--allow-outside-paths] [--full-resolution] \\
-        [--crs wgs84 (--location boston-seaport | --origin LAT,LON)]
+        [--crs wgs84 (--location boston-seaport | --origin LAT,LON)] [--overwrite] [--max-consecutive-failures 10]
 
 Output folder (every coordinate in the nuScenes ego frame: x forward, y left, z up, metres, origin rear axle;
 with `--crs wgs84`, WGS 84 longitude/latitude instead):
