@@ -373,7 +373,7 @@ def make_dataset(out_dir: Path, samples: int, seed: int) -> Path:
 def write_light_sample(src: Path, out_dir: Path, upload_size, image_format: str, quality: int) -> Path:
     """The first sample of `src` as the client's light upload would send it (images downscaled to `upload_size`
     (H, W), intrinsics scaled), written as a one-sample dataset folder for the load generator."""
-    from scalablemap.client._base import downscale_image, scaled_calibration
+    from scalablemap.client import downscale_image, scaled_calibration
     from scalablemap.formats.manifest import read_manifest, write_manifest
 
     out_dir.mkdir(parents=True, exist_ok=True)
