@@ -3,10 +3,12 @@
 Two checks over README.md and docs/*.md:
 
 1. Every documented `scalablemap ...` command line (in fenced shell blocks, backslash continuations joined, shell
-   lines split into their simple commands; also `python -m scalablemap.cli ...` and `torchrun ... -m
-   scalablemap.cli ...`) parses with the real argument parsers (`scalablemap.cli.command_parser`, the parser `scalablemap` itself builds). A line
-   with placeholders that cannot parse (`...`, `<the same scenes>`) is listed in PLACEHOLDERS, and the test checks
-   that each listed line is still in the docs and still fails, so the list cannot go stale.
+   lines split into their simple commands, a `for` loop's variable taken at its first value; also `python -m
+   scalablemap.cli ...` and `torchrun ... -m scalablemap.cli ...`) parses with the real argument parsers
+   (`scalablemap.cli.command_parser`, the parser `scalablemap` itself builds). A line with placeholders that
+   cannot parse (`scalablemap train ... --set ...`) is listed in PLACEHOLDERS, and the test checks that each
+   listed line is still in the docs and still fails, so the list cannot go stale. Inline code spans in prose
+   name commands and options; they are not command lines and are not parsed.
 2. The cheap blocks are marked as runnable in the docs' source, and run verbatim here.
 
 The runnable convention: an HTML comment alone on the line right before a fenced block,
@@ -230,6 +232,14 @@ def _run_block(folder: Path, lang: str, block: str) -> subprocess.CompletedProce
     env.setdefault("SCALABLEMAP_LOG_LEVEL", "WARNING")
     cmd = [sys.executable, "-c", block] if lang == "python" else ["bash", "-e", "-o", "pipefail", "-c", block]
     return subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True, timeout=TIME_BUDGET_S)
+
+
+def test_every_runnable_marker_sits_on_a_block():
+    for doc in DOCS:
+        lines = doc.read_text(encoding="utf-8").split("\n")
+        for n, line in enumerate(lines[:-1], start=1):
+            if MARK.match(line):
+                assert FENCE.match(lines[n]), f"{doc.name}:{n}: a runnable marker must stand right before a fence"
 
 
 def test_runnable_blocks_run_verbatim_in_a_fresh_folder(tmp_path, request):
