@@ -566,9 +566,11 @@ def test_eval_reads_a_label_folder_and_concatenated_files(tmp_path, capsys, fram
 def test_missing_predictions_are_an_error_unless_allowed(tmp_path, capsys):
     data = make_dataset(tmp_path / "ds", FOUR)
     labels = _label_folder(tmp_path / "labels", {"s1": _label_document("s1", _perfect("s1"))})
+    (labels / "failures.jsonl").write_text("".join(json.dumps({"sample_id": s}) + "\n" for s in ("s0", "s2")))
     assert run_cli(["--data", str(data), "--predictions", str(labels)]) == 2
     err = capsys.readouterr().err
     assert "3 of the 4 samples" in err and "1 have one" in err and "--allow-missing" in err and "Traceback" not in err
+    assert "failures.jsonl records 2 failed samples" in err
     out = tmp_path / "m.json"
     assert run_cli(["--data", str(data), "--predictions", str(labels), "--allow-missing", "--json", str(out)]) == 0
     cap = capsys.readouterr()

@@ -254,6 +254,21 @@ def _check_args(args) -> Path:
     return root
 
 
+def _failures_note(predictions) -> str:
+    """', and its failures.jsonl records N failed samples (...)' for a label folder whose last run failed on some
+    samples, else ''."""
+    from scalablemap.labelfolder import FAILURES_NAME
+
+    path = Path(predictions) / FAILURES_NAME
+    try:
+        failed = sum(1 for line in path.read_bytes().splitlines() if line.strip()) if path.is_file() else 0
+    except OSError:
+        return ""
+    if not failed:
+        return ""
+    return f", and its {FAILURES_NAME} records {failed} failed samples (a rerun of `scalablemap label` resumes)"
+
+
 def _given_predictions(args, gts: dict, root: Path) -> tuple[dict, dict, int]:
     """(predictions, the GT they are scored against, samples left out) for --predictions."""
     from scalablemap.evaluation.predictions import read_predictions
@@ -269,8 +284,9 @@ def _given_predictions(args, gts: dict, root: Path) -> tuple[dict, dict, int]:
     if missing and (not getattr(args, "allow_missing", False) or len(missing) == len(gts)):
         raise EvalError(
             f"--predictions {args.predictions}: {len(missing)} of the {len(gts)} samples of {manifest} have no "
-            f"prediction (e.g. {missing[0]!r}; {len(preds)} have one); label them, or pass --allow-missing to "
-            "score only the samples that have one" + (" (here: none)" if len(missing) == len(gts) else "")
+            f"prediction (e.g. {missing[0]!r}; {len(preds)} have one){_failures_note(args.predictions)}; label "
+            "them, or pass --allow-missing to score only the samples that have one"
+            + (" (here: none)" if len(missing) == len(gts) else "")
         )
     if missing:
         sys.stderr.write(
