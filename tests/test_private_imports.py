@@ -29,9 +29,7 @@ CORE = "scalablemap"
 # (file, what it imports) -> why it may. Core helper modules meant for every package keep their underscored
 # module names; the rest is being fixed elsewhere and is pruned as it lands.
 MAINTENANCE = "being fixed in the maintenance pass"
-ALLOWED: dict[tuple[str, str], str] = {
-    ("src/scalablemap/bench/serve_bench.py", "scalablemap.client._base"): MAINTENANCE,
-}
+ALLOWED: dict[tuple[str, str], str] = {}
 CORE_HELPERS = {
     "scalablemap._extras": "core helper meant for every package: the optional-extra checks (require, MissingDependency)",
     "scalablemap._malloc": "core helper meant for every package: the allocator tuning the torch commands call first",
