@@ -115,7 +115,7 @@ def _frame_job(job) -> tuple[str, str]:
     pose = (float(drive.xy[k, 0]), float(drive.xy[k, 1]), float(drive.yaw[k]))
     sid = f"town-{town.plan.seed}-d{d:02d}-f{k:03d}"
     rng = np.random.default_rng([int(town.plan.seed), 7, d, k])
-    images = render_frame(town, pose, st["image_size"], st["looks"][d], rng)
+    images = render_frame(town, pose, st["image_size"], rng)
     rels = {}
     for cam, arr in zip(CAMERA_ORDER, images):
         rel = f"samples/{cam}/{sid}.jpg"
@@ -197,7 +197,7 @@ def generate_town(
     from scalablemap.data.town_drives import plan_drives
     from scalablemap.data.town_drives import pose_noise as noise_of
     from scalablemap.data.town_io import TRUTH_POSES_NAME, town_member
-    from scalablemap.data.town_render import drive_look, prepare
+    from scalablemap.data.town_render import prepare
     from scalablemap.geo import MapOrigin
 
     out = Path(out)
@@ -218,7 +218,7 @@ def generate_town(
                        image_size=list(image_size))  # fmt: skip
     _write_documents(out, prior, town, changes, geo_origin, obj)
     _STATE.update(town=town, drives=runs, out=out, image_size=tuple(image_size), noise=noise,
-                  looks=[drive_look(town, d) for d in range(drives)], x_range=r["x_range"], y_range=r["y_range"])  # fmt: skip
+                  x_range=r["x_range"], y_range=r["y_range"])  # fmt: skip
     prepare(town)
     jobs = [(d, k) for d in range(drives) for k in range(frames)]
     t0 = time.perf_counter()

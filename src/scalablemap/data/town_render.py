@@ -209,15 +209,17 @@ def cameras(image_size: tuple[int, int]) -> dict:
     return rig_cameras(None, image_size, jitter=False)
 
 
-def drive_look(town, drive_seed: int):
-    """The palette (light, colours, sky) of one drive: constant along it."""
-    rng = np.random.default_rng([int(town.plan.seed), 6, int(drive_seed)])
+def frame_look(town, rng):
+    """The palette (light, colours, sky, haze) of one frame, drawn from the frame's own stream as synth draws one
+    per sample, so a town's frames cover the looks the default model was trained on."""
     style_only = Scene([], None, [], [], [], [], [], [], town.plan.style, {})
     return random_palette(rng, style_only)
 
 
-def render_frame(town, pose, image_size, look, rng) -> list[np.ndarray]:
-    """The six camera images (CAMERA_ORDER, uint8 RGB) of the frame at the true `pose` = (x, y, yaw)."""
+def render_frame(town, pose, image_size, rng, look=None) -> list[np.ndarray]:
+    """The six camera images (CAMERA_ORDER, uint8 RGB) of the frame at the true `pose` = (x, y, yaw); `look`
+    (a synth palette) defaults to one drawn from `rng` (frame_look)."""
+    look = frame_look(town, rng) if look is None else look
     parts = frame_parts(town, pose)
     fine, coarse = _label_rasters(parts)
     fine, coarse = colorize(fine, look), colorize(coarse, look)
@@ -228,7 +230,7 @@ def render_frame(town, pose, image_size, look, rng) -> list[np.ndarray]:
 __all__ = [
     "CLIP_HALF",
     "cameras",
-    "drive_look",
+    "frame_look",
     "frame_drivable",
     "frame_parts",
     "frame_vectors",
