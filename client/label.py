@@ -9,10 +9,10 @@ Output folder (every coordinate in the nuScenes ego frame: x forward, y left, z 
 with `--crs wgs84`, WGS 84 longitude/latitude instead):
 - `<name>.geojson`: one FeatureCollection per sample (the service's GeoJSON profile, with `frame` and
   `sample_id`), written atomically (temp file in the folder, fsync, os.replace). `<name>` is `safe_name(sample_id)`.
-  With `--crs wgs84` it is RFC 7946 GeoJSON in [lon, lat] degrees (`scalablemap.geo.to_wgs84`, the `[geo]` extra),
-  converted with the sample's `ego_pose` and the map origin (`--location`, a nuScenes map, or `--origin`); a
-  sample without an `ego_pose` is then a failure (field `ego_pose`). One folder holds one frame: resuming a
-  folder in another frame (or, for WGS 84, about another map origin) is refused, naming the folder's frame;
+  With `--crs wgs84` it is RFC 7946 GeoJSON in [lon, lat] degrees (`scalablemap.formats.geojson.to_wgs84`, the
+  `[geo]` extra), converted with the sample's `ego_pose` and the map origin (`--location`, a nuScenes map, or
+  `--origin`); a sample without an `ego_pose` is then a failure (field `ego_pose`). One folder holds one frame:
+  resuming a folder in another frame (or, for WGS 84, about another map origin) is refused, naming the folder's frame;
   label into a new folder, or pass `--overwrite` to relabel it from scratch (its sample files, index and
   failures are removed first). The summary names the frame the run wrote.
 

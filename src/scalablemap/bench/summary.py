@@ -2,9 +2,9 @@
 
     python -m scalablemap.bench.summary OUT_DIR
 
-Reads OUT_DIR/model_fp32.json, model_bf16.json, model_bf16_compile.json (`scalablemap bench model --json`) and
-serve_bf16.json (`scalablemap bench serve --json`); a file that is missing (a run that failed or timed out) is
-left out of the table.
+Reads the JSON files gpu.sh writes into OUT_DIR: the three model runs (`scalablemap bench model --json`: fp32,
+bf16, bf16 with torch.compile) and the bf16 HTTP run (`scalablemap bench serve --json`); a run whose file is
+missing (it failed or timed out) is left out of the table.
 """
 
 from __future__ import annotations
