@@ -49,7 +49,20 @@ def _server(predictor: str) -> ServerThread:
 
 
 def answers(predictor: str) -> dict[str, dict]:
-    """Every case's answer on a fresh server: {name: {"sha256", "length", "content_type"}}."""
+    """Every case's answer on a fresh server: {name: {"sha256", "length", "content_type"}}. The model's server
+    sets torch to one thread for this process; the count is put back afterwards."""
+    if predictor == "model":
+        import torch
+
+        threads = torch.get_num_threads()
+        try:
+            return _answers(predictor)
+        finally:
+            torch.set_num_threads(threads)
+    return _answers(predictor)
+
+
+def _answers(predictor: str) -> dict[str, dict]:
     out = {}
     with _server(predictor) as st, httpx.Client(base_url=st.url, timeout=120) as client:
         for name, (request, params) in CASES.items():
