@@ -75,6 +75,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     add_train_parser(sub)  # `bench train`: training samples/s, fp32 vs bf16, 1 vs 2 processes
 
+    from scalablemap.bench.map_bench import add_parser as add_map_parser
+
+    add_map_parser(sub)  # `bench map`: map-build frames/s and peak memory (simulated labels)
+
     pl = sub.add_parser("plot", help="latency-vs-throughput PNG from `bench serve --json` files")
     pl.add_argument("json_files", nargs="+")
     pl.add_argument("--out", required=True)
@@ -179,6 +183,10 @@ def _runner(args):
         return run
     if args.what == "label":
         from scalablemap.bench.label_bench import run
+
+        return run
+    if args.what == "map":
+        from scalablemap.bench.map_bench import run
 
         return run
     return _run_light if getattr(args, "light", False) else _run_serve

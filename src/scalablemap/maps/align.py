@@ -22,15 +22,15 @@ from scalablemap.maps.grid import sample_line
 
 NEAR_X = 30.0  # metres ahead/behind: the observations used for alignment
 MAX_PAIR = 2.0  # metres: farthest pairing
-CATEGORIES = ("divider", "boundary")
+CATEGORIES = ("divider", "boundary", "ped_crossing")  # crossings pin the along-street offset
 
 
 @dataclass(frozen=True)
 class AlignOptions:
-    knot_s: float = 10.0
+    knot_s: float = 15.0
     rounds: int = 4
-    sweeps: int = 2
-    smooth: float = 20.0  # weight of the knot-to-knot smoothness term
+    sweeps: int = 3
+    smooth: float = 80.0  # weight of the knot-to-knot smoothness term (GNSS error wanders over tens of seconds)
     prior: float = 0.5  # weight of the pull towards no correction
 
 

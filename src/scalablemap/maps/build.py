@@ -23,10 +23,12 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
+from scalablemap.geometry import orient_ring
 from scalablemap.maps import extract
 from scalablemap.maps.frames import Frame
 from scalablemap.maps.grid import (
     CELL,
+    GRID_CATEGORIES,
     LINE_CATEGORIES,
     TILE,
     TileGrid,
@@ -41,7 +43,7 @@ from scalablemap.maps.grid import (
 class BuildOptions:
     min_evidence: float = 0.3  # evidence per view for a line cell
     min_observations: int = 2  # frames that saw a line through a cell
-    min_support: float = 0.2  # element-level observed / in view
+    min_support: float = 0.25  # element-level observed / in view
     min_length: float = 2.0  # metres: shorter lines are dropped
     crossing_iou: float = 0.15  # overlap that joins two crossing observations
     associate_distance: float = 1.0  # metres: an observation belongs to an element within this distance
@@ -152,97 +154,139 @@ def _simplify(line: np.ndarray, tol: float = 0.03) -> np.ndarray:
 
 
 # --- crossings --------------------------------------------------------------------------------------------------
-def _rect_params(poly: Polygon) -> tuple[np.ndarray, float, float, float] | None:
+MAX_CROSSING = (40.0, 10.0)  # metres: a fused crossing longer or wider than this is not one
+MIN_CROSSING_AREA = 2.0  # square metres
+CROSSING_SHAPE_M = 3.0  # metres: observations this close to a crossing's centre give it its shape
+
+
+def components(mask: np.ndarray) -> list[np.ndarray]:
+    """4-connected components of a boolean mask as (K, 2) arrays of cell indices (scan order)."""
+    seen = np.zeros_like(mask, dtype=bool)
+    h, w = mask.shape
+    out = []
+    for i, j in zip(*np.nonzero(mask)):
+        if seen[i, j]:
+            continue
+        stack, comp = [(int(i), int(j))], []
+        seen[i, j] = True
+        while stack:
+            a, b = stack.pop()
+            comp.append((a, b))
+            for c, d in ((a - 1, b), (a + 1, b), (a, b - 1), (a, b + 1)):
+                if 0 <= c < h and 0 <= d < w and mask[c, d] and not seen[c, d]:
+                    seen[c, d] = True
+                    stack.append((c, d))
+        out.append(np.asarray(sorted(comp)))
+    return out
+
+
+def _rectangle(points: np.ndarray) -> np.ndarray | None:
+    """The minimum rotated rectangle around cell centres (grown by half a cell), as a closed ring."""
+    hull = shapely.MultiPoint(points).convex_hull.buffer(CELL / 2, join_style="mitre")
+    r = hull.minimum_rotated_rectangle
+    if r.geom_type != "Polygon":
+        return None
+    ring = np.asarray(r.exterior.coords, dtype=np.float64)
+    e = np.linalg.norm(np.diff(ring[:3], axis=0), axis=1)
+    if max(e) > MAX_CROSSING[0] or min(e) > MAX_CROSSING[1]:
+        return None
+    return orient_ring(ring, clockwise=False)
+
+
+def block_crossings(block: Block, opt: BuildOptions) -> list[Piece]:
+    """Fused crossings of the block whose centre lies in its tile: where the evidence per view of crossing
+    cover reaches `min_evidence`, one rectangle per connected region."""
+    L = block.layers
+    ev, obs, vw, view = L["ev:ped_crossing"], L["obs:ped_crossing"], L["view_w"], L["view"]
+    ratio = ev / np.maximum(vw, 1e-6)
+    mask = (ratio >= opt.min_evidence) & (obs >= opt.min_observations) & (vw >= MIN_VIEW_W)
+    h = extract.HALO
+    out = []
+    for comp in components(mask):
+        ci, cj = comp.mean(axis=0)
+        if not (h <= ci < h + TILE and h <= cj < h + TILE) or len(comp) * CELL**2 < MIN_CROSSING_AREA:
+            continue
+        ring = _rectangle((comp + [block.i0, block.j0] + 0.5) * CELL)
+        if ring is None:
+            continue
+        r, v = ratio[comp[:, 0], comp[:, 1]], np.maximum(view[comp[:, 0], comp[:, 1]], 1.0)
+        sup = obs[comp[:, 0], comp[:, 1]] / v
+        stats = np.array([len(comp), np.clip(r, 0, 1).sum(), np.clip(sup, 0, 1).sum(), v.sum()], dtype=np.float64)
+        out.append(Piece("ped_crossing", ring, stats))
+    return out
+
+
+def crossing_elements(pieces: list[Piece]) -> list[BuiltElement]:
+    out = []
+    for p in pieces:
+        n = max(p.stats[0], 1.0)
+        out.append(BuiltElement("ped_crossing", p.points, True, p.stats[1] / n, p.stats[2] / n, set(), p.stats[3] / n))
+    return out
+
+
+def _crossing_observations(frames: Sequence[Frame]) -> list[tuple[int, Polygon, float]]:
+    """(frame index, polygon in the map frame, score x range weight) of every observed crossing."""
+    out = []
+    for fi, f in enumerate(frames):
+        for el in f.elements:
+            if el.category == "ped_crossing" and len(el.points) >= 4:
+                poly = shapely.make_valid(Polygon(f.to_map(el.points)))
+                if poly.area >= 0.5:
+                    w = el.score * float(range_weight(np.array([el.points[:, 0].mean()]))[0])
+                    out.append((fi, poly, w))
+    return out
+
+
+def _rect_params(poly) -> tuple[np.ndarray, float, float, float] | None:
+    """(centre, angle of the long side, length, width) of a polygon's minimum rotated rectangle."""
     r = poly.minimum_rotated_rectangle
     if r.geom_type != "Polygon":
         return None
     p = np.asarray(r.exterior.coords)[:4]
     e1, e2 = p[1] - p[0], p[2] - p[1]
-    l1, l2 = np.linalg.norm(e1), np.linalg.norm(e2)
-    if min(l1, l2) < 1e-3:
+    l1, l2 = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
+    if min(l1, l2) < 1e-3 or max(l1, l2) > MAX_CROSSING[0] or min(l1, l2) > MAX_CROSSING[1]:
         return None
     axis = e1 if l1 >= l2 else e2
     return p.mean(axis=0), float(np.arctan2(axis[1], axis[0])), max(l1, l2), min(l1, l2)
 
 
-def _fuse_rects(params: list, weights: np.ndarray) -> np.ndarray:
+def _fused_rectangle(params: list, weights: np.ndarray) -> np.ndarray:
+    """The weighted mean rectangle (angles averaged on the doubled circle: a rectangle has no direction)."""
     w = weights / weights.sum()
     centre = sum(wi * p[0] for wi, p in zip(w, params))
-    ang2 = sum(wi * np.exp(2j * p[1]) for wi, p in zip(w, params))
-    a = float(np.angle(ang2) / 2)
+    a = float(np.angle(sum(wi * np.exp(2j * p[1]) for wi, p in zip(w, params))) / 2)
     length = float(sum(wi * p[2] for wi, p in zip(w, params)))
     width = float(sum(wi * p[3] for wi, p in zip(w, params)))
     u = np.array([np.cos(a), np.sin(a)]) * length / 2
     v = np.array([-np.sin(a), np.cos(a)]) * width / 2
     ring = np.array([centre - u - v, centre + u - v, centre + u + v, centre - u + v, centre - u - v])
-    return ring
+    return orient_ring(ring, clockwise=False)
 
 
-def _crossing_observations(frames: Sequence[Frame]) -> list[tuple[int, Polygon, float]]:
-    out = []
-    for fi, f in enumerate(frames):
-        for el in f.elements:
-            if el.category != "ped_crossing" or len(el.points) < 4:
-                continue
-            poly = shapely.make_valid(Polygon(f.to_map(el.points)))
-            if poly.area < 0.5:
-                continue
-            w = el.score * float(range_weight(np.array([np.mean(el.points[:, 0])]))[0])
-            out.append((fi, poly, w))
-    return out
-
-
-def _clusters(polys: list[Polygon], iou: float) -> list[list[int]]:
-    if not polys:
-        return []
-    parent = list(range(len(polys)))
-
-    def find(a):
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    tree = shapely.STRtree(polys)
-    for a, b in zip(*tree.query(polys, predicate="intersects")):
-        if a < b:
-            inter = polys[a].intersection(polys[b]).area
-            if inter / max(polys[a].union(polys[b]).area, 1e-9) >= iou:
-                parent[find(a)] = find(b)
-    groups: dict[int, list[int]] = {}
-    for i in range(len(polys)):
-        groups.setdefault(find(i), []).append(i)
-    return sorted(groups.values(), key=lambda g: g[0])
-
-
-def crossings(frames: Sequence[Frame], opt: BuildOptions) -> list[BuiltElement]:
+def associate_crossings(elements: list[BuiltElement], frames: Sequence[Frame], opt: BuildOptions) -> None:
+    """A frame observed a crossing when one of its crossing polygons holds the crossing's centre or overlaps it
+    by `crossing_iou`; the crossing's shape becomes the weighted mean rectangle of those observations whose
+    centre lies within `CROSSING_SHAPE_M` of its own (its place comes from the evidence grid)."""
+    els = [e for e in elements if e.category == "ped_crossing"]
     obs = _crossing_observations(frames)
-    out = []
-    for group in _clusters([o[1] for o in obs], opt.crossing_iou):
-        params = [_rect_params(obs[i][1]) for i in group]
-        keep = [(i, p) for i, p in zip(group, params) if p is not None]
-        if not keep:
-            continue
-        w = np.array([obs[i][2] for i, _ in keep]) + 1e-6
-        ring = _fuse_rects([p for _, p in keep], w)
-        centre = ring[:4].mean(axis=0)
-        in_view = [fi for fi, f in enumerate(frames) if _in_window(f, centre)]
-        seen = {obs[i][0] for i, _ in keep}
-        views_w = sum(float(range_weight(frames[fi].to_ego(centre[None])[:, 0])[0]) for fi in in_view)
-        best = {}
-        for i, _ in keep:
-            best[obs[i][0]] = max(best.get(obs[i][0], 0.0), obs[i][2])
-        score = float(np.clip(sum(best.values()) / max(views_w, 1e-6), 0.0, 1.0))
-        support = min(len(seen) / max(len(in_view), 1), 1.0)
-        out.append(BuiltElement("ped_crossing", ring, True, score, support, set(seen), float(len(in_view))))
-    return out
-
-
-def _in_window(frame: Frame, point: np.ndarray, margin: float = 1.0) -> bool:
-    from scalablemap.maps.frames import WINDOW_X, WINDOW_Y
-
-    x, y = frame.to_ego(np.asarray(point)[None])[0]
-    return WINDOW_X[0] + margin <= x <= WINDOW_X[1] - margin and WINDOW_Y[0] + margin <= y <= WINDOW_Y[1] - margin
+    if not els or not obs:
+        return
+    polys = [Polygon(e.points) for e in els]
+    members: list[list[int]] = [[] for _ in els]
+    tree = shapely.STRtree(polys)
+    for m, (fi, poly, _) in enumerate(obs):
+        for k in tree.query(poly, predicate="intersects"):
+            inter = polys[k].intersection(poly).area
+            if poly.contains(polys[k].centroid) or inter / max(polys[k].union(poly).area, 1e-9) >= opt.crossing_iou:
+                els[int(k)].frames.add(fi)
+                members[int(k)].append(m)
+    for e, poly, ms in zip(els, polys, members):
+        c = np.asarray(poly.centroid.coords[0])
+        near = [(obs[m][2], p) for m in ms if (p := _rect_params(obs[m][1])) is not None]
+        near = [(w, p) for w, p in near if np.linalg.norm(p[0] - c) <= CROSSING_SHAPE_M]
+        if near:
+            e.points = _fused_rectangle([p for _, p in near], np.array([w for w, _ in near]) + 1e-6)
 
 
 # --- association and the whole build ------------------------------------------------------------------------------
@@ -286,23 +330,30 @@ def build_elements(frames: Sequence[Frame], opt: BuildOptions, grid: TileGrid | 
         grid = new_grid()
         for f in frames:
             accumulate(grid, f)
-    pieces = [
-        p
-        for cat in LINE_CATEGORIES
-        for key in sorted(grid.tiles)
-        for p in block_pieces(grid_block(grid, key, cat), cat, opt)
-    ]
+    pieces = [p for key in sorted(grid.tiles) for p in tile_work(grid, key, opt)]
     return build_elements_from_pieces(frames, pieces, opt)
 
 
+def tile_work(grid: TileGrid, key: tuple[int, int], opt: BuildOptions) -> list[Piece]:
+    """Every piece of one tile, from the local grid."""
+    return tile_pieces_of_block({c: grid_block(grid, key, c) for c in GRID_CATEGORIES}, opt)
+
+
+def tile_pieces_of_block(blocks: dict[str, Block], opt: BuildOptions) -> list[Piece]:
+    """One tile's pieces (the unit of work of both builds): line pieces per category, then crossings."""
+    out = [p for cat in LINE_CATEGORIES for p in block_pieces(blocks[cat], cat, opt)]
+    return out + block_crossings(blocks["ped_crossing"], opt)
+
+
 def build_elements_from_pieces(frames: Sequence[Frame], pieces: list[Piece], opt: BuildOptions) -> list[BuiltElement]:
-    """Pieces in (category, tile, position) order -> stitched lines, fused crossings, associated, filtered."""
+    """Pieces in (tile, category, position) order -> stitched lines, crossings, associated, filtered."""
     out: list[BuiltElement] = []
     for cat in LINE_CATEGORIES:
         out.extend(lines_from_pieces([p for p in pieces if p.category == cat], opt))
-    out.extend(crossings(frames, opt))
+    out.extend(crossing_elements([p for p in pieces if p.category == "ped_crossing"]))
     associate(out, frames, opt)
-    kept = [e for e in out if e.support >= opt.min_support and e.frames]
+    associate_crossings(out, frames, opt)
+    kept = [e for e in out if e.support >= opt.min_support and len(e.frames) >= opt.min_observations]
     return sorted(kept, key=element_order)
 
 

@@ -14,7 +14,7 @@ from shapely.geometry import LineString, box
 
 from scalablemap.maps.grid import CELL, TILE
 
-HALO = 48  # cells (12 m)
+HALO = 64  # cells (16 m): more than half the longest crossing, and far more than thinning reaches
 SMOOTH = 9  # cells in the moving average along a traced line
 MIN_PIECE = 0.5  # metres: shorter tile pieces are dropped
 _NB = [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)]  # P2..P9 clockwise from north

@@ -21,6 +21,7 @@ TILE = 256  # cells per tile side (64 m)
 SPLAT_RADIUS = 0.5  # metres: an observed line marks the cells within this distance
 SAMPLE_STEP = 0.1  # metres between the points at which an observed line is sampled
 LINE_CATEGORIES = ("divider", "boundary")
+GRID_CATEGORIES = ("divider", "boundary", "ped_crossing")  # crossings mark the cells they cover
 QUANTUM = 1.0 / 1024  # weights are multiples of this: float32 sums are then exact in any order (< 16384 frames
 # per cell), so a build split by tile (Ray) adds up to the same grid as the local one
 
@@ -107,7 +108,7 @@ class TileGrid:
 
 
 def new_grid() -> TileGrid:
-    names = ["view", "view_w"] + [f"{k}:{c}" for c in LINE_CATEGORIES for k in ("obs", "ev")]
+    names = ["view", "view_w"] + [f"{k}:{c}" for c in GRID_CATEGORIES for k in ("obs", "ev")]
     return TileGrid(names)
 
 
@@ -143,7 +144,11 @@ def frame_line_cells(frame, category: str) -> tuple[np.ndarray, np.ndarray]:
         weights.append(np.repeat(w, len(_DISC)))
     if not cells:
         return np.zeros((0, 2), np.int64), np.zeros(0)
-    c, w = np.concatenate(cells), np.concatenate(weights)
+    return _largest_per_cell(np.concatenate(cells), np.concatenate(weights))
+
+
+def _largest_per_cell(c: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell once, with its largest weight."""
     keys = (c[:, 0] << 32) + (c[:, 1] & 0xFFFFFFFF)
     order = np.lexsort((-w, keys))  # by cell, largest evidence first
     keys = keys[order]
@@ -151,12 +156,41 @@ def frame_line_cells(frame, category: str) -> tuple[np.ndarray, np.ndarray]:
     return c[first], w[first]
 
 
+def frame_area_cells(frame, category: str = "ped_crossing") -> tuple[np.ndarray, np.ndarray]:
+    """The cells whose centres lie inside the frame's closed elements of `category`, with its largest evidence."""
+    import shapely
+    from shapely.geometry import Polygon
+
+    cells, weights = [], []
+    for el in frame.elements:
+        if el.category != category or len(el.points) < 4:
+            continue
+        ring = frame.to_map(el.points)
+        poly = shapely.make_valid(Polygon(ring))
+        lo = np.floor(ring.min(axis=0) / CELL).astype(np.int64)
+        hi = np.floor(ring.max(axis=0) / CELL).astype(np.int64)
+        ii, jj = np.mgrid[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1]
+        c = np.stack([ii.ravel(), jj.ravel()], axis=1)
+        inside = shapely.contains_xy(poly, (c[:, 0] + 0.5) * CELL, (c[:, 1] + 0.5) * CELL)
+        if inside.any():
+            cells.append(c[inside])
+            w = el.score * float(range_weight(np.array([el.points[:, 0].mean()]))[0])
+            weights.append(np.full(int(inside.sum()), w))
+    if not cells:
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    return _largest_per_cell(np.concatenate(cells), np.concatenate(weights))
+
+
+def frame_cells(frame, category: str) -> tuple[np.ndarray, np.ndarray]:
+    return frame_area_cells(frame, category) if category == "ped_crossing" else frame_line_cells(frame, category)
+
+
 def accumulate(grid: TileGrid, frame) -> None:
     """Add one frame's view and observations to the grid."""
     cells, x_ego = window_cells(frame)
     grid.add("view", cells, 1.0)
     grid.add("view_w", cells, quantize(range_weight(x_ego)))
-    for cat in LINE_CATEGORIES:
-        c, w = frame_line_cells(frame, cat)
+    for cat in GRID_CATEGORIES:
+        c, w = frame_cells(frame, cat)
         grid.add(f"obs:{cat}", c, 1.0)
         grid.add(f"ev:{cat}", c, quantize(w))

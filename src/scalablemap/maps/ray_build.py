@@ -25,9 +25,9 @@ from scalablemap._extras import require
 from scalablemap.maps import extract
 from scalablemap.maps.build import Block, BuildOptions, Piece, build_elements_from_pieces
 from scalablemap.maps.frames import Frame
-from scalablemap.maps.grid import LINE_CATEGORIES, TILE, frame_line_cells, quantize, range_weight, window_cells
+from scalablemap.maps.grid import GRID_CATEGORIES, TILE, frame_cells, quantize, range_weight, window_cells
 
-LAYERS = ("view", "view_w") + tuple(f"{k}:{c}" for c in LINE_CATEGORIES for k in ("obs", "ev"))
+LAYERS = ("view", "view_w") + tuple(f"{k}:{c}" for c in GRID_CATEGORIES for k in ("obs", "ev"))
 
 
 def _tiles_of(cells: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
@@ -50,8 +50,8 @@ def frame_contributions(frame: Frame) -> list[dict]:
     """One frame's additions to every block they touch: rows {tile_i, tile_j, layer, ci, cj, v}."""
     cells, x_ego = window_cells(frame)
     parts = [("view", cells, np.ones(len(cells))), ("view_w", cells, quantize(range_weight(x_ego)))]
-    for cat in LINE_CATEGORIES:
-        c, w = frame_line_cells(frame, cat)
+    for cat in GRID_CATEGORIES:
+        c, w = frame_cells(frame, cat)
         parts += [(f"obs:{cat}", c, np.ones(len(c))), (f"ev:{cat}", c, quantize(w))]
     rows = []
     h = extract.HALO
@@ -85,13 +85,11 @@ def reduce_tile(rows, opt: BuildOptions) -> list[dict]:
     out = []
     if not core_has_data:  # the local grid has no such tile
         return out
-    from scalablemap.maps.build import block_pieces
+    from scalablemap.maps.build import tile_pieces_of_block
 
-    for cat in LINE_CATEGORIES:
-        names = ("view", "view_w", f"obs:{cat}", f"ev:{cat}")
-        block = Block((ti, tj), ti * TILE - h, tj * TILE - h, n, {k: layers[k] for k in names})
-        for k, p in enumerate(block_pieces(block, cat, opt)):
-            out.append({"category": cat, "tile_i": ti, "tile_j": tj, "k": k, "points": p.points, "stats": p.stats})
+    blocks = {c: Block((ti, tj), ti * TILE - h, tj * TILE - h, n, layers) for c in GRID_CATEGORIES}
+    for k, p in enumerate(tile_pieces_of_block(blocks, opt)):
+        out.append({"category": p.category, "tile_i": ti, "tile_j": tj, "k": k, "points": p.points, "stats": p.stats})
     return out
 
 
@@ -129,7 +127,7 @@ def _reader(info, manifest):
 
 
 def _pieces_from_rows(rows: Sequence[dict]) -> list[Piece]:
-    order = sorted(rows, key=lambda r: (LINE_CATEGORIES.index(r["category"]), r["tile_i"], r["tile_j"], r["k"]))
+    order = sorted(rows, key=lambda r: (r["tile_i"], r["tile_j"], r["k"]))  # the local build's order
     return [Piece(r["category"], np.asarray(r["points"]), np.asarray(r["stats"])) for r in order]
 
 
