@@ -374,8 +374,8 @@ def _place_buildings(rng, road: Road, area, outer: float) -> list[Box3D]:
     return boxes
 
 
-def random_scene(rng: np.random.Generator) -> Scene:
-    """Draw one scene around the ego (ego frame)."""
+def _main_road(rng) -> Road:
+    """The main road: its traffic side, layout and a centreline placed so the ego sits in one of its lanes."""
     traffic_right = rng.random() < 0.5  # Boston drives on the right, Singapore on the left
     layout = _random_layout(rng)
     probe = Road(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]), traffic_right=traffic_right, **layout)
@@ -385,29 +385,26 @@ def random_scene(rng: np.random.Generator) -> Scene:
     heading = float(rng.normal(0, math.radians(2.5))) + (0.0 if direction > 0 else math.pi)
     origin = -d_ego * np.array([-math.sin(heading), math.cos(heading)])
     center = centerline(origin, heading, random_curves(rng), -ROAD_HALF_LENGTH, ROAD_HALF_LENGTH)
-    main = Road(center, traffic_right=traffic_right, **layout)
-    roads = [main]
-    junction = rng.random() < 0.45
-    meta = {
-        "traffic": "right" if traffic_right else "left",
-        "junction": junction,
-        "lanes": [len(main.right_widths), len(main.left_widths)],
-        "median": main.median,
-    }
-    if junction:
-        i_ego = int(np.argmin(np.linalg.norm(main.center, axis=1)))
-        ic = int(np.clip(i_ego + rng.integers(-75, 76), 5, len(main.center) - 6))
-        t = main.center[ic + 1] - main.center[ic - 1]
-        turn = float(rng.choice([-1, 1])) * float(rng.uniform(math.radians(60), math.radians(120)))
-        tee = rng.random() < 0.35
-        s0 = 0.0 if tee else -ROAD_HALF_LENGTH
-        cross_c = centerline(main.center[ic], math.atan2(t[1], t[0]) + turn, [], s0, ROAD_HALF_LENGTH)
-        roads.append(Road(cross_c, traffic_right=traffic_right, **_random_layout(rng, two_way_p=0.85)))
-        meta["tee"] = tee
-    for r in roads:
-        _random_marking_layout(rng, r)
-        _oneway_center_marking(rng, r)
+    return Road(center, traffic_right=traffic_right, **layout)
 
+
+def _cross_road(rng, main: Road) -> tuple[Road, bool]:
+    """The crossing road of a junction near the ego (a T when it starts at the main road); returns (road, tee)."""
+    i_ego = int(np.argmin(np.linalg.norm(main.center, axis=1)))
+    ic = int(np.clip(i_ego + rng.integers(-75, 76), 5, len(main.center) - 6))
+    t = main.center[ic + 1] - main.center[ic - 1]
+    turn = float(rng.choice([-1, 1])) * float(rng.uniform(math.radians(60), math.radians(120)))
+    tee = rng.random() < 0.35
+    s0 = 0.0 if tee else -ROAD_HALF_LENGTH
+    cross_c = centerline(main.center[ic], math.atan2(t[1], t[0]) + turn, [], s0, ROAD_HALF_LENGTH)
+    return Road(cross_c, traffic_right=main.traffic_right, **_random_layout(rng, two_way_p=0.85)), tee
+
+
+def _road_area(rng, roads: list[Road], junction: bool, meta: dict):
+    """The drivable area (rounded corners at a junction, islands cut out); returns (area, islands, zone).
+
+    `zone` is the junction's box (None without a junction), where islands and markings stop.
+    """
     footprints = [r.footprint() for r in roads]
     union = unary_union(footprints)
     zone = None
@@ -425,9 +422,13 @@ def random_scene(rng: np.random.Generator) -> Scene:
             isl = isl.difference(zone.buffer(float(rng.uniform(0.5, 3.0))))
         islands.extend(g for g in getattr(isl, "geoms", [isl]) if g.area > 1.0)
     area = union.difference(unary_union(islands)) if islands else union
+    return area, islands, zone
 
+
+def _random_crossings(rng, roads: list[Road], zone) -> tuple[list, list]:
+    """Pedestrian crossings: on the arms of a junction, or at most one across the main road; (polygons, dirs)."""
     crossings = []
-    if junction:
+    if zone is not None:
         for r in roads:
             for outward in (1, -1):
                 if rng.random() < 0.7:
@@ -435,12 +436,14 @@ def random_scene(rng: np.random.Generator) -> Scene:
                     if c is not None:
                         crossings.append(c)
     elif rng.random() < 0.45:
-        c = _mid_crossing(rng, main)
+        c = _mid_crossing(rng, roads[0])
         if c is not None:
             crossings.append(c)
-    crossing_dirs = [d for _, d in crossings]
-    crossings = [p for p, _ in crossings]
+    return [p for p, _ in crossings], [d for _, d in crossings]
 
+
+def _dividers_and_paint(rng, roads: list[Road], zone, crossings: list, islands: list) -> tuple[list, list]:
+    """GT dividers (kind, line) and painted stripes (line, stripe), both cut at the junction, crossings, islands."""
     cut = zone
     if crossings:
         cc = unary_union(crossings).buffer(float(rng.uniform(0.3, 1.5)))
@@ -465,14 +468,47 @@ def random_scene(rng: np.random.Generator) -> Scene:
                     if cut is not None:
                         line = line.difference(cut)
                     paint.append((line, s))
+    return dividers, paint
 
+
+def _boxes_and_style(rng, roads: list[Road], area) -> tuple[list, list, dict]:
+    """Parked vehicles, roadside buildings and the look of the roadside; returns (vehicles, buildings, style)."""
     vehicles = _place_vehicles(rng, roads, area, int(rng.integers(0, 10)))
     sidewalk = float(rng.uniform(1.5, 5.0))
     surround = str(rng.choice(["sidewalk", "sidewalk", "grass", "dirt"]))
-    buildings = _place_buildings(rng, main, area, sidewalk) if surround == "sidewalk" and rng.random() < 0.5 else []
+    buildings = _place_buildings(rng, roads[0], area, sidewalk) if surround == "sidewalk" and rng.random() < 0.5 else []
     style = {"sidewalk_width": sidewalk, "surround": surround, "curb": surround == "sidewalk"}
+    return vehicles, buildings, style
+
+
+def random_scene(rng: np.random.Generator) -> Scene:
+    """Draw one scene around the ego (ego frame), stage by stage (each stage draws from `rng` in turn)."""
+    main = _main_road(rng)
+    roads = [main]
+    junction = rng.random() < 0.45
+    meta = {
+        "traffic": "right" if main.traffic_right else "left",
+        "junction": junction,
+        "lanes": [len(main.right_widths), len(main.left_widths)],
+        "median": main.median,
+    }
+    if junction:
+        cross, meta["tee"] = _cross_road(rng, main)
+        roads.append(cross)
+    for r in roads:
+        _random_marking_layout(rng, r)
+        _oneway_center_marking(rng, r)
+    area, islands, zone = _road_area(rng, roads, junction, meta)
+    crossings, crossing_dirs = _random_crossings(rng, roads, zone)
+    dividers, paint = _dividers_and_paint(rng, roads, zone, crossings, islands)
+    vehicles, buildings, style = _boxes_and_style(rng, roads, area)
     meta.update(
-        {"vehicles": len(vehicles), "buildings": len(buildings), "crossings": len(crossings), "surround": surround}
+        {
+            "vehicles": len(vehicles),
+            "buildings": len(buildings),
+            "crossings": len(crossings),
+            "surround": style["surround"],
+        }
     )
     style["crossing_style"] = str(rng.choice(["zebra", "zebra", "zebra", "ladder"]))
     return Scene(roads, area, islands, dividers, paint, crossings, crossing_dirs, vehicles + buildings, style, meta)
