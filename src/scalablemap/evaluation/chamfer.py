@@ -479,6 +479,20 @@ def _summarise(per_class: dict, thresholds: Sequence[float]) -> tuple[float, dic
     return mAP, ap_out, missing
 
 
+def _band_results(n, G, P, bands, thresholds, ap_dtype) -> tuple[dict, dict]:
+    """The per-band mAP and AP: GT and predictions clipped to each (lo, hi) band of |x|, matched again."""
+    band_map, band_ap = {}, {}
+    for lo, hi in bands:
+        lo, hi = float(lo), float(hi)
+        if not 0 <= lo < hi:
+            raise ValueError(f"band ({lo}, {hi}) must satisfy 0 <= lo < hi")
+        pc = _evaluate_instances(n, G.clipped_to_band(lo, hi), P.clipped_to_band(lo, hi), thresholds, ap_dtype)
+        b_map, b_ap, _ = _summarise(pc, thresholds)
+        band_map[_band_key(lo, hi)] = b_map
+        band_ap[_band_key(lo, hi)] = {"mAP": b_map, "AP": b_ap, "num_gt": {k: v["num_gt"] for k, v in pc.items()}}
+    return band_map, band_ap
+
+
 def evaluate(
     gts: Mapping[str, Iterable[Any]],
     preds: Mapping[str, Iterable[Any]],
@@ -516,16 +530,7 @@ def evaluate(
     per_class = _evaluate_instances(n, G, P, thresholds, ap_dtype)
     mAP, ap_out, missing = _summarise(per_class, thresholds)
 
-    band_map, band_ap = {}, {}
-    for lo, hi in bands:
-        lo, hi = float(lo), float(hi)
-        if not 0 <= lo < hi:
-            raise ValueError(f"band ({lo}, {hi}) must satisfy 0 <= lo < hi")
-        pc = _evaluate_instances(n, G.clipped_to_band(lo, hi), P.clipped_to_band(lo, hi), thresholds, ap_dtype)
-        b_map, b_ap, _ = _summarise(pc, thresholds)
-        band_map[_band_key(lo, hi)] = b_map
-        band_ap[_band_key(lo, hi)] = {"mAP": b_map, "AP": b_ap, "num_gt": {k: v["num_gt"] for k, v in pc.items()}}
-
+    band_map, band_ap = _band_results(n, G, P, bands, thresholds, ap_dtype)
     return {
         "mAP": mAP,
         "AP": ap_out,
