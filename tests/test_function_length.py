@@ -3,8 +3,8 @@
 Counted for every function and method in src/, model/, service/ and client/ (nested functions and argparse
 builders included; a nested function counts inside its parent too, so splitting means making stages, not
 nesting them). `EXEMPT` lists the exceptions, each with its reason; an exemption that is no longer needed fails
-the test (those marked "being split by its owner this round" are pruned by hand once their owners land), so
-the list only shrinks.
+the test, and so does a reason that is a placeholder ("being split this round") rather than a reason, so the list
+only shrinks.
 """
 
 from __future__ import annotations
@@ -16,21 +16,11 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("src", "model", "service", "client")
 MAX_LINES = 60
 
-_OWNER = "being split by its owner this round"
-# (path relative to the repository root, qualified name) -> reason
-EXEMPT: dict[tuple[str, str], str] = {
-    ("client/label.py", "label_manifest"): _OWNER,
-    ("client/label.py", "add_arguments"): _OWNER,
-    ("service/parsing.py", "read_multipart"): _OWNER,
-    ("service/parsing.py", "decode_image"): _OWNER,
-    ("src/scalablemap/fleet/engine.py", "label_manifest_ray"): _OWNER,
-    ("src/scalablemap/fleet/engine.py", "_run"): _OWNER,
-    ("src/scalablemap/fleet/engine.py", "_run.run_window"): _OWNER,
-    ("src/scalablemap/fleet/cli.py", "main"): _OWNER,
-    ("src/scalablemap/data/synth.py", "random_scene"): _OWNER,
-    ("src/scalablemap/evaluation/chamfer.py", "evaluate"): _OWNER,
-    ("src/scalablemap/data/town_cli.py", "generate_town"): _OWNER,
-}
+# (path relative to the repository root, qualified name) -> why it stays long. Empty: every function fits.
+EXEMPT: dict[tuple[str, str], str] = {}
+
+# A reason must say why the function stays long, not that someone is still working on it.
+PLACEHOLDERS = ("being split", "by its owner", "this round", "todo", "tbd", "for now", "later")
 
 
 def functions(path: Path):
@@ -68,14 +58,47 @@ def test_every_function_fits_on_a_screen():
     )
 
 
+def exemption_problems(exempt: dict[tuple[str, str], str], found: dict[tuple[str, str], int]) -> list[str]:
+    """What is wrong with each exemption: no reason, a placeholder for a reason, or no longer needed."""
+    problems = []
+    for key, reason in exempt.items():
+        stale = [p for p in PLACEHOLDERS if p in reason.lower()]
+        if not reason.strip():
+            problems.append(f"{key}: an exemption needs its reason")
+        elif stale:
+            problems.append(f"{key}: {reason!r} is a placeholder ({stale[0]!r}), not a reason; split it or say why")
+        if key not in found:
+            problems.append(f"{key}: no such function any more; drop the exemption")
+        elif found[key] <= MAX_LINES:
+            problems.append(f"{key}: now {found[key]} lines; drop the exemption")
+    return problems
+
+
 def test_every_exemption_is_still_needed_and_says_why():
-    found = lengths()
-    for key, reason in EXEMPT.items():
-        assert reason.strip(), f"{key}: an exemption needs its reason"
-        if reason == _OWNER:  # work in progress in another file: the lead prunes these once the owners land
-            continue
-        assert key in found, f"{key}: no such function any more; drop the exemption"
-        assert found[key] > MAX_LINES, f"{key}: now {found[key]} lines; drop the exemption"
+    problems = exemption_problems(EXEMPT, lengths())
+    assert not problems, "\n".join(problems)
+
+
+def test_stale_exemptions_are_reported():
+    found = {("a.py", "long"): MAX_LINES + 1, ("a.py", "short"): MAX_LINES}
+    assert exemption_problems({("a.py", "long"): "a generated table that reads best whole"}, found) == []
+    problems = exemption_problems(
+        {
+            ("a.py", "long"): "being split by its owner this round",
+            ("a.py", "short"): "a generated table",
+            ("a.py", "gone"): "a generated table",
+            ("b.py", "long"): " ",
+        },
+        {**found, ("b.py", "long"): MAX_LINES + 5},
+    )
+    assert [p.split(":")[0] for p in problems] == [
+        "('a.py', 'long')",
+        "('a.py', 'short')",
+        "('a.py', 'gone')",
+        "('b.py', 'long')",
+    ]
+    assert "placeholder" in problems[0] and "now 60 lines" in problems[1] and "no such function" in problems[2]
+    assert "needs its reason" in problems[3]
 
 
 def test_the_count_covers_nested_functions_and_methods(tmp_path):
