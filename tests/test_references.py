@@ -3,7 +3,9 @@
 - Prose (every Markdown file; the comments and docstrings of every Python file) names only files that exist in
   the repository. A path resolves against the repository root, against the citing file's folder, or through the
   package-dir mapping of pyproject.toml (`scalablemap/model/...` is `model/...`); a bare file name resolves to any
-  file of that name in the repository. Paths that leave the repository never resolve. URLs are not paths.
+  file of that name in the repository. Paths that leave the repository never resolve. URLs are not paths. A path
+  that a command in the same file writes (the value of `--json`, `--out`, `--save-predictions`) is that command's
+  output, not a repository file, wherever the file names it.
 - No prose cites the numbered list of oddities or the section signs of notes that live outside the repository; known
   behaviours of the official implementation are cited by their docs/official-differences.md id (OD-nn).
 - Every OD id cited anywhere is defined in docs/official-differences.md, the summary table lists exactly the
@@ -33,13 +35,13 @@ SKIP_DIRS = {"build", "dist", "__pycache__", "node_modules"}
 ALLOWED_NAMES = {
     "dataset.json": "written into a dataset folder by `scalablemap synth` / `convert-nuscenes` (docs/dataset-format.md)",
     "calib.json": "the caller's own calibration file in request examples",
-    "metrics.json": "the output file of `scalablemap eval --json` in usage lines",
     "openapi.json": "the service's route GET /openapi.json, not a file",
 }
 
 # Backticked `scalablemap.*` names in prose that are not modules or attributes, each with the reason.
 ALLOWED_DOTTED = {
     "scalablemap.access": "the access logger's name (docs/service.md, Logs)",
+    "scalablemap.x._y": "tests/test_private_imports.py's made-up example of a reach-in spelled out in full",
 }
 
 # Names of notes that never shipped with the project; citing them points a reader at nothing.
@@ -47,6 +49,9 @@ EXTERNAL_NOTES = ("official-scalablemap", "eval-protocol", "nuscenes-rig", "serv
 
 PATH_RE = re.compile(r"(?<![\w./-])((?:\.{1,2}/|/)?(?:[\w.-]+/)*[\w.-]*\w\.(?:md|py|json|yaml|yml|sh))(?![\w/-])")
 QUIRK_RE = re.compile(r"(?i:\bquirks?\b)|\bQ\d{1,2}\b")
+# A documented command's output option and the path it writes: that path is made by running the command, so
+# neither it nor another mention of it in the same file names a repository file.
+OUTPUT_RE = re.compile(r"--(?:json|out|save-predictions)[ =]([^\s\]`'\";,)]+)")
 OD_RE = re.compile(r"\bOD-(\d+)\b")
 OD_HEADING_RE = re.compile(r"^### (OD-\d+): ", re.MULTILINE)
 OD_TABLE_RE = re.compile(r"^\| (OD-\d+) \|", re.MULTILINE)
@@ -125,10 +130,17 @@ def path_exists(name: str, citing_file: Path) -> bool:
 
 
 def missing_paths(path: Path, text: str | None = None) -> list[str]:
-    """'file:line: name' for every path-like name in the file's prose that does not resolve."""
+    """'file:line: name' for every path-like name in the file's prose that does not resolve.
+
+    A path that the file's commands write (the value of `--json`, `--out` or `--save-predictions`) is not looked up.
+    """
     bad = []
-    for line, chunk in prose_chunks(path, text):
+    chunks = prose_chunks(path, text)
+    outputs = {m.group(1) for _, chunk in chunks for m in OUTPUT_RE.finditer(chunk)}
+    for line, chunk in chunks:
         for m in PATH_RE.finditer(chunk):
+            if m.group(1) in outputs:
+                continue  # written by a command the file documents
             start = chunk.rfind(" ", 0, m.start()) + 1
             word = chunk[start : m.end()]
             if "://" in word or word.lstrip("(<[`'\"").startswith("www."):
@@ -170,11 +182,14 @@ def test_checker_flags_missing_and_outside_paths_and_passes_real_ones(tmp_path):
             "scalablemap/model/inference.py and scalablemap/assets/nuscenes_rig.json",  # package-dir mapping
             "see https://example.org/a/missing.md and (https://example.org/x.py)",  # URLs
             "a dataset folder holds DIR/dataset.json",  # allow-listed generated file
+            "scalablemap eval --data demo --json demo-scores.json; demo-scores.json holds the mAP",  # an output
+            "scalablemap map diff --out=made/changes.json [--json made/score.json]",  # outputs, both spellings
+            "but run/scores.json is read by nothing that writes it",
             "not here: docs/nowhere.md, ../shared/reference/notes.md, /etc/hostname.sh",
         ]
     )
     bad = [b.rsplit(": ", 1)[1] for b in missing_paths(here, text)]
-    assert bad == ["docs/nowhere.md", "../shared/reference/notes.md", "/etc/hostname.sh"]
+    assert bad == ["run/scores.json", "docs/nowhere.md", "../shared/reference/notes.md", "/etc/hostname.sh"]
 
 
 def test_checker_rejects_a_path_that_exists_outside_the_repository(tmp_path):
