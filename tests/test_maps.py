@@ -355,3 +355,17 @@ def test_ray_build_equals_local(world, tmp_path):
         assert fa["properties"] == fb["properties"]
         pa, pb = fa["map_geometry"]["coordinates"], fb["map_geometry"]["coordinates"]
         assert np.abs(np.asarray(pa, dtype=float) - np.asarray(pb, dtype=float)).max() <= 0.01
+
+
+def test_more_frames_of_one_area_give_the_same_map_and_bench_reports_memory(tmp_path):
+    from types import SimpleNamespace
+
+    from scalablemap.bench.map_bench import run
+
+    args = SimpleNamespace(streets=1, length=160.0, scales=[1, 2], ray=False, workdir=str(tmp_path), json=None)
+    out = run(args, log=lambda *_: None)
+    assert out["frames_ratio"] == 2.0
+    assert all(r["peak_rss_mb"] > 20 and r["frames_per_s"] > 0 for r in out["results"])
+    one, two = (json.loads((tmp_path / f"map-x{k}-local.geojson").read_text())["features"] for k in (1, 2))
+    cats = [sorted(f["properties"]["category"] for f in m) for m in (one, two)]
+    assert cats[0] == cats[1] and "ped_crossing" in cats[0]  # twice the drives over one street: the same map

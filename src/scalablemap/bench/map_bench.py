@@ -84,12 +84,13 @@ def _timed_build(labels: Path, out: Path, engine: str) -> dict:
     ]
     t = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(p.pid, 0)
+    _, status, usage = os.wait4(p.pid, 0)  # this child's own peak memory (getrusage would mix children)
+    p.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t
     err = p.stderr.read().decode(errors="replace")
     p.stdout.close()
     p.stderr.close()
-    if os.waitstatus_to_exitcode(status) != 0:
+    if p.returncode != 0:
         raise RuntimeError(f"map build failed: {err[-2000:]}")
     return {"seconds": round(wall, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024.0, 1)}
 
