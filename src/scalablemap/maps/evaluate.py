@@ -28,8 +28,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from scalablemap.evaluation.chamfer import evaluate
-from scalablemap.formats.manifest import ManifestError, read_manifest
-from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Frame, MapInputError, pose_to_2d
+from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Frame, MapInputError, manifest_samples, pose_to_2d
 from scalablemap.maps.mapfile import MapFeature, read_map, read_town, same_origin
 from scalablemap.shapes import clip_lines, clip_polygon
 
@@ -57,22 +56,15 @@ def window_frames(manifest: Path, truth_poses: Path | None) -> tuple[list[Frame]
     if truth_poses is not None and not tp_path.exists():
         raise MapInputError("--truth-poses", f"{tp_path} does not exist")
     frames, gts = [], {}
-    try:
-        for line_no, s in read_manifest(manifest):
-            pose = poses.get(s.sample_id) or (s.ego_pose.model_dump() if s.ego_pose is not None else None)
-            if pose is None:
-                raise MapInputError(f"{manifest} line {line_no}", "a frame without ego_pose cannot be placed")
-            if s.vectors is None:
-                raise MapInputError(f"{manifest} line {line_no}", "no ground truth (vectors) to score against")
-            t, yaw = pose_to_2d(pose, f"{manifest} line {line_no}")
-            frames.append(Frame(s.sample_id, getattr(s, "drive_id", None) or "drive", None, t, yaw))
-            gts[s.sample_id] = [v.model_dump() for v in s.vectors]
-    except ManifestError as e:
-        raise MapInputError(e.path, str(e).split(": ", 1)[-1]) from None
-    except OSError as e:
-        raise MapInputError(manifest, f"cannot read the manifest: {e.strerror or e}") from None
-    if not frames:
-        raise MapInputError(manifest, "the manifest has no frames")
+    for line_no, s in manifest_samples(manifest):
+        pose = poses.get(s.sample_id) or (s.ego_pose.model_dump() if s.ego_pose is not None else None)
+        if pose is None:
+            raise MapInputError(f"{manifest} line {line_no}", "a frame without ego_pose cannot be placed")
+        if s.vectors is None:
+            raise MapInputError(f"{manifest} line {line_no}", "no ground truth (vectors) to score against")
+        t, yaw = pose_to_2d(pose, f"{manifest} line {line_no}")
+        frames.append(Frame(s.sample_id, s.drive_id or "drive", None, t, yaw))
+        gts[s.sample_id] = [v.model_dump() for v in s.vectors]
     return frames, gts
 
 

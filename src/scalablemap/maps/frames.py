@@ -98,21 +98,25 @@ class ManifestInfo:
     line_no: int
 
 
-def read_manifest_info(path: Path | str) -> dict[str, ManifestInfo]:
-    """sample_id -> drive, timestamp and pose of every manifest line (ManifestError becomes MapInputError)."""
-    out: dict[str, ManifestInfo] = {}
+def manifest_samples(path: Path | str) -> list[tuple[int, object]]:
+    """(line number, ManifestSample) of every line; a bad, unreadable or empty manifest is a MapInputError."""
     try:
-        for line_no, s in read_manifest(path):
-            pose = s.ego_pose.model_dump() if s.ego_pose is not None else None
-            drive = getattr(s, "drive_id", None)
-            ts = getattr(s, "timestamp", None)
-            out[s.sample_id] = ManifestInfo(s.sample_id, drive, ts, pose, line_no)
+        out = list(read_manifest(path))
     except ManifestError as e:
         raise MapInputError(e.path, str(e).split(": ", 1)[-1]) from None
     except OSError as e:
         raise MapInputError(path, f"cannot read the manifest: {e.strerror or e}") from None
     if not out:
         raise MapInputError(path, "the manifest has no samples")
+    return out
+
+
+def read_manifest_info(path: Path | str) -> dict[str, ManifestInfo]:
+    """sample_id -> drive, timestamp and pose of every manifest line."""
+    out: dict[str, ManifestInfo] = {}
+    for line_no, s in manifest_samples(path):
+        pose = s.ego_pose.model_dump() if s.ego_pose is not None else None
+        out[s.sample_id] = ManifestInfo(s.sample_id, s.drive_id, s.timestamp, pose, line_no)
     return out
 
 
