@@ -70,6 +70,9 @@ def _add_diff(sub) -> None:
     p.add_argument("--prior", type=Path, required=True)
     p.add_argument("--map", type=Path, required=True)
     p.add_argument("--manifest", type=Path, help="the new drives (the area seen; default: the map's coverage)")
+    p.add_argument(
+        "--labels", type=Path, nargs="+", help="the new frames' labels, the evidence (default: those the map records)"
+    )
     p.add_argument("--out", type=Path, required=True, help="the changes to write (.geojson)")
     p.add_argument("--moved-threshold", type=_positive, default=1.0, help="metres beyond which a match is moved")
     p.add_argument("--truth-changes", type=Path, help="known changes (changes.geojson) to score against")

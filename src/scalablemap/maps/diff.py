@@ -40,6 +40,11 @@ SEARCH_M = 8.0
 EDGE_M = 2.0
 MIN_VIEWS = 2
 MIN_CHANGE_M = 6.0  # shorter line changes are not reported (map noise, not edits)
+EVIDENCE_VIEWS = 4  # with labels: a place is judged by them when at least this many frames had it in view
+SEEN_SUPPORT = 0.6  # ... it is there when seen at least this share of the category's typical support
+GONE_SUPPORT = 0.4  # ... and gone when seen at most this share of it
+ADDED_M = 2.0  # metres: a new line this far from every prior line of its class is added (closer: map error)
+CROSSING_MOVE_M = 5.0  # a crossing gone with a new one this close (and no other) has moved
 LINE_CATS = ("divider", "boundary")
 
 
@@ -109,6 +114,33 @@ class SeenArea:
 
     area: object
     windows: list | None = None  # the frames' window polygons (with a manifest)
+    evidence: object | None = None  # scalablemap.maps.evidence.Evidence of the new frames, when their labels exist
+
+    typical: dict = field(default_factory=dict)  # category -> median support of the prior's judged places
+
+    def support(self, points: np.ndarray, category: str) -> float | None:
+        """Observed / in view of the new frames at `points`, relative to what is typical for the category (the
+        model sees some classes more often than others); None without labels or when too few frames looked."""
+        if self.evidence is None:
+            return None
+        o, v = self.evidence.support(points, category)
+        if v < EVIDENCE_VIEWS:
+            return None
+        return (o / v) / max(self.typical.get(category, 1.0), 0.05)
+
+    def calibrate(self, prior: list[MapFeature]) -> None:
+        """The typical support of each category over the prior's places that the new frames looked at."""
+        for cat in ("divider", "boundary", "ped_crossing"):
+            vals = []
+            for f in prior:
+                if f.category != cat:
+                    continue
+                for p in [f.points] if cat == "ped_crossing" else split_line(f.points):
+                    o, v = self.evidence.support(p, cat)
+                    if v >= EVIDENCE_VIEWS:
+                        vals.append(o / v)
+            if vals:
+                self.typical[cat] = float(np.median(vals))
 
     def judged(self, points: np.ndarray) -> bool:
         inner = self.area.buffer(-EDGE_M)
@@ -153,7 +185,7 @@ def classify_lines(prior: list[MapFeature], new: list[MapFeature], cat: str, thr
     for p in new_pieces:
         near = [pgeoms[j] for j in _near(ptree, pgeoms, pidx, p.points, SEARCH_M)]
         p.distance = _mean_dist(p.points, near)
-        p.verdict = "unchanged" if p.distance <= thr else "added"
+        p.verdict = "unchanged" if p.distance <= max(thr, ADDED_M) else "added"
     loose = [p for p in new_pieces if p.verdict == "added"]
     loose_geoms = [LineString(p.points) for p in loose]
     ltree = shapely.STRtree(loose_geoms) if loose_geoms else None
@@ -167,10 +199,11 @@ def classify_lines(prior: list[MapFeature], new: list[MapFeature], cat: str, thr
                 continue
             near = [ngeoms[j] for j in _near(ntree, ngeoms, nidx, pts, SEARCH_M)]
             pc.distance = _mean_dist(pts, near)
-            if pc.distance <= thr:
-                continue
+            support = seen.support(pts, cat)
+            if pc.distance <= thr or (support is not None and support > GONE_SUPPORT):
+                continue  # the map has it, or the frames still see it there
             cands = [] if ltree is None else _near(ltree, loose_geoms, None, pts, SEARCH_M)
-            cands = [c for c in cands if _parallel(pts, loose_geoms[c])]
+            cands = [c for c in cands if _parallel(pts, loose_geoms[c]) and _supported(seen, loose[c].points, cat)]
             if cands:
                 best = min(cands, key=lambda c: shapely.distance(shapely.points(pts), loose_geoms[c]).mean())
                 pc.verdict, pc.partner = "moved", best
@@ -178,7 +211,16 @@ def classify_lines(prior: list[MapFeature], new: list[MapFeature], cat: str, thr
                 loose[best].verdict = "moved_to"
             else:
                 pc.verdict = "removed"
+    for p in loose:
+        if p.verdict == "added" and not _supported(seen, p.points, cat):
+            p.verdict = "unsupported"
     return prior_pieces, new_pieces
+
+
+def _supported(seen: SeenArea, points: np.ndarray, cat: str) -> bool:
+    """True when the new frames saw `cat` there often enough (always, without labels: the map is the evidence)."""
+    s = seen.support(points, cat)
+    return s is None or s >= SEEN_SUPPORT
 
 
 def _runs(pieces: list[Piece], verdict: str) -> list[list[Piece]]:
@@ -271,7 +313,10 @@ def crossing_changes(prior, new, thr, seen: SeenArea) -> list[Change]:
         if j >= 0 and d[j] <= max(thr, 2.0):
             used.add(j)
             continue
-        if j >= 0 and d[j] <= SEARCH_M and j not in used:
+        support = seen.support(f.points, "ped_crossing")
+        if support is not None and support > GONE_SUPPORT:
+            continue  # the frames still see it there
+        if j >= 0 and d[j] <= CROSSING_MOVE_M and j not in used:
             used.add(j)
             props = {
                 "element_id": f.element_id,
@@ -287,7 +332,7 @@ def crossing_changes(prior, new, thr, seen: SeenArea) -> list[Change]:
         if j in used:
             continue
         d = [float(np.linalg.norm(_centre(f) - _centre(g))) for f in pc]
-        if not d or min(d) > max(thr, 2.0):
+        if (not d or min(d) > max(thr, 2.0)) and _supported(seen, g.points, "ped_crossing"):
             out.append(
                 Change("added", "ped_crossing", g.points, True, {"element_id": g.element_id, "evidence": _evidence(g)})
             )
@@ -360,12 +405,35 @@ def changes_document(changes: list[Change], origin: dict, meta: dict) -> MapDocu
     return MapDocument(CHANGES_PROFILE, origin, feats, {"diff": meta})
 
 
+def new_frames(doc: MapDocument, labels, manifest):
+    """The frames the new map was built from (its recorded label folders, or `labels`), aligned as the build
+    aligned them; None when those labels are not there (the diff then judges by the map alone)."""
+    from scalablemap.maps.align import align_drives
+    from scalablemap.maps.frames import load_frames
+
+    meta = doc.members.get("map") or {}
+    dirs = labels or [Path(d) for d in meta.get("labels") or []]
+    if not dirs or not all(Path(d).is_dir() for d in dirs):
+        return None
+    man = manifest or (Path(meta["manifest"]) if meta.get("manifest") and Path(meta["manifest"]).is_file() else None)
+    frames = load_frames(dirs, man)
+    if (meta.get("options") or {}).get("align", True):
+        frames, _ = align_drives(frames)
+    return frames
+
+
 def diff_main(args) -> int:
+    from scalablemap.maps.evidence import Evidence
+
     prior, new = read_map(args.prior), read_map(args.map)
     if args.manifest is not None:
         seen = seen_from_manifest(args.manifest)
     else:
         seen = seen_from_map(new)
+    frames = new_frames(new, args.labels, args.manifest)
+    if frames is not None:
+        seen.evidence = Evidence(frames)
+        seen.calibrate(prior.features)
     changes = diff_maps(prior, new, seen, args.moved_threshold)
     meta = {
         "prior": str(args.prior),
