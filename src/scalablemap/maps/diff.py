@@ -55,7 +55,7 @@ class Piece:
     points: np.ndarray
     verdict: str = "unchanged"
     distance: float = 0.0
-    partner: int | None = None
+    partner: Piece | None = None  # a moved prior piece: the new piece where it went
 
 
 @dataclass
@@ -206,7 +206,7 @@ def classify_lines(prior: list[MapFeature], new: list[MapFeature], cat: str, thr
             cands = [c for c in cands if _parallel(pts, loose_geoms[c]) and _supported(seen, loose[c].points, cat)]
             if cands:
                 best = min(cands, key=lambda c: shapely.distance(shapely.points(pts), loose_geoms[c]).mean())
-                pc.verdict, pc.partner = "moved", best
+                pc.verdict, pc.partner = "moved", loose[best]
                 pc.distance = float(shapely.distance(shapely.points(pts), loose_geoms[best]).mean())
                 loose[best].verdict = "moved_to"
             else:
@@ -264,14 +264,13 @@ def line_changes(prior, new, cat, thr, seen: SeenArea) -> list[Change]:
             f = prior[run[0].element]
             ev = {"observations": 0, "in_view": seen.views(pts), "support": 0.0}
             out.append(Change("removed", cat, pts, False, {"element_id": f.element_id, "evidence": ev}))
-    loose = [p for p in new_pieces if p.verdict in ("added", "moved_to")]
     for run in _runs(prior_pieces, "moved"):
         pts = _run_points(run)
         if _length(pts) < MIN_CHANGE_M:
             continue
-        target = np.concatenate([loose[p.partner].points for p in run if p.partner is not None])
+        target = np.concatenate([p.partner.points for p in run if p.partner is not None])
         f = prior[run[0].element]
-        partner_el = new[loose[run[0].partner].element]
+        partner_el = new[run[0].partner.element]
         props = {
             "element_id": f.element_id,
             "distance_m": round(float(np.mean([p.distance for p in run])), 3),
