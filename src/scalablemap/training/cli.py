@@ -202,6 +202,10 @@ def _check_device(device: str) -> None:
 
 
 def main(args) -> int:
+    from scalablemap._extras import require
+
+    # the training dependencies first: without them no path or value matters (the dispatcher names the extra)
+    require("torch", "scipy", "matplotlib", extra="model", what="scalablemap train")
     out_existed = Path(args.out).exists()
     try:
         cfg = resolve_config(args)
