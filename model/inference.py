@@ -42,6 +42,17 @@ BATCH_MODES = ("auto", "batched", "sequential")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
+def device_problem(device: str) -> str | None:
+    """Why `--device DEVICE` cannot run on this machine, as a sentence naming the option, or None."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        return f"--device {device!r} is not a torch device (cpu, cuda, cuda:N)"
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        return f"--device {device}: this machine has no CUDA device (use --device cpu)"
+    return None
+
+
 def resolve_device(device: str = "auto") -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -211,14 +211,11 @@ def add_arguments(parser) -> None:
 
 
 def _check_device(device: str) -> None:
-    import torch
+    from scalablemap.model.inference import device_problem
 
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        raise EvalError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:N)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise EvalError(f"--device {device}: this machine has no CUDA device (use --device cpu)")
+    problem = device_problem(device)
+    if problem:
+        raise EvalError(problem)
 
 
 def _check_args(args) -> Path:

@@ -191,14 +191,11 @@ def check_args(args) -> None:
 
 
 def _check_device(device: str) -> None:
-    import torch
+    from scalablemap.model.inference import device_problem
 
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        raise TrainUsageError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:N)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise TrainUsageError(f"--device {device}: this machine has no CUDA device (use --device cpu)")
+    problem = device_problem(device)
+    if problem:
+        raise TrainUsageError(problem)
 
 
 def main(args) -> int:
