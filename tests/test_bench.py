@@ -345,6 +345,34 @@ def test_http_overhead_uses_the_backends_own_forward(monkeypatch):
     assert h["overhead_ratio"] == 1.2 and h["http_minus_forward_ms"] == pytest.approx(10.0)
 
 
+def test_bench_serve_cli_runs_servers_and_baseline_on_one_backend(monkeypatch, tmp_path):
+    """`bench serve --backend openvino --uploads light`: the servers get --backend, the bare forward is that
+    backend's (not torch eager), every request is a light upload; the default stays torch with full uploads."""
+    import argparse
+
+    from scalablemap.bench import backend_bench, serve_bench
+    from scalablemap.bench.cli import add_arguments, main
+
+    calls = []
+    fake = {"preset": "nano", "overhead_ratio": 1.1, "batching_gain": 1.0, "forward_share": {}}
+    monkeypatch.setattr(serve_bench, "bench_serve", lambda *a, **kw: calls.append(kw) or dict(fake))
+    monkeypatch.setattr(backend_bench, "export_for_engines", lambda preset, ckpt, work: work / f"{preset}.onnx")
+    built = []
+    monkeypatch.setattr(backend_bench, "build_timer", lambda name, *a: built.append((name, a)) or f"timer-{name}")
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    out = tmp_path / "o.json"
+    argv = ["serve", "--backend", "openvino", "--uploads", "light", "--workdir", str(tmp_path), "--json", str(out)]
+    assert main(p.parse_args(argv)) == 0
+    kw = calls[-1]
+    assert kw["timer"] == "timer-openvino" and kw["light"] is True
+    assert kw["extra_server_args"][:2] == ("--backend", "openvino")
+    assert built[0][0] == "openvino" and built[0][1][2] == tmp_path / "nano.onnx"
+    assert json.loads(out.read_text())["backend"] == "openvino"
+    assert main(p.parse_args(["serve"])) == 0
+    assert calls[-1]["timer"] is None and calls[-1]["light"] is False and calls[-1]["extra_server_args"] == ()
+
+
 def test_bench_model_backend_usage_errors(capsys):
     import argparse
 

@@ -60,6 +60,19 @@ def _add_serve_parser(sub) -> None:
     s.add_argument("--device", default="cpu", help="device for the server and the model-forward baseline")
     s.add_argument("--server-arg", action="append", default=[], help="extra argument passed to `scalablemap serve`")
     s.add_argument(
+        "--uploads",
+        choices=["full", "light"],
+        default="full",
+        help="what every request sends: six 1600x900 JPEGs (full, default) or light uploads at the model's input "
+        "size (JPEG 95)",
+    )
+    s.add_argument(
+        "--backend",
+        choices=["torch", "onnxruntime", "openvino"],
+        default="torch",
+        help="the servers' --backend and the bare forward's, so forward_share compares like with like",
+    )
+    s.add_argument(
         "--light",
         action="store_true",
         help="light uploads (client-side downscale) against full-resolution ones: bytes, decode time, agreement, "
@@ -204,9 +217,31 @@ def _run_light(args, log) -> dict:
     return out
 
 
+def _serve_timer(args, log):
+    """The bare forward of `bench serve --backend` (None: torch eager, bench_serve's own ForwardTimer), and the
+    server arguments that run the same backend."""
+    if args.backend == "torch":
+        return None, ()
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from scalablemap.bench.backend_bench import build_timer, export_for_engines
+
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="smbench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    preset = args.preset or "nano"
+    log(f"exporting {preset} to ONNX for the {args.backend} forward baseline...")
+    onnx = export_for_engines(preset, args.checkpoint, work)
+    timer = build_timer(args.backend, preset, args.checkpoint, onnx, torch.get_num_threads())
+    return timer, ("--backend", args.backend)
+
+
 def _run_serve(args, log) -> dict:
     from scalablemap.bench.serve_bench import bench_serve
 
+    timer, backend_args = _serve_timer(args, log)
     out = bench_serve(
         args.preset,
         args.checkpoint,
@@ -220,9 +255,12 @@ def _run_serve(args, log) -> dict:
         rounds=args.rounds,
         workdir=args.workdir,
         device=args.device,
-        extra_server_args=tuple(args.server_arg),
+        extra_server_args=backend_args + tuple(args.server_arg),
+        timer=timer,
+        light=args.uploads == "light",
         log=log,
     )
+    out["backend"] = args.backend
     print(json.dumps({k: out[k] for k in ("preset", "overhead_ratio", "batching_gain", "forward_share")}, indent=2))
     return out
 
