@@ -23,13 +23,14 @@ import signal
 import subprocess
 import sys
 import tarfile
-import time
 import zipfile
 from pathlib import Path
 
 import httpx
 import pytest
 from synth_util import make_synth
+
+from scalablemap.service.testing import free_port, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
@@ -164,31 +165,6 @@ def import_probe(venv: Venv, modules: list[str], cwd: Path, editable: bool = Fal
     return files
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_ready(url: str, proc: subprocess.Popen, timeout: float = 300) -> None:
-    deadline = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"server exited with {proc.returncode} before /readyz turned 200")
-        try:
-            r = httpx.get(f"{url}/readyz", timeout=2)
-            last = r.status_code
-            if r.status_code == 200:
-                return
-        except httpx.HTTPError as e:
-            last = repr(e)
-        time.sleep(0.5)
-    raise AssertionError(f"/readyz not 200 within {timeout} s (last: {last})")
-
-
 # ---------------------------------------------------------------- serve (the README's first command)
 
 
@@ -216,11 +192,11 @@ def server(serve_env, tmp_path_factory):
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_ready(url, proc)
-    except AssertionError:
+        wait_ready(url, proc, timeout=300, log_path=Path(log.name))  # an early exit says the end of the log
+    except TimeoutError:
         proc.kill()
         log.seek(0)
-        raise AssertionError(log.read()[-4000:]) from None
+        raise AssertionError(f"/readyz not 200 within 300 s: {log.read()[-4000:]}") from None
     yield url
     proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=60)

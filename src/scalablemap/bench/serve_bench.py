@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,12 +38,6 @@ import numpy as np
 
 from scalablemap.bench.stats import machine_info
 from scalablemap.geometry import CAMERA_ORDER
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def make_sample(out_dir: Path, seed: int = 0) -> Path:
@@ -75,6 +68,8 @@ class Server:
     """A `scalablemap serve` subprocess on a free loopback port."""
 
     def __init__(self, args: list[str], env: dict | None = None, log_path: Path | None = None):
+        from scalablemap.service.testing import free_port
+
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log_path = log_path
