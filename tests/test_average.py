@@ -51,7 +51,8 @@ def test_every_float_tensor_is_on_the_line_and_the_card_says_how(tmp_path):
         torch.testing.assert_close(v, want, rtol=0, atol=1e-6, msg=k)
     assert meta["average_alpha"] == "0.25"
     card = mc.read_card(out)
-    assert "0.25 x this run's result + 0.75 x its start" in card["training"]["runs"][-1]["note"]
+    note = card["training"]["runs"][-1]["note"]  # names the start actually averaged with, by file and sha256
+    assert "0.25 x this run's result + 0.75 x start.safetensors (sha256 " in note
     assert card["heldout"] == [] and len(card["training"]["runs"]) == 2  # old results measured other weights
 
 

@@ -22,6 +22,7 @@ import torch
 
 from scalablemap.model.card import read_card
 from scalablemap.model.checkpoint import CheckpointError, checkpoint_argument, load_checkpoint, save_checkpoint
+from scalablemap.training.card import init_label
 
 RECIPE_FIELDS = ("optim", "augment")  # how a checkpoint was trained, not what the network is
 
@@ -45,7 +46,7 @@ def average(tuned: str, start: str, alpha: float, out: str, dtype: torch.dtype =
     if card is not None:
         runs = card["training"]["runs"]
         runs[-1]["note"] = (
-            f"weights: {alpha:g} x this run's result + {1.0 - alpha:g} x its start "
+            f"weights: {alpha:g} x this run's result + {1.0 - alpha:g} x {init_label(start)} "
             "(a weight-space average, python -m scalablemap.training.average)"
         )
         card["heldout"] = []

@@ -28,7 +28,7 @@ class CardBase:
     settings: dict
 
 
-def _init_label(path: str | None) -> str | None:
+def init_label(path: str | None) -> str | None:
     """'<file name> (sha256 <first 16>)', with 'embedded' for the checkpoint inside the package."""
     if path is None:
         return None
@@ -74,7 +74,7 @@ def card_base(cfg, opts, sizes: list[int], batch_per_process: int, world: int, a
         "torch": torch.__version__,
         "machine": machine_description(opts.device),
     }
-    return CardBase(cfg.name, data, _init_card(opts.init), _init_label(opts.init), settings)
+    return CardBase(cfg.name, data, _init_card(opts.init), init_label(opts.init), settings)
 
 
 def run_card(base: CardBase, step: int, wall_time_s: float, ema: float | None = None) -> dict:
