@@ -24,13 +24,11 @@ from PIL import Image
 
 from scalablemap.service.errors import ProblemError
 from scalablemap.service.parsing import Limits, decode_image
-from scalablemap.service.testing import free_port, multipart_files, synthetic_request
+from scalablemap.service.testing import free_port, multipart_files, synthetic_request, wait_ready
 
 pytest.importorskip("torch")
 
 from test_service_e2e import _start, _stop
-
-from scalablemap.service.testing import wait_ready
 
 PROBLEM = "application/problem+json"
 STALL_S = 2.0

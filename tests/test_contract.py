@@ -16,13 +16,11 @@ import httpx
 import jsonschema
 import pytest
 
-from scalablemap.service.testing import free_port, multipart_files, synthetic_request
+from scalablemap.service.testing import free_port, multipart_files, synthetic_request, wait_ready
 
 pytest.importorskip("torch")
 
 from test_service_e2e import _start, _stop
-
-from scalablemap.service.testing import wait_ready
 
 MAX_EXAMPLES = 40
 SEED = 20261216

@@ -48,13 +48,11 @@ from PIL import Image
 
 from scalablemap.geometry import CAMERA_ORDER
 from scalablemap.service import v2_protocol as v2
-from scalablemap.service.testing import free_port, synthetic_request
+from scalablemap.service.testing import free_port, synthetic_request, wait_ready
 
 pytest.importorskip("torch")
 
 from test_service_e2e import _start, _stop
-
-from scalablemap.service.testing import wait_ready
 
 pytestmark = [
     pytest.mark.slow,

@@ -11,13 +11,11 @@ import time
 
 import pytest
 
-from scalablemap.service.testing import free_port
+from scalablemap.service.testing import free_port, wait_ready
 
 pytest.importorskip("torch")
 
 from test_service_e2e import _start, _stop
-
-from scalablemap.service.testing import wait_ready
 
 PROBLEM = "application/problem+json"
 TIMEOUT = 20.0  # every socket operation is bounded

@@ -28,13 +28,11 @@ import pytest
 from PIL import Image
 
 from scalablemap.geometry import CAMERA_ORDER, nuscenes_rig
-from scalablemap.service.testing import free_port
+from scalablemap.service.testing import free_port, wait_ready
 
 pytest.importorskip("torch")
 
 from test_service_e2e import _start, _stop
-
-from scalablemap.service.testing import wait_ready
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/status")
 

@@ -217,31 +217,31 @@ def _run_light(args, log) -> dict:
     return out
 
 
-def _serve_timer(args, log):
+def _serve_timer(args, workdir, log):
     """The bare forward of `bench serve --backend` (None: torch eager, bench_serve's own ForwardTimer), and the
-    server arguments that run the same backend."""
+    server arguments that run the same backend; the engines' ONNX file goes into `workdir`."""
     if args.backend == "torch":
         return None, ()
-    import tempfile
-    from pathlib import Path
-
     import torch
 
     from scalablemap.bench.backend_bench import build_timer, export_for_engines
 
-    work = Path(args.workdir or tempfile.mkdtemp(prefix="smbench-"))
-    work.mkdir(parents=True, exist_ok=True)
     preset = args.preset or "nano"
     log(f"exporting {preset} to ONNX for the {args.backend} forward baseline...")
-    onnx = export_for_engines(preset, args.checkpoint, work)
+    onnx = export_for_engines(preset, args.checkpoint, workdir)
     timer = build_timer(args.backend, preset, args.checkpoint, onnx, torch.get_num_threads())
     return timer, ("--backend", args.backend)
 
 
 def _run_serve(args, log) -> dict:
+    import tempfile
+    from pathlib import Path
+
     from scalablemap.bench.serve_bench import bench_serve
 
-    timer, backend_args = _serve_timer(args, log)
+    workdir = Path(args.workdir or tempfile.mkdtemp(prefix="smbench-"))  # one folder: ONNX file, sample, logs
+    workdir.mkdir(parents=True, exist_ok=True)
+    timer, backend_args = _serve_timer(args, workdir, log)
     out = bench_serve(
         args.preset,
         args.checkpoint,
@@ -253,7 +253,7 @@ def _run_serve(args, log) -> dict:
         open_loop_duration=args.open_loop_duration,
         model_repeats=args.model_repeats,
         rounds=args.rounds,
-        workdir=args.workdir,
+        workdir=str(workdir),
         device=args.device,
         extra_server_args=backend_args + tuple(args.server_arg),
         timer=timer,

@@ -168,11 +168,9 @@ def _dataset(data, work: Path, samples: int, image_size: str, seed: int, log) ->
 
 def _http_run(manifest: Path, work: Path, log) -> tuple[dict, Path]:
     """The HTTP labeler against a local `scalablemap serve` -> (its figures, its output folder)."""
-    import socket
+    from scalablemap.service.testing import free_port, wait_ready
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     server_log = (work / "serve.log").open("wb")
     t0 = time.monotonic()
@@ -183,8 +181,6 @@ def _http_run(manifest: Path, work: Path, log) -> tuple[dict, Path]:
         env=dict(os.environ, SCALABLEMAP_LOG_LEVEL="WARNING"),
     )
     http_out = work / "labels-http"
-    from scalablemap.service.testing import wait_ready
-
     try:
         wait_ready(url, server, timeout=300.0, log_path=work / "serve.log")
         server_start = time.monotonic() - t0
