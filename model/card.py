@@ -397,6 +397,21 @@ def mixed_description(parts: list[dict]) -> dict:
     )
 
 
+def lineage_data(earlier: dict | None, later: dict) -> dict:
+    """`training_data` of weights trained on `later` starting from weights trained on `earlier` (None: from
+    scratch): every distinct dataset folder either saw, in order (a folder a run named twice, to weight it, is
+    listed once), so a warm-started or averaged checkpoint's card says all it learned from, not its last run's
+    data only."""
+    if not earlier:
+        return later
+    parts: list[dict] = []
+    for data in (earlier, later):
+        for part in data.get("parts", [data]):
+            if part not in parts:
+                parts.append(part)
+    return parts[0] if len(parts) == 1 else mixed_description(parts)
+
+
 def _str_or_none(v):
     return str(v) if isinstance(v, (str, int, float)) and not isinstance(v, bool) else None
 
@@ -442,9 +457,10 @@ def new_card(preset: str, training_data: dict, runs: list[dict], heldout: list[d
 
 def continued_card(prior: dict | None, preset: str, training_data: dict, run: dict) -> dict:
     """The card of weights trained by `run` from weights whose card is `prior` (None: from scratch, or a start
-    without a card): the earlier runs are kept, the held-out results are not (they measured other weights)."""
+    without a card): the earlier runs are kept, the data is theirs and this run's (`lineage_data`), the held-out
+    results are not kept (they measured other weights)."""
     runs = list(prior["training"]["runs"]) if prior else []
-    return new_card(preset, training_data, runs + [run])
+    return new_card(preset, lineage_data(prior["training_data"] if prior else None, training_data), runs + [run])
 
 
 def heldout_entry(result: dict, data: dict, evaluator: str, date: str | None = None) -> dict:

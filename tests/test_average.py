@@ -56,6 +56,16 @@ def test_every_float_tensor_is_on_the_line_and_the_card_says_how(tmp_path):
     assert card["heldout"] == [] and len(card["training"]["runs"]) == 2  # old results measured other weights
 
 
+def test_the_average_names_the_data_of_both_checkpoints(tmp_path):
+    cfg = small_cfg()
+    tuned, _ = _saved(tmp_path / "tuned.safetensors", 1, cfg, card=_card())
+    first = {"kind": "synthetic", "samples": 100, "seeds": [1000], "style": "clean", "path": "train-a"}
+    start_card = mc.new_card("nano", first, [{"steps": 10, "seed": 0}])
+    start, _ = _saved(tmp_path / "start.safetensors", 2, cfg, card=start_card)
+    data = mc.read_card(average(str(tuned), str(start), 0.5, str(tmp_path / "avg.safetensors")))["training_data"]
+    assert data["samples"] == 108 and data["seeds"] == [3, 1000] and data["parts"][0] == first
+
+
 def test_checkpoints_of_two_configs_or_a_bad_alpha_are_refused(tmp_path):
     tuned, _ = _saved(tmp_path / "a.safetensors", 1, small_cfg())
     other, _ = _saved(tmp_path / "b.safetensors", 2, small_cfg(num_instances=6))

@@ -142,6 +142,17 @@ def test_data_description_from_dataset_json():
     assert mc.data_description(None, 3)["kind"] == "other"
 
 
+def test_lineage_data_lists_every_distinct_folder_once():
+    a = {"kind": "synthetic", "samples": 100, "path": "train-a", "seeds": [1000], "style": "clean"}
+    b = {"kind": "synthetic", "samples": 20, "path": "rich", "seeds": [7], "style": "rich"}
+    weighted = mc.mixed_description([a, b, b])  # a run that named the rich folder twice
+    assert weighted["samples"] == 140
+    both = mc.lineage_data(a, weighted)
+    assert both["parts"] == [a, b] and both["samples"] == 120 and both["seeds"] == [7, 1000]
+    assert both["style"] == "clean+rich" and both["path"] == "train-a+rich"
+    assert mc.lineage_data(None, b) == b and mc.lineage_data(a, a) == a
+
+
 # ------------------------------------------------------------------------------------------------ train and record
 
 
@@ -179,6 +190,7 @@ def test_a_warm_start_keeps_the_history(trained):
     assert (first["steps"], second["steps"], card["steps"]) == (2, 1, 3)
     sha = file_sha256(trained / "a" / "model_final.safetensors")[:16]
     assert second["init"] == f"model_final.safetensors (sha256 {sha})" and second["seed"] == 6
+    assert card["training_data"] == mc.read_card(trained / "a" / "model_final.safetensors")["training_data"]
 
 
 def test_eval_record_adds_the_result_and_keeps_every_tensor_byte(trained, tmp_path):

@@ -8,7 +8,8 @@ counters, are the tuned ones). Fine-tuning on a new kind of scene (here: rich sy
 away from what they did well before; a point on the straight line between the two often keeps most of both (the
 "WiSE-FT" observation for fine-tuned image models). `alpha` is chosen on a validation set, never on the held-out
 one. The result carries the tuned checkpoint's model card with a `note` on its last run saying how it was made;
-its held-out results are dropped (they measured other weights: `scalablemap eval --record` adds new ones).
+its held-out results are dropped (they measured other weights: `scalablemap eval --record` adds new ones), and
+its `training_data` also names the start's data (the average learned from both).
 Both checkpoints must be of the same network (their training recipes, `optim` and `augment`, may differ;
 the result keeps the tuned one's).
 """
@@ -20,7 +21,7 @@ import sys
 
 import torch
 
-from scalablemap.model.card import read_card
+from scalablemap.model.card import lineage_data, read_card
 from scalablemap.model.checkpoint import CheckpointError, checkpoint_argument, load_checkpoint, save_checkpoint
 from scalablemap.training.card import init_label
 
@@ -50,6 +51,9 @@ def average(tuned: str, start: str, alpha: float, out: str, dtype: torch.dtype =
             "(a weight-space average, python -m scalablemap.training.average)"
         )
         card["heldout"] = []
+        start_card = read_card(start)
+        if start_card is not None:
+            card["training_data"] = lineage_data(start_card["training_data"], card["training_data"])
     meta = {**{k: str(v) for k, v in meta.items()}, "average_alpha": f"{alpha:g}"}
     save_checkpoint(out, m_tuned, cfg, meta=meta, dtype=dtype, card=card)
     return out
