@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import queue
 import time
 from pathlib import Path
 
@@ -71,11 +72,12 @@ def _static_batch(dim) -> int | None:
 
 
 class OnnxRuntimeEngine:
-    """An ONNX file on ONNX Runtime's CPU execution provider, `threads` intra-op threads (default: torch's)."""
+    """An ONNX file on ONNX Runtime's CPU execution provider, `threads` intra-op threads (default: torch's). Its
+    session runs concurrent calls (`streams` of them are the caller's business: nothing to set here)."""
 
     name = "onnxruntime"
 
-    def __init__(self, path: str | Path, threads: int | None = None):
+    def __init__(self, path: str | Path, threads: int | None = None, streams: int = 1):
         require("onnxruntime", extra="onnx", what="--backend onnxruntime")
         import onnxruntime as ort
 
@@ -96,24 +98,31 @@ class OnnxRuntimeEngine:
 
 
 class OpenVinoEngine:
-    """An ONNX file compiled by OpenVINO for the CPU (float32, latency hint, `threads` inference threads)."""
+    """An ONNX file compiled by OpenVINO for the CPU (float32; `threads` inference threads per stream). One stream:
+    the latency hint; `streams` > 1: that many OpenVINO streams and an infer request each, so as many calls run at
+    once."""
 
     name = "openvino"
 
-    def __init__(self, path: str | Path, threads: int | None = None):
+    def __init__(self, path: str | Path, threads: int | None = None, streams: int = 1):
         require("openvino", extra="openvino", what="--backend openvino")
         import openvino as ov
 
         core = ov.Core()
         model = core.read_model(str(path))
         # f32 stated: on a CPU with BF16 support OpenVINO's default precision is bf16 (logits off by up to 0.1)
+        per_stream = int(threads or torch.get_num_threads())
         config = {
-            "PERFORMANCE_HINT": "LATENCY",
-            "INFERENCE_NUM_THREADS": int(threads or torch.get_num_threads()),
+            "PERFORMANCE_HINT": "LATENCY" if streams == 1 else "THROUGHPUT",
+            "INFERENCE_NUM_THREADS": per_stream * streams,
             "INFERENCE_PRECISION_HINT": "f32",
         }
+        if streams > 1:
+            config["NUM_STREAMS"] = int(streams)
         self.compiled = core.compile_model(model, "CPU", config)
-        self.request = self.compiled.create_infer_request()
+        self.requests: queue.SimpleQueue = queue.SimpleQueue()  # an idle infer request per stream
+        for _ in range(streams):
+            self.requests.put(self.compiled.create_infer_request())
         self.version = ov.get_version()
         # an output tensor can carry several names (the ONNX graph's and an inner node's): take the exported one
         self.output_names = tuple(_graph_name(o.get_names(), o.get_any_name()) for o in model.outputs)
@@ -121,9 +130,13 @@ class OpenVinoEngine:
         self.static_batch = None if batch_dim.is_dynamic else batch_dim.get_length()
 
     def run_arrays(self, imgs: np.ndarray, ego2img: np.ndarray) -> list[np.ndarray]:
-        result = self.request.infer({INPUT_NAMES[0]: imgs, INPUT_NAMES[1]: ego2img})
-        # the request reuses its output buffers on the next call: copy
-        return [np.array(result[out], copy=True) for out in self.compiled.outputs]
+        request = self.requests.get()
+        try:
+            result = request.infer({INPUT_NAMES[0]: imgs, INPUT_NAMES[1]: ego2img})
+            # the request reuses its output buffers on the next call: copy
+            return [np.array(result[out], copy=True) for out in self.compiled.outputs]
+        finally:
+            self.requests.put(request)
 
     def forward(self, imgs: torch.Tensor, ego2img: torch.Tensor) -> dict:
         return graph_forward(self, imgs, ego2img)

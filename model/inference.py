@@ -21,6 +21,7 @@ import logging
 import threading
 import warnings
 from collections.abc import Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -126,7 +127,11 @@ class Predictor:
         autocast = None if dtype == "float32" else DTYPES[dtype]
         self.engine = TorchEngine(self.model, self.device, autocast)  # `use_backend` swaps it for an exported graph
         self.backend_forward_ms: dict[str, float] | None = None  # what `auto` measured
-        self._lock = threading.Lock()  # forward passes are serialised (the service has one worker anyway)
+        self.streams = 1  # forwards allowed at once (`set_streams`; the service's inference streams)
+        self.shared_threads: int | None = None  # elastic streams: the threads the running forwards share
+        self._lock = threading.BoundedSemaphore(1)
+        self._running = 0  # forwards executing now
+        self._running_lock = threading.Lock()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -209,18 +214,52 @@ class Predictor:
         with self._lock, torch.inference_mode():
             if self.batch_mode == "batched":
                 imgs, ego2img = collate(prepared)
-                out = self._forward(imgs.to(self.device, non_blocking=True), ego2img.to(self.device))
-                elems = self.postprocess(out, score_threshold=low, max_elements=k, decay=False)
+                with self._forward_threads():
+                    out = self._forward(imgs.to(self.device, non_blocking=True), ego2img.to(self.device))
+                    elems = self.postprocess(out, score_threshold=low, max_elements=k, decay=False)
             else:
                 elems = []
-                for imgs, ego2img in prepared:
-                    out = self._forward(imgs.unsqueeze(0).to(self.device), ego2img.unsqueeze(0).to(self.device))
-                    elems.extend(self.postprocess(out, score_threshold=low, max_elements=k, decay=False))
+                for imgs, ego2img in prepared:  # the threads are chosen per sample: streams start and end between
+                    with self._forward_threads():
+                        out = self._forward(imgs.unsqueeze(0).to(self.device), ego2img.unsqueeze(0).to(self.device))
+                        elems.extend(self.postprocess(out, score_threshold=low, max_elements=k, decay=False))
         assert len(elems) == n
         return [_filter(e, t, c) for e, t, c in zip(elems, thr, cap)]
 
     def _forward(self, imgs: torch.Tensor, ego2img: torch.Tensor) -> dict:
         return self.engine.forward(imgs, ego2img)
+
+    def set_streams(self, streams: int, shared_threads: int | None = None) -> None:
+        """Let `streams` forwards run at once (before `use_backend`, which builds a graph engine for that many).
+        The module and the graph sessions are read-only at inference, so concurrent calls are safe.
+
+        shared_threads: elastic streams for the torch engine on the CPU: a forward that starts alone runs on all
+        `shared_threads` threads (the latency of one stream), one that starts while k others run on
+        shared_threads // (k + 1) (under load the streams split the cores; torch.set_num_threads is per calling
+        thread with OpenMP, so each forward sets its own)."""
+        if int(streams) < 1:
+            raise ValueError(f"streams must be >= 1, got {streams}")
+        self.streams = int(streams)
+        self.shared_threads = int(shared_threads) if shared_threads else None
+        self._lock = threading.BoundedSemaphore(self.streams)
+
+    @contextmanager
+    def _forward_threads(self):
+        """Counts the running forwards; with elastic streams, sets this thread's torch threads for this forward."""
+        with self._running_lock:
+            self._running += 1
+            running = self._running
+        try:
+            if self.shared_threads and self.engine.name == "torch":
+                # A thread's first torch call sets its threads from the process-wide value (the last set by any
+                # thread): made first, so that this thread's own setting below sticks; unchanged, nothing is set
+                want = max(1, self.shared_threads // running)
+                if torch.get_num_threads() != want:
+                    torch.set_num_threads(want)
+            yield
+        finally:
+            with self._running_lock:
+                self._running -= 1
 
     # ------------------------------------------------------------------ backends
     def use_backend(self, backend: str, onnx: str | Path | None = None, cache_dir=None, threads=None) -> None:
@@ -251,7 +290,9 @@ class Predictor:
             )
         names = engines.installed_backends() if backend == "auto" else (backend,)
         graph = self._graph_file(onnx, cache_dir) if any(n != "torch" for n in names) else None
-        built = {n: self.engine if n == "torch" else engines.GRAPH_ENGINES[n](graph, threads) for n in names}
+        built = {
+            n: self.engine if n == "torch" else engines.GRAPH_ENGINES[n](graph, threads, self.streams) for n in names
+        }
         if backend == "auto":
             imgs, ego2img = self.warmup_sample()
             self.backend_forward_ms = engines.measure(built, imgs.unsqueeze(0), ego2img.unsqueeze(0))
@@ -329,6 +370,8 @@ class Predictor:
             "dtype": self.dtype,
             "backend": self.engine.name,
             "backend_version": self.engine.version,
+            "inference_streams": self.streams,
+            **({"inference_threads": f"elastic, {self.shared_threads} shared"} if self.shared_threads else {}),
             **({"backend_forward_ms": dict(self.backend_forward_ms)} if self.backend_forward_ms else {}),
             "classes": list(cfg.classes),
             "camera_order": list(cfg.cameras),

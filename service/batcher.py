@@ -106,6 +106,8 @@ class Batcher(Generic[In, Out]):
         max_queue: most jobs waiting (not counting the batch being executed).
         on_batch: optional callback(BatchStats) run on the worker thread after each batch.
         on_drop: optional callback(reason: str) for jobs dropped before execution ("cancelled", "deadline").
+        workers: worker threads, each forming and executing its own batches from the one queue (inference
+            streams: on a CPU, two one-thread forwards side by side can drain more than one two-thread forward).
     """
 
     def __init__(
@@ -118,6 +120,7 @@ class Batcher(Generic[In, Out]):
         on_batch: Callable[[BatchStats], None] | None = None,
         on_drop: Callable[[str], None] | None = None,
         name: str = "batcher",
+        workers: int = 1,
     ):
         if max_batch_size < 1:
             raise ValueError("max_batch_size must be >= 1")
@@ -125,6 +128,9 @@ class Batcher(Generic[In, Out]):
             raise ValueError("max_wait_ms must be >= 0")
         if max_queue < 1:
             raise ValueError("max_queue must be >= 1")
+        if workers < 1:
+            raise ValueError("workers must be >= 1")
+        self.workers = int(workers)
         self.fn = fn
         self.max_batch_size = int(max_batch_size)
         self.max_wait_s = float(max_wait_ms) / 1000.0
@@ -134,9 +140,9 @@ class Batcher(Generic[In, Out]):
         self.name = name
         self._queue: deque[Job[In]] = deque()
         self._cond = threading.Condition()
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._stopping = False
-        self._executing = 0  # jobs in the batch being executed
+        self._executing = 0  # jobs in the batches being executed
         # Drain-rate estimate (jobs per second of execution), exponential moving average.
         self._rate: float | None = None
         self._exec_per_batch: float | None = None
@@ -145,11 +151,18 @@ class Batcher(Generic[In, Out]):
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        if self._thread is not None:
+        if self._threads:
             return
         self._stopping = False
-        self._thread = threading.Thread(target=self._run, name=f"{self.name}-worker", daemon=True)
-        self._thread.start()
+        names = (
+            [f"{self.name}-worker"] if self.workers == 1 else [f"{self.name}-worker-{i}" for i in range(self.workers)]
+        )
+        self._busy = [False] * self.workers  # which workers hold a batch
+        self._threads = [
+            threading.Thread(target=self._run, args=(i,), name=n, daemon=True) for i, n in enumerate(names)
+        ]
+        for t in self._threads:
+            t.start()
 
     def stop(self, timeout: float | None = None, drain: bool = True) -> None:
         """Stop admitting; with `drain`, execute what is queued first; join the worker."""
@@ -160,14 +173,16 @@ class Batcher(Generic[In, Out]):
                     job = self._queue.popleft()
                     _post(job, _fail, BatcherStopped("batcher stopped"))
             self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if not self._thread.is_alive():
-                self._thread = None
+        end = None if timeout is None else time.monotonic() + timeout
+        for t in self._threads:
+            t.join(None if end is None else max(0.0, end - time.monotonic()))
+        if not any(t.is_alive() for t in self._threads):
+            self._threads = []
 
     @property
     def alive(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        """Every worker is running."""
+        return bool(self._threads) and all(t.is_alive() for t in self._threads)
 
     @property
     def depth(self) -> int:
@@ -214,12 +229,12 @@ class Batcher(Generic[In, Out]):
         fut = loop.create_future()
         job = Job(item=item, future=fut, loop=loop, enqueued=now, deadline=deadline)
         with self._cond:
-            if self._stopping or self._thread is None:
+            if self._stopping or not self._threads:
                 raise BatcherStopped("batcher is not running")
             if len(self._queue) >= self.max_queue:
                 raise QueueFull(len(self._queue), self.retry_after_s())
             self._queue.append(job)
-            self._cond.notify()
+            self._cond.notify_all() if self.workers > 1 else self._cond.notify()
         return job
 
     async def submit(self, item: In, *, deadline: float | None = None) -> Out:
@@ -227,30 +242,45 @@ class Batcher(Generic[In, Out]):
         return await fut
 
     # ------------------------------------------------------------------ worker
-    def _collect(self) -> list[Job[In]] | None:
+    def _may_take(self, worker: int) -> bool:
+        """Worker `worker` takes queued work only while every lower-numbered worker holds a batch: at low load one
+        worker serves every request (a forward's OpenMP team stays warm on one thread), the others join under
+        load."""
+        return bool(self._queue) and all(self._busy[:worker])
+
+    def _collect(self, worker: int = 0) -> list[Job[In]] | None:
         """Block until a batch is formed; None when stopping with an empty queue."""
         with self._cond:
-            while not self._queue:
-                if self._stopping:
+            while not self._may_take(worker):
+                if self._stopping and not self._queue:
                     return None
                 self._cond.wait()
                 self.heartbeat = time.monotonic()
+            self._busy[worker] = True
+            if self.workers > 1:
+                self._cond.notify_all()  # a higher-numbered worker may now take what is queued behind
             first_arrival = self._queue[0].enqueued
-            # Wait for companions until the oldest job has waited max_wait (from its arrival).
-            while len(self._queue) < self.max_batch_size and not self._stopping:
+            # With several workers the queue is shared out: this worker takes its part of what is queued now
+            # (the idle workers, itself included, each get an equal part), so that no worker idles beside a batch
+            limit = self.max_batch_size
+            if self.workers > 1:
+                idle = 1 + sum(not b for b in self._busy)  # this worker was marked busy just above
+                limit = min(limit, max(1, math.ceil(len(self._queue) / idle)))
+            batch: list[Job[In]] = []
+            # Take what is queued, then wait for companions until the oldest job has waited max_wait (from its
+            # arrival); the jobs taken are this worker's (another worker never takes them) and count as executing.
+            while True:
+                while self._queue and len(batch) < limit:
+                    batch.append(self._queue.popleft())
+                    self._executing += 1
                 remaining = first_arrival + self.max_wait_s - time.monotonic()
-                if remaining <= 0:
-                    break
+                if len(batch) >= limit or self._stopping or remaining <= 0:
+                    return batch
                 self._cond.wait(remaining)
-            batch = []
-            while self._queue and len(batch) < self.max_batch_size:
-                batch.append(self._queue.popleft())
-            self._executing = len(batch)
-            return batch
 
-    def _run(self) -> None:
+    def _run(self, worker: int = 0) -> None:
         while True:
-            batch = self._collect()
+            batch = self._collect(worker)
             if batch is None:
                 return
             try:
@@ -258,7 +288,11 @@ class Batcher(Generic[In, Out]):
             except BaseException:  # never let the worker die  # pragma: no cover - defensive
                 log.exception("batcher worker: unexpected error")
             finally:
-                self._executing = 0
+                with self._cond:
+                    self._executing -= len(batch)
+                    self._busy[worker] = False
+                    if self.workers > 1:
+                        self._cond.notify_all()  # a waiting worker re-checks (stopping, or work it may take)
                 self.heartbeat = time.monotonic()
 
     def _execute(self, batch: list[Job[In]]) -> None:
@@ -275,11 +309,13 @@ class Batcher(Generic[In, Out]):
         if not live:
             return
         t0 = time.monotonic()
-        self.batches += 1
+        with self._cond:
+            self.batches += 1
+            batch_id = self.batches
         for job in live:
             job.started = t0
             job.batch_size = len(live)
-            job.batch_id = self.batches
+            job.batch_id = batch_id
         failure: Exception | None = None
         try:
             outputs = self.fn([job.item for job in live])
@@ -302,10 +338,12 @@ class Batcher(Generic[In, Out]):
                 _post(job, _resolve, out)
 
     def _observe(self, n: int, exec_s: float, jobs: list[Job[In]]) -> None:
-        rate = n / max(exec_s, 1e-6)
+        rate = self.workers * n / max(exec_s, 1e-6)  # the drain rate while every worker is busy
         a = 0.3
-        self._rate = rate if self._rate is None else (1 - a) * self._rate + a * rate
-        self._exec_per_batch = exec_s if self._exec_per_batch is None else ((1 - a) * self._exec_per_batch + a * exec_s)
+        with self._cond:
+            self._rate = rate if self._rate is None else (1 - a) * self._rate + a * rate
+            prev = self._exec_per_batch
+            self._exec_per_batch = exec_s if prev is None else (1 - a) * prev + a * exec_s
         if self.on_batch is not None:
             try:
                 self.on_batch(BatchStats(n, exec_s, [j.started - j.enqueued for j in jobs]))

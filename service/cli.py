@@ -31,6 +31,12 @@ _FLAGS = {
     "export_cache_dir": ("--export-cache-dir", str, "cache of start-up exports (default $XDG_CACHE_HOME/scalablemap)"),
     "dtype": ("--dtype", str, "float32 | bfloat16 | float16: autocast compute dtype on CUDA (default float32)"),
     "drain_timeout_s": ("--drain-timeout", float, "seconds to finish admitted requests after SIGTERM (default 30)"),
+    "inference_streams": (
+        "--inference-streams",
+        int,
+        "forwards run side by side, the cores divided among them (default auto: on a CPU with the torch engine, "
+        "two elastic streams: a forward alone gets every core, two at once half each; else 1)",
+    ),
     "decode_threads": ("--decode-threads", int, "image decode threads (default auto: one per core, at most 6)"),
     "http": ("--http", str, "auto | httptools | h11: HTTP/1.1 parser (default auto: httptools when installed)"),
     "log_level": ("--log-level", str, "DEBUG | INFO | WARNING (default INFO)"),

@@ -65,8 +65,13 @@ class Settings(BaseSettings):
     batch_mode: Literal["auto", "batched", "sequential"] = "auto"  # auto: CUDA batched, CPU sequential
     dtype: Literal["float32", "bfloat16", "float16"] = "float32"  # autocast compute dtype (heads stay fp32)
     seed: int = 0  # random-init seed when no weights exist (untrained model, WARNING logged)
-    # The forward's intra-op threads (torch.set_num_threads, or a session's own); None = the usable cores
+    # The forward's intra-op threads (torch.set_num_threads, or a session's own); None = the usable cores divided
+    # among the inference streams
     torch_threads: int | None = Field(default=None, ge=1)
+    # Forwards that run side by side (the batcher's workers, each forming its own batches from the one queue), the
+    # cores divided among them. None = auto: on the CPU with the torch engine and 2+ cores, two elastic streams (a
+    # forward that starts alone gets every core, two at once one half each: service/runtime.py); else one.
+    inference_streams: int | None = Field(default=None, ge=1, le=16)
     # Which engine runs the forward (scalablemap.model.engines): torch (eager), onnxruntime or openvino on the ONNX
     # export of the loaded checkpoint (the [onnx] / [openvino] extras), auto = the fastest installed, measured
     backend: Literal["torch", "onnxruntime", "openvino", "auto"] = "torch"
@@ -188,7 +193,11 @@ class Settings(BaseSettings):
     def thread_plan(self) -> ThreadPlan:
         """The forward's threads, the decode pool's and the decodes allowed beside a forward (cpu_share)."""
         return thread_plan(
-            usable_cores(), self.torch_threads, self.effective_decode_threads(), self.decode_while_inference
+            usable_cores(),
+            self.torch_threads,
+            self.effective_decode_threads(),
+            self.decode_while_inference,
+            self.inference_streams or 1,
         )
 
     def effective_max_wait_ms(self, batch_mode: str) -> float:

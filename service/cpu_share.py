@@ -43,16 +43,18 @@ class ThreadPlan:
     cores: usable cores. inference_threads: the forward's intra-op threads (torch.set_num_threads, an ONNX
     Runtime session's intra_op_num_threads, OpenVINO's INFERENCE_NUM_THREADS). decode_threads: the decode pool's
     size (decodes running while no forward runs). decode_while_inference: decodes allowed beside a forward that
-    has work queued behind it.
+    has work queued behind it. inference_streams: forwards that may run side by side (the batcher's workers),
+    each with inference_threads threads.
     """
 
     cores: int
     inference_threads: int
     decode_threads: int
     decode_while_inference: int
+    inference_streams: int = 1
 
     def __post_init__(self):
-        for name in ("cores", "inference_threads", "decode_threads"):
+        for name in ("cores", "inference_threads", "decode_threads", "inference_streams"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ThreadPlan.{name} must be at least 1, got {getattr(self, name)}")
         if self.decode_while_inference < 0:
@@ -64,15 +66,17 @@ def thread_plan(
     inference_threads: int | None = None,
     decode_threads: int | None = None,
     decode_while_inference: int | None = None,
+    inference_streams: int = 1,
 ) -> ThreadPlan:
-    """The defaults filled in: the forward gets every core, the decode pool one thread per core (at most one per
-    camera: six), and beside a forward the whole pool (no gate). Gating measured slower on 2 cores: at
+    """The defaults filled in: the forwards share the cores (each of `inference_streams` gets cores / streams,
+    at least one), the decode pool one thread per core (at most one per camera: six), and beside a forward the
+    whole pool (no gate). Gating measured slower on 2 cores: at
     concurrency 8, 5.1 and 6.8 samples/s with 0 decodes beside a forward against 5.8 and 8.0 ungated, two
     A/B runs (docs/benchmarks.md); pass decode_while_inference to gate."""
-    inference = inference_threads if inference_threads is not None else cores
+    inference = inference_threads if inference_threads is not None else max(1, cores // max(1, inference_streams))
     decode = decode_threads if decode_threads is not None else max(1, min(6, cores))
     beside = decode_while_inference if decode_while_inference is not None else decode
-    return ThreadPlan(cores, inference, decode, min(beside, decode))
+    return ThreadPlan(cores, inference, decode, min(beside, decode), inference_streams)
 
 
 def decode_slots(plan: ThreadPlan, inference_running: bool, backlog: int) -> int:
@@ -102,7 +106,7 @@ class CpuShare:
         self.plan = plan
         self.backlog = backlog
         self._cond = threading.Condition()
-        self._inference_batch = 0  # size of the running batch, 0 when none
+        self._inference_batch = 0  # samples in the running batches (one per inference stream), 0 when none
         self._decoding = 0
         self.decode_waits = 0  # decodes that had to wait for a slot (for tests and logs)
 
@@ -122,14 +126,15 @@ class CpuShare:
 
     @contextmanager
     def inference(self, batch_size: int = 1):
+        n = max(1, int(batch_size))
         with self._cond:
-            self._inference_batch = max(1, int(batch_size))
+            self._inference_batch += n
             self._cond.notify_all()  # the backlog just shrank: a starved forward may now admit a decode
         try:
             yield
         finally:
             with self._cond:
-                self._inference_batch = 0
+                self._inference_batch -= n
                 self._cond.notify_all()
 
     @contextmanager

@@ -43,6 +43,8 @@ class Predictor(Protocol):
     """"batched" (one forward per batch) or "sequential" (batch-1 forwards): picks the batcher's wait."""
     inline_finish: bool
     """True when `begin_prepare().finish` is cheap enough for the event loop, False to run it in a decode thread."""
+    streams: int
+    """How many calls of `run` may execute at once (the batcher's workers): 1 unless the predictor allows more."""
 
     def prepare(
         self,

@@ -49,7 +49,8 @@ def default_predictor_factory(settings: Settings) -> Predictor:
 
     from scalablemap.model.inference import Predictor as ModelPredictor
 
-    threads = settings.thread_plan().inference_threads
+    plan = settings.thread_plan()
+    threads = plan.inference_threads
     torch.set_num_threads(threads)  # the forward's threads fit the cores
     graph = settings.backend != "torch"  # the exported-graph backends run on the CPU
     predictor = ModelPredictor.load(
@@ -60,8 +61,19 @@ def default_predictor_factory(settings: Settings) -> Predictor:
         seed=settings.seed,
         dtype=settings.dtype,
     )
+    if settings.inference_streams is not None:
+        predictor.set_streams(settings.inference_streams)
     predictor.use_backend(settings.backend, settings.onnx, settings.export_cache_dir, threads)
+    if settings.inference_streams is None and elastic_streams_fit(predictor, plan):
+        predictor.set_streams(2, shared_threads=threads)
     return predictor
+
+
+def elastic_streams_fit(predictor, plan) -> bool:
+    """`--inference-streams` auto: two elastic streams where they pay, the torch engine on a CPU of 2+ cores whose
+    forward has 2+ threads. Measured on 2 cores (docs/benchmarks.md): two one-thread forwards side by side
+    drain 1.55x the samples/s of one two-thread forward, and a forward that starts alone keeps both threads."""
+    return predictor.engine.name == "torch" and predictor.device.type == "cpu" and plan.inference_threads >= 2
 
 
 SLACK_BYTES = 64 * 1024 * 1024  # Python objects, per-thread malloc arenas, fragmentation, the answer's encoding
@@ -235,6 +247,7 @@ class Runtime:
                 on_batch=self._on_batch,
                 on_drop=lambda reason: self.metrics.rejected.labels(reason).inc(),
                 name="inference",
+                workers=predictor.streams,
             )
             self.batcher.start()
             self.metrics.model_info.labels(
@@ -249,6 +262,7 @@ class Runtime:
                     "device": info.get("device"),
                     "backend": info.get("backend"),
                     "batch_mode": mode,
+                    "inference_streams": predictor.streams,
                     "warm_batch_sizes": list(sizes or ()),
                     "threads": vars(self.cpu.plan),  # cores, inference, decode, decode beside a forward
                     "load_s": round(time.monotonic() - t0, 3),

@@ -32,6 +32,7 @@ class FakePredictor:
     `prepare`, which then runs in a decode thread) and nothing to warm the decode threads with."""
 
     inline_finish = False
+    streams = 1
     model_card: dict | None = None  # fake weights carry no card; a test may set one (as /v1/model shows it)
 
     def __init__(self, cfg=None, delay_s: float = 0.0, batch_mode: str = "batched", warmup_s: float = 0.0):

@@ -244,7 +244,57 @@ async def test_worker_thread_sleeps_without_polling(make):
     assert await b.submit(1) == 1
 
 
+async def test_two_workers_execute_two_batches_at_once(make):
+    """Inference streams: with workers=2 two batches run side by side (each callback waits for the other at a
+    barrier, which one worker could never pass)."""
+    both = threading.Barrier(2, timeout=5)
+    seen = []
+
+    def fn(items):
+        seen.append(threading.current_thread().name)
+        both.wait()
+        time.sleep(0.05)
+        return [i * 10 for i in items]
+
+    b = make(fn, max_batch_size=1, workers=2, name="inference")
+    assert await asyncio.gather(b.submit(1), b.submit(2)) == [10, 20]
+    assert sorted(seen) == ["inference-worker-0", "inference-worker-1"] and b.batches == 2
+    assert b.executing == 0 and b.alive
+    b.stop(timeout=5)
+    assert not b.alive
+
+
+async def test_at_low_load_the_first_worker_serves_every_request(make):
+    """The second worker takes work only while the first holds a batch: one request at a time all run on the
+    first (its forward's thread team stays warm)."""
+    seen = []
+    b = make(lambda items: seen.append(threading.current_thread().name) or list(items), workers=2, name="inference")
+    for i in range(5):
+        assert await b.submit(i) == i
+    assert seen == ["inference-worker-0"] * 5
+
+
+async def test_one_worker_never_runs_two_batches_at_once(make):
+    running, most = [0], [0]
+    lock = threading.Lock()
+
+    def fn(items):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        time.sleep(0.02)
+        with lock:
+            running[0] -= 1
+        return list(items)
+
+    b = make(fn, max_batch_size=1)
+    await asyncio.gather(*(b.submit(i) for i in range(4)))
+    assert most[0] == 1
+
+
 def test_invalid_arguments():
+    with pytest.raises(ValueError):
+        Batcher(lambda x: x, workers=0)
     with pytest.raises(ValueError):
         Batcher(lambda x: x, max_batch_size=0)
     with pytest.raises(ValueError):

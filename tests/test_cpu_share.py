@@ -18,6 +18,12 @@ def test_thread_plan_defaults_fit_the_cores():
     assert thread_plan(2, decode_while_inference=0).decode_while_inference == 0  # the gate, when asked for
     assert thread_plan(16, inference_threads=4, decode_threads=2).decode_while_inference == 2  # capped by the pool
     assert thread_plan(2, decode_while_inference=1).decode_while_inference == 1
+    p = thread_plan(2, inference_streams=2)  # two streams share the two cores: one thread each
+    assert (p.inference_threads, p.inference_streams, p.decode_threads) == (1, 2, 2)
+    assert thread_plan(16, inference_streams=3).inference_threads == 5
+    assert thread_plan(1, inference_streams=2).inference_threads == 1  # at least one
+    with pytest.raises(ValueError, match="inference_streams"):
+        ThreadPlan(2, 1, 2, 0, 0)
     with pytest.raises(ValueError, match="inference_threads"):
         ThreadPlan(2, 0, 2, 0)
     with pytest.raises(ValueError, match="decode_while_inference"):
@@ -111,3 +117,14 @@ def test_settings_plan_and_runtime_pool(monkeypatch):
         assert rt.cpu.plan == plan and rt.cpu.slots() == 3
     finally:
         rt.close()
+
+
+def test_two_streams_overlapping_keep_the_forward_counted():
+    """With two inference streams the forwards overlap: the share counts both batches, and a forward still runs
+    until the last one ends."""
+    share = CpuShare(ThreadPlan(2, 1, 2, 0, 2))  # gated: no decode beside a forward with work behind it
+    with share.inference(1):
+        with share.inference(2):
+            assert share.inference_running and share.slots() == 0  # three samples in the forwards: work behind
+        assert share.inference_running and share.slots() == 1  # the last sample: one decode prepares the next
+    assert not share.inference_running and share.slots() == 2

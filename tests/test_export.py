@@ -8,6 +8,7 @@ figures in docs/export.md are smaller); decoded elements: same count, scores wit
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import subprocess
@@ -136,6 +137,24 @@ def test_openvino_matches_torch(nano, heldout, onnx_files):
         _assert_raw_close(ref, OpenVinoEngine(onnx_files[key]).forward(imgs, ego2img))
 
 
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_two_streams_run_concurrent_calls_to_the_same_answers(nano, heldout, onnx_files, backend):
+    """An engine built for two inference streams (OpenVINO: two streams and an infer request each) answers two
+    calls made at once from two threads as it answers them one by one."""
+    pytest.importorskip(backend)
+    from scalablemap.model.engines import GRAPH_ENGINES
+
+    engine = GRAPH_ENGINES[backend](onnx_files["1"], 1, 2)
+    inputs = [_batch([s]) for s in heldout[:2]]
+    alone = [engine.forward(*x) for x in inputs]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        together = list(pool.map(lambda x: engine.forward(*x), inputs * 2))
+    for ref, got in zip(alone * 2, together):
+        for key in ref:
+            if ref[key] is not None:
+                torch.testing.assert_close(got[key], ref[key], rtol=0, atol=1e-5, msg=key)
+
+
 def test_exported_program_round_trips(nano, heldout, tmp_path):
     """A batch-1 .pt2 loads back (torch.export.load) and gives the module's outputs on each held-out sample (the
     dynamic-batch program is the same call with batch="dynamic": minutes on 2 busy cores, run by hand, see
@@ -237,6 +256,31 @@ def test_serve_backends_answer_the_same_geojson(nano, tmp_path):
         assert infos[backend]["backend"] == backend and infos[backend]["backend_version"]
         assert_same_elements(answers["torch"], answers[backend])
     assert len(list(cache.iterdir())) == 1  # the one cached export, reused by both graph backends
+
+
+def test_two_inference_streams_serve_the_same_geojson(nano, tmp_path):
+    """`--inference-streams 2`: the cores are split between two forwards (one thread each on two cores); auto
+    (the default): two elastic streams on 2+ cores; the answers are those of one stream, and /v1/model says how
+    many streams run."""
+    from scalablemap.service.cpu_share import usable_cores
+    from scalablemap.service.testing import ServerThread, synthetic_request
+
+    requests = [synthetic_request(size=(800, 450), seed=s) for s in (3, 4)]
+    answers, infos = {}, {}
+    for streams in (1, 2, None):
+        with ServerThread(inference_streams=streams, device="cpu", max_batch_size=1) as st:
+            with concurrent.futures.ThreadPoolExecutor(2) as pool:  # two requests at once: both streams busy
+                answers[streams] = list(pool.map(lambda r: _as_elements(_features(st.url, r)), requests * 2))
+            infos[streams] = httpx.get(st.url + "/v1/model").json()
+    auto = 2 if usable_cores() >= 2 else 1
+    assert [i["inference_streams"] for i in infos.values()] == [1, 2, auto]
+    assert "inference_threads" not in infos[2] and (
+        auto == 1 or infos[None]["inference_threads"] == "elastic, 2 shared"
+    )
+    assert answers[1][0] and answers[1][1]
+    for other in (2, None):
+        for ref, got in zip(answers[1], answers[other]):
+            assert_same_elements(ref, got)
 
 
 def _has(module: str) -> bool:

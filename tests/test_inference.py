@@ -115,3 +115,37 @@ def test_service_input_path_gives_the_reference_predictions():
             assert (c1, q1) == (c2, q2)
             assert abs(s1 - s2) < 1e-4
             np.testing.assert_allclose(p1, p2, atol=1e-3)
+
+
+class _ThreadsSeen:
+    """A torch engine that records this thread's torch threads at each forward; `gate` makes two forwards meet."""
+
+    name = "torch"
+
+    def __init__(self, engine, gate=None):
+        self.engine, self.gate, self.seen = engine, gate, []
+        self.version = engine.version
+
+    def forward(self, imgs, ego2img):
+        self.seen.append(torch.get_num_threads())
+        if self.gate is not None:
+            self.gate.wait()
+        return self.engine.forward(imgs, ego2img)
+
+
+def test_elastic_streams_give_a_lone_forward_every_thread_and_two_forwards_half_each():
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = tiny_predictor()
+    prepared = [p.prepare(*s) for s in samples(2)]
+    ref = p.run(prepared)
+    p.set_streams(2, shared_threads=2)
+    p.engine = _ThreadsSeen(p.engine)
+    assert p.run(prepared[:1]) == ref[:1] and p.engine.seen == [2]  # alone: both threads
+    p.engine = _ThreadsSeen(p.engine.engine, gate=threading.Barrier(2, timeout=10))
+    with ThreadPoolExecutor(2) as pool:
+        both = list(pool.map(lambda x: p.run([x])[0], prepared))
+    assert both == ref and sorted(p.engine.seen) == [1, 2]  # the one that started beside the other: one thread
+    info = p.info()
+    assert info["inference_streams"] == 2 and info["inference_threads"] == "elastic, 2 shared"

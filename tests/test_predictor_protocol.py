@@ -20,7 +20,7 @@ from scalablemap.service.testing import FakePredictor, ServerThread, multipart_f
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL_METHODS = ["prepare", "begin_prepare", "run", "warmup", "warmup_images", "info"]
-PROTOCOL_ATTRS = ["cfg", "batch_mode", "inline_finish"]
+PROTOCOL_ATTRS = ["cfg", "batch_mode", "inline_finish", "streams"]
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def test_both_predictors_satisfy_the_protocol(impl, request):
     assert isinstance(pred, Predictor) and missing_members(pred) == []
     for name in PROTOCOL_METHODS:
         assert _params(getattr(type(pred), name)) == _params(getattr(Predictor, name)), f"{impl}.{name} signature"
-    assert isinstance(pred.batch_mode, str) and isinstance(pred.inline_finish, bool)
+    assert isinstance(pred.batch_mode, str) and isinstance(pred.inline_finish, bool) and pred.streams >= 1
     builder = pred.begin_prepare()
     assert isinstance(builder, InputBuilder)
     for name in ("add", "finish"):
@@ -129,7 +129,7 @@ def test_a_factory_that_returns_no_predictor_fails_the_load():
     try:
         st.runtime.wait_loaded(10)
         assert st.runtime.state == "failed"
-        assert "_NotAPredictor is not a predictor: it lacks inline_finish, begin_prepare, warmup_images (" in (
+        assert "_NotAPredictor is not a predictor: it lacks inline_finish, streams, begin_prepare, warmup_images (" in (
             st.runtime.reason
         )
     finally:
