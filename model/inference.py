@@ -337,11 +337,18 @@ class Predictor:
         return (1,) if self.batch_mode == "sequential" else tuple(range(1, max_batch_size + 1))
 
     def warmup(self, max_batch_size: int = 1) -> tuple[int, ...]:
-        """Run every batch size once on a synthetic sample (allocator, kernels, autotuning) before ready."""
+        """Run every batch size once on a synthetic sample (allocator, kernels, autotuning) before ready; with
+        several streams, on all of them at once (so the warm process's peak memory holds their activations)."""
+        from concurrent.futures import ThreadPoolExecutor
+
         sample = self.warmup_sample()
         sizes = self.batch_sizes(max_batch_size)
         for b in sizes:
-            self.run([sample] * b)
+            if self.streams == 1:
+                self.run([sample] * b)
+                continue
+            with ThreadPoolExecutor(self.streams, thread_name_prefix="warmup") as pool:
+                list(pool.map(self.run, [[sample] * b] * self.streams))
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         self.warm_batch_sizes = sizes

@@ -95,7 +95,8 @@ def rss_bytes(field: str = "VmRSS", pid: int | str = "self") -> int | None:
 def memory_bound(settings: Settings, baseline: int, input_shape: tuple[int, int], decode_cap: int) -> dict:
     """The service's worst-case resident memory (bytes) as a function of its settings (docs/security.md):
 
-    baseline (VmHWM when warm: weights, the warm-up batch's activations, threads)
+    baseline (VmHWM when warm: weights, the warm-up batch's activations on every inference stream at once,
+      threads)
     + bodies: max_upload_bytes, plus the one copy of the part being joined per upload
       (min(max_upload_bytes, max_uploads x max_image_bytes))
     + inputs: (max_uploads + max_queue + max_batch_size) x one sample's network input (6 x 3 x Hp x Wp float32)

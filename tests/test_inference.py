@@ -149,3 +149,5 @@ def test_elastic_streams_give_a_lone_forward_every_thread_and_two_forwards_half_
     assert both == ref and sorted(p.engine.seen) == [1, 2]  # the one that started beside the other: one thread
     info = p.info()
     assert info["inference_streams"] == 2 and info["inference_threads"] == "elastic, 2 shared"
+    p.engine = _ThreadsSeen(p.engine.engine, gate=threading.Barrier(2, timeout=10))
+    assert p.warmup(1) == (1,) and len(p.engine.seen) == 2  # both streams warmed at once (the barrier passed)
