@@ -283,8 +283,9 @@ class Batcher(Generic[In, Out]):
             batch = self._collect(worker)
             if batch is None:
                 return
+            answers: list[tuple] = []
             try:
-                self._execute(batch)
+                answers = self._execute(batch)
             except BaseException:  # never let the worker die  # pragma: no cover - defensive
                 log.exception("batcher worker: unexpected error")
             finally:
@@ -294,20 +295,26 @@ class Batcher(Generic[In, Out]):
                     if self.workers > 1:
                         self._cond.notify_all()  # a waiting worker re-checks (stopping, or work it may take)
                 self.heartbeat = time.monotonic()
+            # The answers go out once this worker is free again: a caller's next request finds it idle (and, with
+            # several workers, is served by the first one, not by the next in line).
+            for job, fn, arg in answers:
+                _post(job, fn, arg)
 
-    def _execute(self, batch: list[Job[In]]) -> None:
+    def _execute(self, batch: list[Job[In]]) -> list[tuple]:
+        """Run the batch's live jobs; returns the answers to post, (job, _resolve or _fail, value)."""
         now = time.monotonic()
         live: list[Job[In]] = []
+        answers: list[tuple] = []
         for job in batch:
             if job.future.done():  # cancelled: the client disconnected or gave up
                 self._dropped("cancelled")
             elif job.deadline is not None and job.deadline <= now:
                 self._dropped("deadline")
-                _post(job, _fail, DeadlineExceeded("deadline passed while queued; not executed"))
+                answers.append((job, _fail, DeadlineExceeded("deadline passed while queued; not executed")))
             else:
                 live.append(job)
         if not live:
-            return
+            return answers
         t0 = time.monotonic()
         with self._cond:
             self.batches += 1
@@ -331,11 +338,8 @@ class Batcher(Generic[In, Out]):
         self._observe(len(live), exec_s, live)
         if failure is not None:
             log.error("batch of %d failed", len(live), exc_info=failure)
-            for job in live:
-                _post(job, _fail, failure)
-        else:
-            for job, out in zip(live, outputs):
-                _post(job, _resolve, out)
+            return answers + [(job, _fail, failure) for job in live]
+        return answers + [(job, _resolve, out) for job, out in zip(live, outputs)]
 
     def _observe(self, n: int, exec_s: float, jobs: list[Job[In]]) -> None:
         rate = self.workers * n / max(exec_s, 1e-6)  # the drain rate while every worker is busy

@@ -320,6 +320,43 @@ def test_bench_backends_tiny_run(tmp_path):
     assert out["threads"] == 1 and "onnxruntime" in format_backends(out)
 
 
+def test_drain_rate_runs_the_streams_side_by_side_with_their_own_threads():
+    import threading
+
+    torch = pytest.importorskip("torch")
+    from scalablemap.bench.backend_bench import drain_rate
+
+    both = threading.Barrier(2, timeout=10)  # each stream's first call waits for the other's: they run at once
+    seen: dict[str, list[int]] = {}
+
+    def forward():
+        name = threading.current_thread().name
+        if name not in seen:
+            seen[name] = []
+            both.wait()
+        seen[name].append(torch.get_num_threads())
+
+    assert drain_rate(forward, streams=2, threads_each=1, seconds=0.2) > 0
+    assert sorted(seen) == ["stream-0", "stream-1"] and {t for ts in seen.values() for t in ts} == {1}
+
+
+def test_bench_backends_streams_ratios(tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnxruntime")
+    from scalablemap.bench.backend_bench import bench_backends, format_backends
+
+    out = bench_backends(
+        "nano", ["onnxruntime"], rounds=1, repeats=1, warmup=0, threads=2, workdir=str(tmp_path), memory=False,
+        streams=2, stream_seconds=0.5, log=lambda m: None,
+    )  # fmt: skip
+    st = out["streams"]
+    assert (st["streams"], st["threads_each"]) == (2, 1) and list(st["backends"]) == ["torch", "onnxruntime"]
+    t, o = st["backends"]["torch"], st["backends"]["onnxruntime"]
+    assert t["vs_torch_same_streams"] == 1.0 and o["samples_per_s"] > 0
+    assert t["vs_torch_one_stream"] == pytest.approx(t["samples_per_s"] / out["backends"]["torch"]["samples_per_s"])
+    assert "2 streams of 1 thread(s)" in format_backends(out) and torch.get_num_threads() == 2
+
+
 def test_http_overhead_uses_the_backends_own_forward(monkeypatch):
     from scalablemap.bench import backend_bench, serve_bench
 

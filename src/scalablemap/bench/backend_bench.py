@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -81,10 +82,10 @@ def _torch_forward(model, post, images, ego2img, compiled: bool):
     return forward
 
 
-def _engine_forward(name: str, onnx_path: Path, post, images, ego2img, threads: int):
+def _engine_forward(name: str, onnx_path: Path, post, images, ego2img, threads: int, streams: int = 1):
     from scalablemap.model.engines import GRAPH_ENGINES
 
-    engine = GRAPH_ENGINES[name](onnx_path, threads=threads)
+    engine = GRAPH_ENGINES[name](onnx_path, threads, streams)
 
     def forward():
         return post(engine.forward(images, ego2img))
@@ -134,6 +135,52 @@ def interleaved(timers: dict[str, BackendTimer], rounds: int, repeats: int, log=
             per_round[name].append(timer.measure(repeats))
         log(f"round {k + 1}/{rounds}: " + ", ".join(f"{n} {np.median(per_round[n][-1]) * 1e3:.1f} ms" for n in timers))
     return per_round
+
+
+def drain_rate(forward: Callable[[], object], streams: int, threads_each: int, seconds: float) -> float:
+    """Samples/s of `streams` threads calling `forward` back to back for `seconds`, each with `threads_each`
+    torch threads (torch.set_num_threads is per thread with OpenMP; a thread's first torch call sets its
+    threads from the process-wide value, so it is made first)."""
+    counts = [0] * streams
+    stop = time.perf_counter() + seconds
+
+    def loop(i: int) -> None:
+        torch.get_num_threads()
+        torch.set_num_threads(threads_each)
+        while time.perf_counter() < stop:
+            forward()
+            counts[i] += 1
+
+    workers = [threading.Thread(target=loop, args=(i,), name=f"stream-{i}") for i in range(streams)]
+    t0 = time.perf_counter()
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    return sum(counts) / (time.perf_counter() - t0)
+
+
+def stream_throughput(names, timers, preset, checkpoint, onnx_path, threads, streams, rounds, seconds, log) -> dict:
+    """Per backend, the samples/s of `streams` forwards side by side (threads // streams threads each; the
+    engines built for that many streams), in interleaved rounds of `seconds` each."""
+    from scalablemap.bench.model_bench import load_model
+
+    each = max(1, threads // streams)
+    forwards = {}
+    for n in names:
+        if n in ENGINE_BACKENDS:
+            _model, post, cfg = load_model(preset, checkpoint)
+            forwards[n] = _engine_forward(n, onnx_path, post, *_inputs(cfg), each, streams)[0]
+        else:
+            forwards[n] = timers[n].forward  # the module is read-only at inference: one serves every stream
+        drain_rate(forwards[n], streams, each, 0.5)  # warm every stream
+    rates: dict[str, list[float]] = {n: [] for n in names}
+    for k in range(rounds):
+        for n, forward in forwards.items():
+            rates[n].append(drain_rate(forward, streams, each, seconds))
+        log(f"streams round {k + 1}/{rounds}: " + ", ".join(f"{n} {rates[n][-1]:.2f}/s" for n in names))
+    return {"streams": streams, "threads_each": each, "seconds_per_round": seconds, "backends": {
+        n: {"samples_per_s": float(np.median(r)), "per_round": r} for n, r in rates.items()}}  # fmt: skip
 
 
 def summarize_backends(per_round: dict[str, list], reference: str = "torch") -> dict:
@@ -284,9 +331,13 @@ def bench_backends(
     workdir: str | None = None,
     memory: bool = True,
     http_rounds: int = 0,
+    streams: int = 1,
+    stream_seconds: float = 5.0,
     log=print,
 ) -> dict:
-    """Run the comparison; returns the JSON-able result (module docstring). http_rounds 0: no HTTP figure."""
+    """Run the comparison; returns the JSON-able result (module docstring). http_rounds 0: no HTTP figure.
+    streams > 1: also each backend's samples/s with that many forwards side by side (`stream_throughput`), and
+    the ratios to torch eager's one stream and to torch eager's own streams."""
     import tempfile
 
     threads = threads or torch.get_num_threads()
@@ -318,6 +369,14 @@ def bench_backends(
         "fastest": fastest,
         "cpu_peak": cpu_peak(forward_flops(preset, checkpoint), threads, results),
     }
+    if streams > 1:
+        st = stream_throughput(names, timers, preset, checkpoint, onnx, threads, streams, rounds, stream_seconds, log)
+        torch_streams = st["backends"]["torch"]["samples_per_s"]
+        for r in st["backends"].values():
+            r["vs_torch_one_stream"] = r["samples_per_s"] / results["torch"]["samples_per_s"]
+            r["vs_torch_same_streams"] = r["samples_per_s"] / torch_streams
+        out["streams"] = st
+        torch.set_num_threads(threads)
     if http_rounds:
         out["http"] = http_overhead(timers[fastest], preset, checkpoint, http_rounds, repeats, tmp / "serve", log)
     return out
@@ -340,6 +399,14 @@ def format_backends(out: dict) -> str:
         f"forward {cp['forward_gflop']:.2f} GFLOP; peak {cp['peak_gflops'] or float('nan'):.0f} GFLOP/s "
         f"({cp['cores']} cores x {cp['clock_ghz'] or float('nan'):.2f} GHz x {cp['flop_per_cycle_per_core']} FLOP/cycle)"
     )
+    if "streams" in out:
+        st = out["streams"]
+        lines.append(f"{st['streams']} streams of {st['threads_each']} thread(s) side by side:")
+        for n, r in st["backends"].items():
+            lines.append(
+                f"  {n:12s} {r['samples_per_s']:8.2f} samples/s  x{r['vs_torch_one_stream']:.2f} torch one stream  "
+                f"x{r['vs_torch_same_streams']:.2f} torch same streams"
+            )
     if "http" in out:
         h = out["http"]
         lines.append(

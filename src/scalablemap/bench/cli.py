@@ -31,6 +31,12 @@ def _add_model_parser(sub) -> None:
         default=0,
         help="also bench serve's overhead_ratio with the fastest backend, in this many rounds (default 0: skip)",
     )
+    m.add_argument(
+        "--streams",
+        type=int,
+        default=1,
+        help="with --backend: also the samples/s of this many forwards side by side, threads divided (default 1)",
+    )
     m.add_argument("--workdir", help="where the ONNX file and the server logs go (with --backend)")
     m.add_argument("--json", help="write the results here")
 
@@ -168,6 +174,7 @@ def _run_backends(args, log) -> dict:
         workdir=args.workdir,
         memory=not args.no_memory,
         http_rounds=args.http_rounds,
+        streams=args.streams,
         log=log,
     )
     print(format_backends(out))
