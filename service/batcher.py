@@ -165,7 +165,7 @@ class Batcher(Generic[In, Out]):
             t.start()
 
     def stop(self, timeout: float | None = None, drain: bool = True) -> None:
-        """Stop admitting; with `drain`, execute what is queued first; join the worker."""
+        """Stop admitting; with `drain`, execute what is queued first; join the workers."""
         with self._cond:
             self._stopping = True
             if not drain:
@@ -234,7 +234,10 @@ class Batcher(Generic[In, Out]):
             if len(self._queue) >= self.max_queue:
                 raise QueueFull(len(self._queue), self.retry_after_s())
             self._queue.append(job)
-            self._cond.notify_all() if self.workers > 1 else self._cond.notify()
+            if self.workers > 1:
+                self._cond.notify_all()  # the worker allowed to take it may not be the one notify() would wake
+            else:
+                self._cond.notify()
         return job
 
     async def submit(self, item: In, *, deadline: float | None = None) -> Out:

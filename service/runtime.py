@@ -72,7 +72,7 @@ def default_predictor_factory(settings: Settings) -> Predictor:
 def elastic_streams_fit(predictor, plan) -> bool:
     """`--inference-streams` auto: two elastic streams where they pay, the torch engine on a CPU of 2+ cores whose
     forward has 2+ threads. Measured on 2 cores (docs/benchmarks.md): two one-thread forwards side by side
-    drain 1.55x the samples/s of one two-thread forward, and a forward that starts alone keeps both threads."""
+    drain 1.31x the samples/s of one two-thread forward, and a forward that starts alone keeps both threads."""
     return predictor.engine.name == "torch" and predictor.device.type == "cpu" and plan.inference_threads >= 2
 
 
@@ -92,14 +92,17 @@ def rss_bytes(field: str = "VmRSS", pid: int | str = "self") -> int | None:
     return None
 
 
-def memory_bound(settings: Settings, baseline: int, input_shape: tuple[int, int], decode_cap: int) -> dict:
+def memory_bound(
+    settings: Settings, baseline: int, input_shape: tuple[int, int], decode_cap: int, streams: int = 1
+) -> dict:
     """The service's worst-case resident memory (bytes) as a function of its settings (docs/security.md):
 
     baseline (VmHWM when warm: weights, the warm-up batch's activations on every inference stream at once,
       threads)
     + bodies: max_upload_bytes, plus the one copy of the part being joined per upload
       (min(max_upload_bytes, max_uploads x max_image_bytes))
-    + inputs: (max_uploads + max_queue + max_batch_size) x one sample's network input (6 x 3 x Hp x Wp float32)
+    + inputs: (max_uploads + max_queue + streams x max_batch_size) x one sample's network input (6 x 3 x Hp x Wp
+      float32; each inference stream executes up to a batch)
     + decodes: decode_threads x decode_cap x DECODE_BYTES_PER_PIXEL
     + SLACK_BYTES.
     """
@@ -109,7 +112,7 @@ def memory_bound(settings: Settings, baseline: int, input_shape: tuple[int, int]
         "baseline": int(baseline),
         "bodies": settings.max_upload_bytes
         + min(settings.max_upload_bytes, settings.max_uploads * settings.max_image_bytes),
-        "inputs": (settings.max_uploads + settings.max_queue + settings.max_batch_size) * input_bytes,
+        "inputs": (settings.max_uploads + settings.max_queue + streams * settings.max_batch_size) * input_bytes,
         "decodes": settings.effective_decode_threads() * int(decode_cap) * DECODE_BYTES_PER_PIXEL,
         "slack": SLACK_BYTES,
     }
@@ -290,7 +293,7 @@ class Runtime:
             return
         cfg = predictor.cfg
         cap = Limits.from_settings(self.settings).decode_pixel_cap(tuple(cfg.image_size))
-        self.memory = memory_bound(self.settings, baseline, tuple(cfg.padded_size), cap)
+        self.memory = memory_bound(self.settings, baseline, tuple(cfg.padded_size), cap, predictor.streams)
         self.memory["decode_pixel_cap"] = cap
         self.trimmer.request()  # the warm-up's buffers
         log.info("memory bound", extra={f"memory_{k}": v for k, v in self.memory.items()})

@@ -395,5 +395,7 @@ def test_memory_bound_is_the_documented_formula():
     assert m["inputs"] == (16 + 32 + 4) * input_bytes
     assert m["decodes"] == 2 * 5_308_416 * DECODE_BYTES_PER_PIXEL
     assert m["total"] == 400 * 2**20 + m["bodies"] + m["inputs"] + m["decodes"] + SLACK_BYTES
+    two = memory_bound(s, 400 * 2**20, (128, 384), 5_308_416, streams=2)  # each stream executes up to a batch
+    assert two["inputs"] == (16 + 32 + 2 * 4) * input_bytes
     small = memory_bound(Settings(decode_threads=2, max_uploads=2), 0, (128, 384), 1)
     assert small["bodies"] == s.max_upload_bytes + 2 * s.max_image_bytes

@@ -171,7 +171,7 @@ def test_concurrent_max_size_uploads_stay_under_the_stated_bound(server):
     # the stated bound is the documented formula for the default settings, above the warm baseline
     hp, wp = 128, 384  # nano's padded input (216 x 384 with 88 rows cropped)
     baseline = _status_kib(proc.pid, "VmHWM")
-    expected = memory_bound(settings, 0, (hp, wp), svc["max_decode_pixels"])
+    expected = memory_bound(settings, 0, (hp, wp), svc["max_decode_pixels"], info["inference_streams"])
     assert svc["max_decode_pixels"] == SIZE[0] * SIZE[1]
     # the server's own baseline is its VmHWM when it became ready (the kernel updates the high-water mark
     # lazily, so readings taken at different times may differ by a few pages)
