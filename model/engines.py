@@ -54,6 +54,14 @@ class TorchEngine:
         return as_float32(out)
 
 
+def set_threads_here(n: int) -> None:
+    """Give the calling thread `n` torch intra-op threads (torch.set_num_threads is per thread with OpenMP). A
+    thread's first torch call sets its threads from the process-wide value (the last set by any thread), so that
+    call is made first and this thread's own setting sticks; an unchanged count is not set again."""
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
 def graph_forward(engine, imgs: torch.Tensor, ego2img: torch.Tensor) -> dict:
     """The forward of an ONNX engine (`run_arrays`, `output_names`, `static_batch`): float32 arrays in, the output
     dict out; a graph with a fixed batch of 1 runs a larger batch sample by sample."""
@@ -236,6 +244,7 @@ __all__ = [
     "TorchEngine",
     "backend_problem",
     "cached_onnx",
+    "set_threads_here",
     "default_cache_dir",
     "graph_forward",
     "installed_backends",

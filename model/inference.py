@@ -251,11 +251,9 @@ class Predictor:
             running = self._running
         try:
             if self.shared_threads and self.engine.name == "torch":
-                # A thread's first torch call sets its threads from the process-wide value (the last set by any
-                # thread): made first, so that this thread's own setting below sticks; unchanged, nothing is set
-                want = max(1, self.shared_threads // running)
-                if torch.get_num_threads() != want:
-                    torch.set_num_threads(want)
+                from scalablemap.model.engines import set_threads_here
+
+                set_threads_here(max(1, self.shared_threads // running))
             yield
         finally:
             with self._running_lock:

@@ -43,8 +43,9 @@ class ThreadPlan:
     cores: usable cores. inference_threads: the forward's intra-op threads (torch.set_num_threads, an ONNX
     Runtime session's intra_op_num_threads, OpenVINO's INFERENCE_NUM_THREADS). decode_threads: the decode pool's
     size (decodes running while no forward runs). decode_while_inference: decodes allowed beside a forward that
-    has work queued behind it. inference_streams: forwards that may run side by side (the batcher's workers),
-    each with inference_threads threads.
+    has work queued behind it. inference_streams: the fixed inference streams the cores are divided among, each
+    with inference_threads threads (1 for the default elastic streams, which share inference_threads: the
+    predictor's `streams` says how many forwards run side by side).
     """
 
     cores: int

@@ -139,14 +139,14 @@ def interleaved(timers: dict[str, BackendTimer], rounds: int, repeats: int, log=
 
 def drain_rate(forward: Callable[[], object], streams: int, threads_each: int, seconds: float) -> float:
     """Samples/s of `streams` threads calling `forward` back to back for `seconds`, each with `threads_each`
-    torch threads (torch.set_num_threads is per thread with OpenMP; a thread's first torch call sets its
-    threads from the process-wide value, so it is made first)."""
+    torch threads (`set_threads_here`)."""
+    from scalablemap.model.engines import set_threads_here
+
     counts = [0] * streams
     stop = time.perf_counter() + seconds
 
     def loop(i: int) -> None:
-        torch.get_num_threads()
-        torch.set_num_threads(threads_each)
+        set_threads_here(threads_each)
         while time.perf_counter() < stop:
             forward()
             counts[i] += 1
@@ -166,10 +166,11 @@ def stream_throughput(names, timers, preset, checkpoint, onnx_path, threads, str
     from scalablemap.bench.model_bench import load_model
 
     each = max(1, threads // streams)
+    if any(n in ENGINE_BACKENDS for n in names):
+        _model, post, cfg = load_model(preset, checkpoint)  # the engines' post-processing, loaded once
     forwards = {}
     for n in names:
         if n in ENGINE_BACKENDS:
-            _model, post, cfg = load_model(preset, checkpoint)
             forwards[n] = _engine_forward(n, onnx_path, post, *_inputs(cfg), each, streams)[0]
         else:
             forwards[n] = timers[n].forward  # the module is read-only at inference: one serves every stream
