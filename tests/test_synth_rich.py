@@ -1,5 +1,10 @@
 """The rich and distractors scene styles of `scalablemap synth` (issue 25): ground truth unchanged, deterministic,
-every effect family visible where it should be, the clean style's bytes unchanged, option errors, town frames.
+every effect family visible where it should be, the clean style unchanged, option errors, town frames.
+
+"The same sample" across machines: its ground truth (vectors, drivable mask) and metadata are exact, on every
+CPU; its images are the same within a tolerance (`image_differences`), since the drawing's float arithmetic
+rounds differently on another instruction set. Comparisons inside one process (deterministic, another style)
+stay exact.
 
 Frame: nuScenes ego frame (x forward, y left, z up, metres). Small images keep this file well under a minute.
 """
@@ -8,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +23,19 @@ from scalablemap.data.synth import make_sample, random_scene, rig_cameras
 
 SIZE = (320, 180)
 SEED, INDEX = 11, 2
-# make_sample(7, 3, (320, 180)) of the clean style, recorded before the styles existed (commit 960f7f9)
-CLEAN_IMAGES_SHA = "e3057a129d535b4dba8935e4bc4fd63832932cba12258b2f86d3ae6decf043e7"
+# make_sample(7, 3, ...) of the clean style, made by the code before the styles existed (commit 960f7f9):
+# the ground truth and the metadata exactly (they do not depend on the image size), and the six images at
+# 160 x 90 as one PNG (row 1: the cameras 0-2 of CAMERA_ORDER, row 2: 3-5), drawn on a 2-core AVX2-only EPYC
 CLEAN_VECTORS_SHA = "410a24b9850cdc88a931560ca1366ba57758509398ad4697e4d243736ccdf60f"
+CLEAN_DRIVABLE_SHA = "cd9efc53af7b9eceecfe4c85c435bfcd3b407a072cab376187b4bf0f0575098c"
+CLEAN_META = {"generator": "scalablemap.synth", "seed": 7, "index": 3, "traffic": "left", "junction": False,
+              "lanes": [1, 1], "median": "dashed_yellow", "vehicles": 4, "buildings": 19, "crossings": 1,
+              "surround": "sidewalk"}  # fmt: skip
+CLEAN_IMAGES = Path(__file__).with_name("golden_synth_clean.png")
+# images are the same within these: another CPU rounds the drawing's float arithmetic differently, which moves
+# a pixel's edge blend by a grey level or two; a changed drawing (an element moved, recoloured, gone) does not
+MEAN_GREY = 0.5  # the largest mean absolute difference, in grey levels (0-255)
+FAR_GREY, FAR_FRACTION = 8, 0.001  # at most 0.1 % of the pixel values may differ by more than 8 grey levels
 
 
 def _digest(images) -> str:
@@ -62,11 +78,46 @@ def test_rich_sample_is_deterministic(variants):
     assert again["meta"] == variants["rich"]["meta"]
 
 
-def test_clean_style_bytes_are_unchanged():
-    s = make_sample(7, 3, SIZE)
-    assert _digest(s["images"]) == CLEAN_IMAGES_SHA
+def image_differences(recorded: np.ndarray, got: np.ndarray) -> list[str]:
+    """Why two pictures are not the same within the tolerances ([] when they are)."""
+    if recorded.shape != got.shape or recorded.dtype != got.dtype:
+        return [f"shape {recorded.shape} {recorded.dtype} became {got.shape} {got.dtype}"]
+    d = np.abs(recorded.astype(np.int16) - got.astype(np.int16))
+    out = []
+    if d.mean() > MEAN_GREY:
+        out.append(f"mean absolute difference {d.mean():.3f} grey levels > {MEAN_GREY}")
+    if (d > FAR_GREY).mean() > FAR_FRACTION:
+        out.append(f"{(d > FAR_GREY).mean():.4%} of the values differ by more than {FAR_GREY} (> {FAR_FRACTION:.1%})")
+    return out
+
+
+def _mosaic(images) -> np.ndarray:
+    return np.concatenate([np.concatenate(images[:3], axis=1), np.concatenate(images[3:], axis=1)], axis=0)
+
+
+def test_clean_style_is_unchanged():
+    from PIL import Image
+
+    s = make_sample(7, 3, (160, 90))
     assert hashlib.sha256(json.dumps(s["vectors"]).encode()).hexdigest() == CLEAN_VECTORS_SHA
-    assert s["jpeg_quality"] == [90] * 6
+    assert hashlib.sha256(np.ascontiguousarray(s["drivable"]).tobytes()).hexdigest() == CLEAN_DRIVABLE_SHA
+    assert s["meta"] == CLEAN_META and s["jpeg_quality"] == [90] * 6
+    assert image_differences(np.asarray(Image.open(CLEAN_IMAGES)), _mosaic(s["images"])) == []
+    assert make_sample(7, 3, SIZE)["vectors"] == s["vectors"]  # the ground truth does not depend on the size
+
+
+def test_the_image_tolerance_sees_a_real_change():
+    from PIL import Image
+
+    recorded = np.asarray(Image.open(CLEAN_IMAGES))
+    rng = np.random.default_rng(0)
+    jitter = recorded.astype(np.int16) + rng.integers(-1, 2, recorded.shape) * (rng.random(recorded.shape) < 0.2)
+    assert image_differences(recorded, np.clip(jitter, 0, 255).astype(np.uint8)) == []  # another CPU's rounding
+    moved = recorded.copy()
+    moved[100:112, 200:220] = 255 - moved[100:112, 200:220]  # a small element redrawn: 240 pixels of 86 400
+    assert image_differences(recorded, moved)
+    assert image_differences(recorded, np.roll(recorded, 1, axis=1))  # everything shifted by one pixel
+    assert image_differences(recorded, recorded[:, :-1])
 
 
 def _layer(seed, index, effects):
