@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from scalablemap.data.synth import rig_cameras
+from scalablemap.formats.mapworld import TOWN_PROFILE, yaw_quaternion
 from scalablemap.geometry import CAMERA_ORDER
-from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, yaw_quaternion
-from scalablemap.maps.mapfile import TOWN_PROFILE, MapDocument, MapFeature, write_document
+from scalablemap.maps.frames import WINDOW_X, WINDOW_Y
+from scalablemap.maps.mapfile import MapDocument, MapFeature, write_document
 from scalablemap.maps.simulate import LabelNoise, drive_along, observe, write_label_folder
 from scalablemap.shapes import clip_lines, clip_polygon
 

@@ -24,6 +24,7 @@ CAMERA_ORDER: tuple[str, ...] = (
 
 # Class index = position in this tuple; background = len(CLASSES).
 CLASSES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
+LINE_CLASSES: tuple[str, ...] = tuple(c for c in CLASSES if c != "ped_crossing")  # the polyline classes
 
 # Description of the output frame, embedded in every user-facing output.
 EGO_FRAME: dict = {

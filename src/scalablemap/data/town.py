@@ -34,7 +34,6 @@ DEFAULT_ORIGIN = (42.3365, -71.0577)  # Boston, near the nuScenes boston-seaport
 NODE_MARGIN = 75.0  # intersections keep this far from the town's edge (frame windows never leave the town)
 GRID_SPACING = 165.0
 STUB_LENGTH = 260.0  # stub streets run this far past the town's edge (for the cameras; the truth stops at it)
-MAP_FRAME_DESCRIPTION = "x east, y north, metres, at the origin"
 MIN_TOWN_SIZE = (200.0, 200.0)
 MAX_TOWN_SIZE = (5000.0, 5000.0)
 
@@ -669,7 +668,6 @@ def build_town(seed: int, size=TOWN_SIZE) -> Town:
 
 __all__ = [
     "DEFAULT_ORIGIN",
-    "MAP_FRAME_DESCRIPTION",
     "TOWN_SIZE",
     "Element",
     "Plan",

@@ -106,9 +106,9 @@ _STATE: dict = {}
 
 def _frame_job(job) -> tuple[str, str]:
     """Render and write one frame; returns (manifest line, truth-pose line)."""
-    from scalablemap.data.town_drives import yaw_quaternion
     from scalablemap.data.town_io import truth_pose_line
     from scalablemap.data.town_render import cameras, frame_drivable, frame_vectors, render_frame_styled
+    from scalablemap.formats.mapworld import yaw_quaternion
 
     d, k = job
     st = _STATE
@@ -228,8 +228,9 @@ def generate_town(
     from scalablemap.data.town import draw_plan
     from scalablemap.data.town_drives import plan_drives
     from scalablemap.data.town_drives import pose_noise as noise_of
-    from scalablemap.data.town_io import TRUTH_POSES_NAME, town_member
+    from scalablemap.data.town_io import town_member
     from scalablemap.data.town_render import prepare
+    from scalablemap.formats.mapworld import TRUTH_POSES_NAME
     from scalablemap.geo import MapOrigin
 
     fx = _town_effects(scene_style, effects)

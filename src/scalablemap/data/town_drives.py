@@ -198,11 +198,6 @@ def window(x: float, y: float, yaw: float, x_range=(-60.0, 60.0), y_range=(-15.0
     return Polygon([(x + c * u - s * v, y + s * u + c * v) for u, v in corners])
 
 
-def yaw_quaternion(yaw: float) -> list[float]:
-    """[w, x, y, z] of a rotation by `yaw` about z."""
-    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-
-
 __all__ = [
     "FRAME_INTERVAL_US",
     "SPEED_RANGE",
@@ -212,5 +207,4 @@ __all__ = [
     "pose_noise",
     "route_path",
     "window",
-    "yaw_quaternion",
 ]

@@ -203,7 +203,8 @@ def edit_town(plan: Plan, edits_seed: int):
 
 def changes_document(changes: list[dict], origin, town_obj: dict) -> dict:
     """The edits as an RFC 7946 FeatureCollection (profile scalablemap-changes/1)."""
-    from scalablemap.data.town_io import CHANGES_PROFILE, geometry_pair, georef_for, map_frame_member
+    from scalablemap.data.town_io import geometry_pair, georef_for
+    from scalablemap.formats.mapworld import CHANGES_PROFILE, map_frame_member
 
     georef = georef_for(origin)
     feats = []

@@ -1,5 +1,6 @@
 """The files of a town dataset: town.geojson (profile `scalablemap-town/1`), changes.geojson
-(`scalablemap-changes/1`), truth-poses.jsonl and the manifest lines of the frames.
+(`scalablemap-changes/1`), truth-poses.jsonl and the manifest lines of the frames. Their profiles, the map-frame
+member, the decimals and the names are `scalablemap.formats.mapworld`'s (the maps package reads them from there).
 
 GeoJSON here is RFC 7946: geometry in WGS 84 [longitude, latitude] degrees; each feature also carries its
 geometry in the town's map frame (x east, y north, metres, at the origin) in the foreign member `map_geometry`.
@@ -14,25 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from scalablemap.data.town import MAP_FRAME_DESCRIPTION
+from scalablemap.formats.mapworld import (
+    IDENTITY_POSE,
+    LONLAT_DECIMALS,
+    MAP_FRAME_DESCRIPTION,
+    METRE_DECIMALS,
+    TOWN_PROFILE,
+    map_frame_member,
+)
 from scalablemap.geo import GeoReference, MapOrigin
-
-TOWN_PROFILE = "scalablemap-town/1"
-CHANGES_PROFILE = "scalablemap-changes/1"
-TRUTH_POSES_NAME = "truth-poses.jsonl"
-LONLAT_DECIMALS = 9  # 0.1 mm
-MAP_DECIMALS = 4  # 0.1 mm
-IDENTITY_POSE = {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
-
-
-def map_frame_member(origin: MapOrigin) -> dict:
-    return {
-        "name": "map",
-        "description": MAP_FRAME_DESCRIPTION,
-        "units": "metres",
-        "origin": {"lat": origin.lat, "lon": origin.lon, "ellipsoid": origin.ellipsoid},
-        "projection": "azimuthal equidistant centred on the origin, WGS 84 ellipsoid",
-    }
 
 
 def town_member(town, origin: MapOrigin, drives: int, frames: int, pose_noise, edits_seed) -> dict:
@@ -60,7 +51,7 @@ def geometry_pair(geom, georef: GeoReference) -> tuple[dict, dict]:
     """(WGS 84 geometry, map geometry) of a LineString or a one-ring Polygon (rings keep first == last)."""
     rings = _coords(geom)
     ll = [np.round(georef.global_to_lonlat(r), LONLAT_DECIMALS) + 0.0 for r in rings]
-    mp = [np.round(r, MAP_DECIMALS) + 0.0 for r in rings]
+    mp = [np.round(r, METRE_DECIMALS) + 0.0 for r in rings]
     for a, b in ((ll, rings), (mp, rings)):
         for r, src in zip(a, b):
             if np.array_equal(src[0], src[-1]):
@@ -127,13 +118,9 @@ def truth_pose_line(sample_id: str, drive_id: str, timestamp: int, translation, 
 
 
 __all__ = [
-    "CHANGES_PROFILE",
-    "TOWN_PROFILE",
-    "TRUTH_POSES_NAME",
     "element_feature",
     "geometry_pair",
     "georef_for",
-    "map_frame_member",
     "town_document",
     "town_member",
     "truth_pose_line",

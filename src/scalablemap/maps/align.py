@@ -17,12 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from scalablemap.geometry import CLASSES
 from scalablemap.maps.frames import Frame, drives
 from scalablemap.maps.grid import sample_line
 
 NEAR_X = 30.0  # metres ahead/behind: the observations used for alignment
 MAX_PAIR = 2.0  # metres: farthest pairing
-CATEGORIES = ("divider", "boundary", "ped_crossing")  # crossings pin the along-street offset
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ def _frame_points(f: Frame) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(category, map points, unit normals) of a frame's near-range line observations."""
     out = []
     for el in f.elements:
-        if el.category not in CATEGORIES or el.score < 0.3:
+        if el.category not in CLASSES or el.score < 0.3:
             continue
         p = sample_line(el.points, 1.0)
         keep = np.abs(p[:, 0]) <= NEAR_X
@@ -155,7 +155,7 @@ def _drive_obs(frames, idx):
 
 def _reference(all_obs: dict, skip: str) -> dict:
     ref = {}
-    for cat in CATEGORIES:
+    for cat in CLASSES:
         pts = [o[0][o[2] == cat] for d, o in all_obs.items() if d != skip]
         nrm = [o[1][o[2] == cat] for d, o in all_obs.items() if d != skip]
         if pts and sum(len(p) for p in pts):

@@ -20,6 +20,7 @@ import json
 import sys
 from pathlib import Path
 
+from scalablemap.geometry import CLASSES
 from scalablemap.maps.frames import MapInputError
 
 
@@ -130,7 +131,7 @@ def _main_build(args) -> int:
         doc = merge_prior(doc, args.prior, frames)
     write_document(args.out, doc)
     write_document(map_frame_path(args.out), doc, map_frame_only=True)
-    counts = {c: sum(f.category == c for f in doc.features) for c in ("divider", "ped_crossing", "boundary")}
+    counts = {c: sum(f.category == c for f in doc.features) for c in CLASSES}
     print(
         f"map: {len(doc.features)} elements ({', '.join(f'{v} {k}' for k, v in counts.items())}) from "
         f"{len(frames)} frames of {len(doc.members['map']['drives'])} drive(s), "

@@ -24,9 +24,10 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon, shape
 
+from scalablemap.formats.mapworld import CHANGE_MATCH_M, CHANGES_PROFILE, METRE_DECIMALS
+from scalablemap.geometry import CLASSES, LINE_CLASSES
 from scalablemap.maps.frames import MapInputError
 from scalablemap.maps.mapfile import (
-    CHANGES_PROFILE,
     MapDocument,
     MapFeature,
     read_changes,
@@ -45,17 +46,19 @@ SEEN_SUPPORT = 0.6  # ... it is there when seen at least this share of the categ
 GONE_SUPPORT = 0.4  # ... and gone when seen at most this share of it
 ADDED_M = 2.0  # metres: a new line this far from every prior line of its class is added (closer: map error)
 CROSSING_MOVE_M = 5.0  # a crossing gone with a new one this close (and no other) has moved
-LINE_CATS = ("divider", "boundary")
 
 
 @dataclass
-class Piece:
+class ComparedPiece:
+    """A few metres of one element of either map, judged against the other map (the diff's unit of comparison;
+    the build's tile `scalablemap.maps.build.Piece` is another thing)."""
+
     element: int  # index of its feature
     k: int  # position along the element
     points: np.ndarray
     verdict: str = "unchanged"
     distance: float = 0.0
-    partner: Piece | None = None  # a moved prior piece: the new piece where it went
+    partner: ComparedPiece | None = None  # a moved prior piece: the new piece where it went
 
 
 @dataclass
@@ -130,7 +133,7 @@ class SeenArea:
 
     def calibrate(self, prior: list[MapFeature]) -> None:
         """The typical support of each category over the prior's places that the new frames looked at."""
-        for cat in ("divider", "boundary", "ped_crossing"):
+        for cat in CLASSES:
             vals = []
             for f in prior:
                 if f.category != cat:
@@ -181,7 +184,7 @@ def classify_lines(prior: list[MapFeature], new: list[MapFeature], cat: str, thr
     """(prior pieces with verdicts, new pieces with verdicts) for one line category."""
     ptree, pidx, pgeoms = _tree(prior, cat)
     ntree, nidx, ngeoms = _tree(new, cat)
-    new_pieces = [Piece(i, k, p) for i in nidx for k, p in enumerate(split_line(new[i].points))]
+    new_pieces = [ComparedPiece(i, k, p) for i in nidx for k, p in enumerate(split_line(new[i].points))]
     for p in new_pieces:
         near = [pgeoms[j] for j in _near(ptree, pgeoms, pidx, p.points, SEARCH_M)]
         p.distance = _mean_dist(p.points, near)
@@ -192,7 +195,7 @@ def classify_lines(prior: list[MapFeature], new: list[MapFeature], cat: str, thr
     prior_pieces = []
     for i in pidx:
         for k, pts in enumerate(split_line(prior[i].points)):
-            pc = Piece(i, k, pts)
+            pc = ComparedPiece(i, k, pts)
             prior_pieces.append(pc)
             if not seen.judged(pts):
                 pc.verdict = "unseen"
@@ -223,7 +226,7 @@ def _supported(seen: SeenArea, points: np.ndarray, cat: str) -> bool:
     return s is None or s >= SEEN_SUPPORT
 
 
-def _runs(pieces: list[Piece], verdict: str) -> list[list[Piece]]:
+def _runs(pieces: list[ComparedPiece], verdict: str) -> list[list[ComparedPiece]]:
     """Consecutive pieces of one element with this verdict."""
     runs, cur = [], []
     for p in sorted(pieces, key=lambda q: (q.element, q.k)):
@@ -242,7 +245,7 @@ def _runs(pieces: list[Piece], verdict: str) -> list[list[Piece]]:
     return runs
 
 
-def _run_points(run: list[Piece]) -> np.ndarray:
+def _run_points(run: list[ComparedPiece]) -> np.ndarray:
     return np.concatenate([run[0].points] + [p.points[1:] for p in run[1:]])
 
 
@@ -276,7 +279,7 @@ def line_changes(prior, new, cat, thr, seen: SeenArea) -> list[Change]:
             "distance_m": round(float(np.mean([p.distance for p in run])), 3),
             "new_element_id": partner_el.element_id,
             "evidence": _evidence(partner_el),
-            "prior_map_geometry": {"type": "LineString", "coordinates": np.round(pts, 3).tolist()},
+            "prior_map_geometry": {"type": "LineString", "coordinates": np.round(pts, METRE_DECIMALS).tolist()},
         }
         out.append(Change("moved", cat, _order_like(target, pts), False, props))
     for run in _runs(new_pieces, "added"):
@@ -344,14 +347,13 @@ def diff_maps(prior: MapDocument, new: MapDocument, seen: SeenArea, thr: float =
             new.path, f"maps of different origins: the prior's is {prior.origin}, this one's {new.origin}"
         )
     out = []
-    for cat in LINE_CATS:
+    for cat in LINE_CLASSES:
         out.extend(line_changes(prior.features, new.features, cat, thr, seen))
     out.extend(crossing_changes(prior.features, new.features, thr, seen))
     return out
 
 
 # --- scoring and the command ---------------------------------------------------------------------------------------
-MATCH_M = 2.0  # metres: a reported change matches a known one of its kind and category this close
 
 
 def _judged_share(f: MapFeature, seen: SeenArea) -> bool:
@@ -372,7 +374,7 @@ def score_changes(reported: list[Change], truth: MapDocument, seen: SeenArea) ->
         for k, t in enumerate(known):
             if t.properties.get("change") != r.kind or t.category != r.category:
                 continue
-            if shapely.distance(shapely.points(r.points), LineString(t.points)).mean() <= MATCH_M:
+            if shapely.distance(shapely.points(r.points), LineString(t.points)).mean() <= CHANGE_MATCH_M:
                 hit[k] = ok = True
         tp += ok
     by_kind = {}
@@ -388,7 +390,7 @@ def score_changes(reported: list[Change], truth: MapDocument, seen: SeenArea) ->
         "known_in_area_seen": len(known),
         "known_total": len(truth.features),
         "by_kind": by_kind,
-        "match_distance_m": MATCH_M,
+        "match_distance_m": CHANGE_MATCH_M,
     }
 
 
@@ -400,7 +402,7 @@ def changes_document(changes: list[Change], origin: dict, meta: dict) -> MapDocu
             {"prior_map_geometry": c.properties["prior_map_geometry"]} if "prior_map_geometry" in c.properties else {}
         )
         props = {"change": c.kind, **props, "change_id": f"chg-{i:05d}"}
-        feats.append(MapFeature(c.category, np.round(c.points, 3) + 0.0, c.closed, props, extra))
+        feats.append(MapFeature(c.category, np.round(c.points, METRE_DECIMALS) + 0.0, c.closed, props, extra))
     return MapDocument(CHANGES_PROFILE, origin, feats, {"diff": meta})
 
 

@@ -28,12 +28,11 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from scalablemap.evaluation.chamfer import evaluate
+from scalablemap.formats.mapworld import ELEMENT_MATCH_M as MATCH_M
+from scalablemap.geometry import CLASSES as CATS
 from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Frame, MapInputError, manifest_samples, pose_to_2d
 from scalablemap.maps.mapfile import MapFeature, read_map, read_town, same_origin
 from scalablemap.shapes import clip_lines, clip_polygon
-
-MATCH_M = 1.0
-CATS = ("divider", "ped_crossing", "boundary")
 
 
 def read_truth_poses(path: Path) -> dict[str, dict]:

@@ -84,11 +84,6 @@ def pose_to_2d(pose: dict, where: str) -> tuple[np.ndarray, float]:
     return t[:2].copy(), math.atan2(R[1, 0], R[0, 0])
 
 
-def yaw_quaternion(yaw: float) -> list[float]:
-    """(w, x, y, z) of a rotation by `yaw` about z."""
-    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-
-
 @dataclass(frozen=True)
 class ManifestInfo:
     sample_id: str

@@ -16,12 +16,14 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from scalablemap.geometry import CLASSES, LINE_CLASSES
+
 CELL = 0.25  # metres
 TILE = 256  # cells per tile side (64 m)
 SPLAT_RADIUS = 0.5  # metres: an observed line marks the cells within this distance
 SAMPLE_STEP = 0.1  # metres between the points at which an observed line is sampled
-LINE_CATEGORIES = ("divider", "boundary")
-GRID_CATEGORIES = ("divider", "boundary", "ped_crossing")  # crossings mark the cells they cover
+LINE_CATEGORIES = LINE_CLASSES  # the classes grown into centre lines
+GRID_CATEGORIES = CLASSES  # every class marks the cells it covers (crossings their area)
 QUANTUM = 1.0 / 1024  # weights are multiples of this: float32 sums are then exact in any order (< 16384 frames
 # per cell), so a build split by tile (Ray) adds up to the same grid as the local one
 

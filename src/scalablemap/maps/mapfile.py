@@ -20,16 +20,17 @@ from typing import Any
 
 import numpy as np
 
+from scalablemap.formats.mapworld import (
+    CHANGES_PROFILE,
+    IDENTITY_POSE,
+    LONLAT_DECIMALS,
+    MAP_PROFILE,
+    METRE_DECIMALS,
+    TOWN_PROFILE,
+    map_frame_member,
+)
 from scalablemap.geometry import CLASSES, orient_ring
 from scalablemap.maps.frames import MapInputError
-
-MAP_PROFILE = "scalablemap-map/1"
-TOWN_PROFILE = "scalablemap-town/1"
-CHANGES_PROFILE = "scalablemap-changes/1"
-MAP_FRAME_DESCRIPTION = "x east, y north, metres, at the origin"
-PROJECTION = "azimuthal equidistant centred on the origin, WGS 84 ellipsoid"
-DECIMALS_LONLAT = 9  # about 0.1 mm
-DECIMALS_M = 3
 
 
 @dataclass
@@ -64,7 +65,7 @@ class Projection:
 
         o = MapOrigin(float(origin["lat"]), float(origin["lon"]), origin.get("ellipsoid", "wgs84"))
         self.origin = {"lat": o.lat, "lon": o.lon, "ellipsoid": o.ellipsoid}
-        self._ref = GeoReference({"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}, o)
+        self._ref = GeoReference(IDENTITY_POSE, o)
 
     def to_lonlat(self, points: np.ndarray) -> np.ndarray:
         return self._ref.global_to_lonlat(points)
@@ -77,16 +78,6 @@ def same_origin(a: dict, b: dict, tol_deg: float = 1e-7) -> bool:
     return abs(float(a["lat"]) - float(b["lat"])) <= tol_deg and abs(float(a["lon"]) - float(b["lon"])) <= tol_deg
 
 
-def map_frame_member(origin: dict) -> dict:
-    return {
-        "name": "map",
-        "description": MAP_FRAME_DESCRIPTION,
-        "units": "metres",
-        "origin": dict(origin),
-        "projection": PROJECTION,
-    }
-
-
 def geometry(points: np.ndarray, closed: bool, category: str, decimals: int | None) -> dict:
     p = np.asarray(points, dtype=np.float64)
     if decimals is not None:
@@ -97,15 +88,15 @@ def geometry(points: np.ndarray, closed: bool, category: str, decimals: int | No
 
 
 def _feature_json(f: MapFeature, proj: Projection | None, fid: Any) -> dict:
-    metres = geometry(f.points, f.closed, f.category, DECIMALS_M)
+    metres = geometry(f.points, f.closed, f.category, METRE_DECIMALS)
     if proj is None:
         geom = metres
     else:
         ll = proj.to_lonlat(f.points)
-        geom = geometry(ll, f.closed, f.category, DECIMALS_LONLAT)
+        geom = geometry(ll, f.closed, f.category, LONLAT_DECIMALS)
         if geom["type"] == "Polygon":  # the same ring order in both: orient in metres, convert vertex by vertex
             ring = np.asarray(metres["coordinates"][0], dtype=np.float64)
-            geom = {"type": "Polygon", "coordinates": [np.round(proj.to_lonlat(ring), DECIMALS_LONLAT).tolist()]}
+            geom = {"type": "Polygon", "coordinates": [np.round(proj.to_lonlat(ring), LONLAT_DECIMALS).tolist()]}
     props = {"category": f.category, "closed": bool(f.closed), **f.properties}
     out = {"type": "Feature", "id": fid, "geometry": geom, "properties": props}
     if proj is not None:

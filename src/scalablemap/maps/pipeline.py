@@ -10,10 +10,11 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from scalablemap.formats.mapworld import MAP_PROFILE
 from scalablemap.maps.align import align_drives
 from scalablemap.maps.build import BuildOptions, BuiltElement, build_elements
 from scalablemap.maps.frames import Frame, MapInputError, load_frames
-from scalablemap.maps.mapfile import MAP_PROFILE, MapDocument, MapFeature, same_origin
+from scalablemap.maps.mapfile import MapDocument, MapFeature, same_origin
 
 CATEGORY_PREFIX = {"divider": "div", "ped_crossing": "ped", "boundary": "bnd"}
 

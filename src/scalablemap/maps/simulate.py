@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Element, Frame, yaw_quaternion
+from scalablemap.formats.mapworld import yaw_quaternion
+from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Element, Frame
 from scalablemap.maps.mapfile import MapFeature
 from scalablemap.shapes import clip_lines, clip_polygon
 

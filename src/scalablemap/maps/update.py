@@ -1,8 +1,8 @@
 """`map build --prior MAP`: add a new build to an existing map, element by element (map frame metres).
 
 A prior element and a new one of the same category are the same element when at least half of the shorter one's
-points lie within `MATCH_M` of the other (crossings: centres within 2 m). Matched: the geometry of the one seen by
-more frames (the longer one on a tie), observations and in-view counts added, support recomputed, first_seen /
+points lie within `ELEMENT_MATCH_M` (scalablemap.formats.mapworld) of the other (crossings: centres within 2 m).
+Matched: the geometry of the one seen by more frames (the longer one on a tie), observations and in-view counts added, support recomputed, first_seen /
 last_seen widened, the prior's element_id kept. A prior element that the new frames had in view but did not see
 keeps its observations while its in-view count grows, so its support falls; it is dropped below `min_support`
 (that is how an element that disappeared leaves an updated map; `map diff` reports it). Prior elements the new
@@ -17,12 +17,11 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
 
+from scalablemap.formats.mapworld import ELEMENT_MATCH_M
 from scalablemap.maps.build import BuildOptions
 from scalablemap.maps.frames import Frame, MapInputError
 from scalablemap.maps.mapfile import MapDocument, MapFeature, read_map, same_origin
 from scalablemap.maps.pipeline import CATEGORY_PREFIX
-
-MATCH_M = 1.0
 
 
 def _sample(f: MapFeature) -> np.ndarray:
@@ -39,7 +38,7 @@ def same_element(a: MapFeature, b: MapFeature) -> bool:
     pa, pb = _sample(a), _sample(b)
     short, other = (pa, b) if len(pa) <= len(pb) else (pb, a)
     d = shapely.distance(shapely.points(short), LineString(other.points))
-    return float((d <= MATCH_M).mean()) >= 0.5
+    return float((d <= ELEMENT_MATCH_M).mean()) >= 0.5
 
 
 def _merged(p: MapFeature, n: MapFeature) -> MapFeature:
