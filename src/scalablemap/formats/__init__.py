@@ -5,6 +5,10 @@
 - `scalablemap.formats.geojson`: the service's GeoJSON profile (`scalablemap-ego/1`): encode predicted elements
   to a FeatureCollection in the ego frame (plus the optional global-frame members from an ego pose) and decode
   one back to elements, with errors that name the field.
+- `scalablemap.formats.mapworld`: the map world's files (a town truth, a built map, a change set, truth poses):
+  their profiles, the `map_frame` member, the written decimals, the truth poses' rotation, the frame window of a
+  label file and the matching distances the files record. `scalablemap.data` writes towns with them and
+  `scalablemap.maps` reads and writes maps with them.
 - `scalablemap.formats.problem`: the RFC 9457 problem+json error body (`{type, title, status, detail, instance,
   request_id, errors: [{field, message}]}`): build it (the service, the stand-in server), read it (the client).
 
