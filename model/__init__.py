@@ -1,4 +1,5 @@
-"""scalablemap.model: the ScalableMap network in plain PyTorch (see model/README in docs)."""
+"""scalablemap.model: the ScalableMap network in plain PyTorch (its modules and contracts: docs/architecture.md,
+section "Model"; presets and training: docs/training.md)."""
 
 from scalablemap._extras import MissingDependency
 

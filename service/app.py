@@ -1,14 +1,21 @@
 """The FastAPI application: `create_app(settings, predictor_factory=None)`.
 
-Routes, one router per concern: POST /v1/predict (service/predict.py), GET /healthz (liveness) and GET /readyz
-(readiness) (service/routes/health.py), GET /metrics (Prometheus, service/routes/metrics.py), GET /v1/model and GET /
-(service/routes/info.py), the Open Inference Protocol v2 under /v2 (service/routes/v2.py), GET /docs and
-/openapi.json (FastAPI). This module builds the app, its middleware and
-lifespan; it holds no route. `UploadAdmissionMiddleware` (service/admission.py) admits prediction uploads
-when they arrive (503 when the upload budget is full) and times their bodies (408). With `api_keys` set,
-`AuthMiddleware` (service/deps.py) protects every route except /healthz and /readyz, and the OpenAPI document
-names the bearer scheme. With OTEL_* asking for traces (and the [otel] extra installed), `TracingMiddleware`
-(service/tracing.py), outermost, gives each request its OpenTelemetry server span; otherwise it is not added.
+Routes, one router per concern (this module builds the app, its middleware and lifespan; it holds no route):
+- POST /v1/predict (service/predict.py);
+- GET /healthz (liveness) and GET /readyz (readiness) (service/routes/health.py);
+- GET /metrics (Prometheus, service/routes/metrics.py);
+- GET /v1/model and GET / (service/routes/info.py);
+- the Open Inference Protocol v2 (service/routes/v2.py): GET /v2, its probes GET /v2/health/live and GET
+  /v2/health/ready, and GET /v2/models/{name}, GET .../ready and POST .../infer (also under
+  /v2/models/{name}/versions/{version});
+- GET /docs and /openapi.json (FastAPI).
+
+`UploadAdmissionMiddleware` (service/admission.py) admits prediction uploads when they arrive (503 when the upload
+budget is full) and times their bodies (408). With `api_keys` set, `AuthMiddleware` (service/deps.py) protects every
+route except the four probes (`PUBLIC_PATHS`: /healthz, /readyz, /v2/health/live, /v2/health/ready), and the
+OpenAPI document names the bearer scheme. With OTEL_* asking for traces (and the [otel] extra installed),
+`TracingMiddleware` (service/tracing.py), outermost, gives each request its OpenTelemetry server span; otherwise it
+is not added.
 
 The model loads in a background thread started by the lifespan, so the socket is bound (and /healthz
 answers) while weights load and warm up; /readyz is 503 until then. All outputs are in the nuScenes ego

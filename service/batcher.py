@@ -1,4 +1,5 @@
-"""A generic dynamic batcher: one worker thread, a bounded queue, futures resolved on the event loop.
+"""A generic dynamic batcher: N worker threads (`workers`, 1 by default) sharing one bounded queue, futures
+resolved on the event loop.
 
 Free of torch and of any HTTP framework, so a fake callback can test it.
 
@@ -6,13 +7,15 @@ Shape (after BentoML's dispatcher, with its weaknesses fixed):
 - a job is (enqueue time, input, asyncio future, optional deadline);
 - `submit` puts a job on a bounded deque or raises `QueueFull` with a `retry_after_s` estimated from the
   measured drain rate;
-- ONE worker thread owns the device. It sleeps on a `threading.Condition` (no polling), takes the oldest job,
-  then waits at most `max_wait_ms` *counted from that job's arrival* (not from the worker's wake-up) for
-  up to `max_batch_size` jobs, drops jobs whose future is already done (client gone, cancelled) or whose
-  deadline has passed, and calls `fn(inputs) -> outputs` with `len(outputs) == len(inputs)` asserted;
+- each worker thread (the service runs one per inference stream) sleeps on one shared `threading.Condition` (no
+  polling). Worker i takes queued work only while workers 0..i-1 each hold a batch, so at low load worker 0
+  serves every request and the others join under load; with several workers idle, each takes an equal part of
+  what is queued. A worker takes the oldest job, then waits at most `max_wait_ms` *counted from that job's
+  arrival* (not from the worker's wake-up) for up to `max_batch_size` jobs, drops jobs whose future is already
+  done (client gone, cancelled) or whose deadline has passed, and calls `fn(inputs) -> outputs` with
+  `len(outputs) == len(inputs)` asserted; `fn` may thus run on several threads at once;
 - results and exceptions go back with `loop.call_soon_threadsafe` (after the drain estimate and the
-  metrics are updated); a failing batch fails only its own
-  futures (`set_exception`), the worker keeps running.
+  metrics are updated); a failing batch fails only its own futures (`set_exception`), the worker keeps running.
 """
 
 from __future__ import annotations
@@ -100,7 +103,7 @@ class Batcher(Generic[In, Out]):
     """Dynamic batcher around `fn(list[In]) -> list[Out]`.
 
     Args:
-        fn: the batch callback, run on the worker thread only.
+        fn: the batch callback, run on the worker threads only (on several at once when `workers` > 1).
         max_batch_size: most jobs per call of `fn`.
         max_wait_ms: how long the oldest job may wait for companions (0 = take what is queued now).
         max_queue: most jobs waiting (not counting the batch being executed).
