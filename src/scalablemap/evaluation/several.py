@@ -47,7 +47,7 @@ def ratios(results: list[dict], names: list[str]) -> dict:
 
 def _per_folder(args, folders: list[str]) -> list:
     """A copy of the arguments per folder, each checked (EvalError / ValueError before any scoring)."""
-    from scalablemap.evaluation.cli import EvalError, _check_args
+    from scalablemap.evaluation.scoring import EvalError, check_args
 
     if getattr(args, "predictions", None):
         raise EvalError("several --data folders need --checkpoint (a --predictions file covers one dataset)")
@@ -57,13 +57,13 @@ def _per_folder(args, folders: list[str]) -> list:
     for folder in folders:
         a = copy.copy(args)
         a.data = str(folder)
-        _check_args(a)
+        check_args(a)
         copies.append(a)
     return copies
 
 
 def main_several(args, folders: list[str]) -> int:
-    from scalablemap.evaluation.cli import EvalError, _json_doc, _record, _write_json, format_table, run
+    from scalablemap.evaluation.scoring import EvalError, format_table, json_doc, record_result, run, write_json
 
     names = _names(folders)
     results = []
@@ -74,7 +74,7 @@ def main_several(args, folders: list[str]) -> int:
                 a.checkpoint = args.out  # the copy the first result went into gets the later ones too
             result = run(a)
             sys.stdout.write(("\n" if i else "") + f"data: {folders[i]}\n" + format_table(result) + "\n")
-            if getattr(args, "record", False) and _record(a, result) is None:
+            if getattr(args, "record", False) and record_result(a, result) is None:
                 return 2
             results.append(result)
     except (EvalError, ValueError, OSError) as e:
@@ -85,8 +85,8 @@ def main_several(args, folders: list[str]) -> int:
     for key, r in extra["mAP_ratio"].items():
         sys.stdout.write(f"mAP {key}: {'n/a' if r is None else f'{r:.3f}'} (ratio of the mAPs)\n")
     if args.json_out:
-        sets = [{"data": str(f), **_json_doc(r)} for f, r in zip(folders, results)]
-        _write_json(args.json_out, {"sets": sets, **extra})
+        sets = [{"data": str(f), **json_doc(r)} for f, r in zip(folders, results)]
+        write_json(args.json_out, {"sets": sets, **extra})
     return 0
 
 
