@@ -128,6 +128,7 @@ class Predictor:
         self.engine = TorchEngine(self.model, self.device, autocast)  # `use_backend` swaps it for an exported graph
         self.backend_forward_ms: dict[str, float] | None = None  # what `auto` measured
         self.streams = 1  # forwards allowed at once (`set_streams`; the service's inference streams)
+        self._graph: tuple[Path, int | None] | None = None  # a graph engine's (file, threads): rebuilt by set_streams
         self.shared_threads: int | None = None  # elastic streams: the threads the running forwards share
         self._lock = threading.BoundedSemaphore(1)
         self._running = 0  # forwards executing now
@@ -230,7 +231,8 @@ class Predictor:
         return self.engine.forward(imgs, ego2img)
 
     def set_streams(self, streams: int, shared_threads: int | None = None) -> None:
-        """Let `streams` forwards run at once (before `use_backend`, which builds a graph engine for that many).
+        """Let `streams` forwards run at once, before or after `use_backend` (a graph engine already built for
+        another count is built again for this one: OpenVINO compiles a stream and an infer request per forward).
         The module and the graph sessions are read-only at inference, so concurrent calls are safe.
 
         shared_threads: elastic streams for the torch engine on the CPU: a forward that starts alone runs on all
@@ -239,9 +241,14 @@ class Predictor:
         thread with OpenMP, so each forward sets its own)."""
         if int(streams) < 1:
             raise ValueError(f"streams must be >= 1, got {streams}")
+        rebuild = self._graph is not None and int(streams) != self.streams
         self.streams = int(streams)
         self.shared_threads = int(shared_threads) if shared_threads else None
         self._lock = threading.BoundedSemaphore(self.streams)
+        if rebuild:
+            from scalablemap.model.engines import GRAPH_ENGINES
+
+            self.engine = GRAPH_ENGINES[self.engine.name](*self._graph, self.streams)
 
     @contextmanager
     def _forward_threads(self):
@@ -297,6 +304,7 @@ class Predictor:
             backend = min(self.backend_forward_ms, key=self.backend_forward_ms.get)
             log.info("backend auto: %s is the fastest (forward ms %s)", backend, self.backend_forward_ms)
         self.engine = built[backend]
+        self._graph = None if backend == "torch" else (graph, threads)
 
     def _graph_file(self, onnx, cache_dir) -> Path:
         from scalablemap.model.engines import cached_onnx

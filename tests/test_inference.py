@@ -151,3 +151,33 @@ def test_elastic_streams_give_a_lone_forward_every_thread_and_two_forwards_half_
     assert info["inference_streams"] == 2 and info["inference_threads"] == "elastic, 2 shared"
     p.engine = _ThreadsSeen(p.engine.engine, gate=threading.Barrier(2, timeout=10))
     assert p.warmup(1) == (1,) and len(p.engine.seen) == 2  # both streams warmed at once (the barrier passed)
+
+
+def test_streams_before_or_after_use_backend_build_the_graph_engine_for_that_many(monkeypatch, tmp_path):
+    """set_streams and use_backend in either order: the graph engine ends up built for the streams asked."""
+    from scalablemap.model import engines
+
+    class FakeGraphEngine:
+        name, version = "onnxruntime", "fake"
+
+        def __init__(self, path, threads=None, streams=1):
+            self.path, self.threads, self.streams = path, threads, streams
+
+    monkeypatch.setitem(engines.GRAPH_ENGINES, "onnxruntime", FakeGraphEngine)
+    monkeypatch.setattr(engines, "backend_problem", lambda backend: None)
+    graph = tmp_path / "model.onnx"
+    for streams_first in (True, False):
+        p = tiny_predictor()
+        monkeypatch.setattr(p, "_graph_file", lambda onnx, cache_dir: graph)
+        if streams_first:
+            p.set_streams(3)
+        p.use_backend("onnxruntime", threads=2)
+        if not streams_first:
+            assert p.engine.streams == 1
+            p.set_streams(3)
+        assert (p.engine.path, p.engine.threads, p.engine.streams) == (graph, 2, 3), streams_first
+        assert p.info()["inference_streams"] == 3
+    torch_p = tiny_predictor()
+    engine = torch_p.engine
+    torch_p.set_streams(2)  # the torch engine serves any number of streams as it is
+    assert torch_p.engine is engine and torch_p.info()["inference_streams"] == 2
