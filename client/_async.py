@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import httpx
 
-from scalablemap.client import _constants as C
 from scalablemap.client._base import NOT_GIVEN, BaseMapClient, PreparedRequest, TimeoutTypes, _Server
-from scalablemap.client._errors import MapClientError
+from scalablemap.client._errors import InvalidInputError, MapClientError
 from scalablemap.client._retry import RAISE, RETURN
 from scalablemap.client._types import MapPrediction, ModelInfo
 
@@ -30,6 +29,9 @@ class AsyncMapClient(BaseMapClient):
         api_key: sent as `Authorization: Bearer <key>`.
         timeout: per-try timeout in seconds (or an httpx.Timeout; None = no timeout).
         max_retries: retries after the first try on connection errors, timeouts, 429 and 503.
+        image_format, jpeg_quality: how images that are not JPEG or PNG files (arrays, PIL images, other formats)
+            are encoded for upload (JPEG quality 1..100).
+        headers: extra headers sent with every request.
         transport: an httpx async transport (e.g. httpx.MockTransport in tests).
         light_uploads: downscale each image to the served model's input size (`input_size` of GET /v1/model, asked
             once) before uploading, and scale the intrinsics sent to match (docs/geo-and-uploads.md).
@@ -38,39 +40,15 @@ class AsyncMapClient(BaseMapClient):
         http_client: an httpx.AsyncClient to use instead of the client's own (not closed by `close()`).
     """
 
-    def __init__(
-        self,
-        base_url: str | Sequence[str],
-        *,
-        api_key: str | None = None,
-        timeout: float | httpx.Timeout | None = C.DEFAULT_TIMEOUT,
-        max_retries: int = C.DEFAULT_MAX_RETRIES,
-        image_format: str = C.DEFAULT_IMAGE_FORMAT,
-        jpeg_quality: int = C.JPEG_QUALITY,
-        headers: Mapping[str, str] | None = None,
-        light_uploads: bool = False,
-        upload_size: tuple[int, int] | None = None,
-        light_image_format: str = C.LIGHT_IMAGE_FORMAT,
-        light_jpeg_quality: int = C.LIGHT_JPEG_QUALITY,
-        transport: httpx.AsyncBaseTransport | None = None,
-        http_client: httpx.AsyncClient | None = None,
-    ):
-        super().__init__(
-            base_url,
-            api_key=api_key,
-            timeout=timeout,
-            max_retries=max_retries,
-            image_format=image_format,
-            jpeg_quality=jpeg_quality,
-            headers=headers,
-            light_uploads=light_uploads,
-            upload_size=upload_size,
-            light_image_format=light_image_format,
-            light_jpeg_quality=light_jpeg_quality,
-        )
+    # the constructor is BaseMapClient's (one definition for both clients)
+    def _open_http(self, transport, http_client) -> httpx.AsyncClient:
         self._upload_size_lock: asyncio.Lock | None = None
-        self._owns_http = http_client is None
-        self._http = http_client or httpx.AsyncClient(
+        if http_client is not None and not isinstance(http_client, httpx.AsyncClient):
+            raise InvalidInputError(
+                f"http_client must be an httpx.AsyncClient for AsyncMapClient (httpx.Client is for MapClient), "
+                f"got {type(http_client).__name__}"
+            )
+        return http_client or httpx.AsyncClient(
             transport=transport, limits=self._limits(), timeout=self._httpx_timeout(NOT_GIVEN)
         )
 

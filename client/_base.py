@@ -396,7 +396,10 @@ class PreparedRequest:
 
 
 class BaseMapClient:
-    """Shared state and policy of `MapClient` / `AsyncMapClient` (no I/O)."""
+    """Shared state and policy of `MapClient` / `AsyncMapClient` (no I/O).
+
+    The constructor is defined once, here, for both clients (their docstrings describe its arguments); each
+    client opens its own kind of httpx client in `_open_http`."""
 
     def __init__(
         self,
@@ -412,6 +415,8 @@ class BaseMapClient:
         upload_size: tuple[int, int] | None = None,
         light_image_format: str = C.LIGHT_IMAGE_FORMAT,
         light_jpeg_quality: int = C.LIGHT_JPEG_QUALITY,
+        transport: httpx.BaseTransport | httpx.AsyncBaseTransport | None = None,
+        http_client: httpx.Client | httpx.AsyncClient | None = None,
     ):
         urls = [base_url] if isinstance(base_url, str) else list(base_url)
         if not urls:
@@ -446,6 +451,13 @@ class BaseMapClient:
         self._custom_headers = dict(headers or {})
         self._rr = 0
         self._lock = threading.Lock()
+        self._owns_http = http_client is None  # a client given by the caller is the caller's to close
+        self._http = self._open_http(transport, http_client)
+
+    def _open_http(self, transport, http_client):
+        """The httpx client this client sends with: `http_client`, else a new one on `transport` (the subclass's
+        kind: httpx.Client or httpx.AsyncClient)."""
+        raise NotImplementedError
 
     @property
     def base_urls(self) -> list[str]:

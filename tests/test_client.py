@@ -683,3 +683,24 @@ def test_real_sleep_is_bounded():
     t = time.perf_counter()
     c._sleep(0.0)
     assert time.perf_counter() - t < 0.05
+
+
+def test_both_clients_share_one_constructor_and_refuse_the_other_kind_of_http_client():
+    import inspect
+
+    sync_sig, async_sig = inspect.signature(smc.MapClient), inspect.signature(smc.AsyncMapClient)
+    names = list(sync_sig.parameters)
+    assert names == list(async_sig.parameters) and names[0] == "base_url"
+    assert {"api_key", "light_uploads", "upload_size", "transport", "http_client"} <= set(names)
+    assert all(p.kind is p.KEYWORD_ONLY for p in list(sync_sig.parameters.values())[1:])
+    with pytest.raises(smc.InvalidInputError, match="http_client must be an httpx.Client for MapClient"):
+        smc.MapClient("http://127.0.0.1:9", http_client=httpx.AsyncClient())
+    with pytest.raises(smc.InvalidInputError, match="httpx.AsyncClient for AsyncMapClient"):
+        smc.AsyncMapClient("http://127.0.0.1:9", http_client=httpx.Client())
+    with pytest.raises(smc.InvalidInputError, match="jpeg_quality"):  # the checks run for either client
+        smc.AsyncMapClient("http://127.0.0.1:9", jpeg_quality=0)
+    own = httpx.Client()
+    with smc.MapClient("http://127.0.0.1:9", http_client=own, max_retries=0):
+        pass
+    assert not own.is_closed  # the caller's client stays the caller's to close
+    own.close()
