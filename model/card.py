@@ -11,7 +11,8 @@ metadata under `model_card` (`scalablemap.model.checkpoint` writes and rewrites 
                     records none), effects, image_size, range (synthetic); version, split (nuScenes); parts
                     (one such description per folder of a run over several)
     training        {"runs": [...]}: one record per run, oldest first (steps, samples, seed, init, precision, ema,
-                    batch_size, processes, lr, wall_time_s, torch, machine, date)
+                    batch_size, processes, lr, warmup_iters, photometric, grid_mask, wall_time_s, torch, machine,
+                    date; the recipe members a run's writer did not record are absent)
     heldout         measured results, each: mAP, AP (class -> {threshold: AP, "mean": AP}), bands, protocol
                     (evaluator, thresholds in metres, x_range / y_range in the ego frame), data (as
                     training_data), date
@@ -108,6 +109,11 @@ def _count(v, where, out):
 def _int(v, where, out):
     if isinstance(v, bool) or not isinstance(v, int):
         out.append(f"{where}: expected a whole number, got {v!r}"[:300])
+
+
+def _bool(v, where, out):
+    if not isinstance(v, bool):
+        out.append(f"{where}: expected true or false, got {v!r}"[:300])
 
 
 def _number(v, where, out, optional=False):
@@ -224,6 +230,9 @@ _RUN = _object(
         "batch_size": _count,
         "processes": _count,
         "lr": _number,
+        "warmup_iters": _count,
+        "photometric": _bool,
+        "grid_mask": _bool,
         "wall_time_s": _opt_number,
         "torch": _text,
         "machine": _text,
@@ -504,8 +513,37 @@ def with_heldout(card: dict, entry: dict) -> dict:
     return check_card({**card, "heldout": (kept + [entry])[-MAX_HELDOUT:]})
 
 
+def _plural(n: int, word: str) -> str:
+    return f"{n:,} {word}{'' if n == 1 else 'es' if word.endswith('s') else 's'}"
+
+
+def run_recipe(run: dict) -> str:
+    """One run of `training.runs` as a line: its steps, data, batch, learning rate, warm-up, augmentation,
+    precision, EMA and start, each only where the run recorded it."""
+    bits = [f"{run['steps']:,} steps"]
+    if run.get("samples") is not None:
+        bits.append(f"{run['samples']:,} samples")
+    if run.get("batch_size") is not None:
+        procs = run.get("processes")
+        bits.append(f"batch {run['batch_size']}" + (f" ({_plural(procs, 'process')})" if procs else ""))
+    if run.get("lr") is not None:
+        bits.append(f"lr {run['lr']:g}")
+    if run.get("warmup_iters") is not None:
+        bits.append(f"warm-up {run['warmup_iters']}")
+    for key, name in (("photometric", "photometric jitter"), ("grid_mask", "GridMask")):
+        if key in run:
+            bits.append(f"{name} {'on' if run[key] else 'off'}")
+    if run.get("precision"):
+        bits.append(run["precision"])
+    if run.get("ema") is not None:
+        bits.append(f"EMA {run['ema']:g}")
+    bits.append(f"from {run['init']}" if run.get("init") else "from scratch")
+    return ", ".join(bits)
+
+
 def summary(card: dict) -> list[tuple[str, str]]:
-    """(label, text) rows for a table: data, steps, the latest held-out result, use and limitations."""
+    """(label, text) rows for a table: data, steps, the recipe of every run (`run_recipe`: what trained these
+    weights), the latest held-out results, use and limitations."""
     data = card["training_data"]
     bits = [data["kind"], f"{data['samples']:,} samples"]
     bits += [f"seed {', '.join(map(str, data['seeds']))}"] if data.get("seeds") else []
@@ -514,6 +552,7 @@ def summary(card: dict) -> list[tuple[str, str]]:
         ("training data", ", ".join(bits)),
         ("training", f"preset {card['preset']}, {card['steps']:,} steps in {len(card['training']['runs'])} run(s)"),
     ]
+    rows += [(f"trained: run {i}", run_recipe(run)) for i, run in enumerate(card["training"]["runs"], 1)]
     for e in card["heldout"][-3:]:
         d = e["data"]
         seeds = f" seed {', '.join(map(str, d['seeds']))}" if d.get("seeds") else ""

@@ -1,6 +1,8 @@
 """`scalablemap info`: a model summary of a preset (and optionally a checkpoint).
 
-The model is built on the `meta` device to count parameters, so no weights are allocated.
+The model is built on the `meta` device to count parameters, so no weights are allocated. Two recipes, never
+mixed: the preset's (`preset_recipe`, under the preset's name: what `train --preset NAME` starts from) and, for a
+checkpoint, the runs that trained it, from its model card (`trained_with`, one line per run).
 """
 
 from __future__ import annotations
@@ -67,16 +69,37 @@ def summarize(cfg: ModelConfig) -> dict:
             "from_scratch": {"frozen": [], "trainable_parameters": trainable},
             "with_backbone_weights": {"frozen": frozen, "trainable_parameters": trainable_pretrained},
         },
-        "recipe": {
-            "batch_size": cfg.optim.batch_size,
-            "lr": cfg.optim.lr,
-            "epochs": cfg.optim.epochs,
-            "warmup_iters": cfg.optim.warmup_iters,
-            "photometric": cfg.augment.photometric,
-            "grid_mask": cfg.augment.grid_mask,
-        },
+        "preset_recipe": preset_recipe(cfg.name),
         "frame": EGO_FRAME,
     }
+
+
+def preset_recipe(name: str) -> dict | None:
+    """The built-in preset `name`'s training recipe (what `scalablemap train --preset NAME` starts from), or None
+    for a config of another name. Never a checkpoint's: a checkpoint was trained by the runs its model card records
+    (`trained_with`), and the config it stores holds only the last run's optimiser settings."""
+    if name not in PRESETS:
+        return None
+    cfg = get_preset(name)
+    return {
+        "preset": name,
+        "batch_size": cfg.optim.batch_size,
+        "lr": cfg.optim.lr,
+        "epochs": cfg.optim.epochs,
+        "warmup_iters": cfg.optim.warmup_iters,
+        "photometric": cfg.augment.photometric,
+        "grid_mask": cfg.augment.grid_mask,
+    }
+
+
+def _recipe_text(recipe: dict | None, name: str) -> str:
+    if recipe is None:
+        return f"none: {name!r} is not a built-in preset"
+    return (
+        f"batch {recipe['batch_size']} (global), lr {recipe['lr']:g}, {recipe['epochs']:g} epochs by default, "
+        f"warm-up {recipe['warmup_iters']}, photometric jitter {'on' if recipe['photometric'] else 'off'}, "
+        f"GridMask {'on' if recipe['grid_mask'] else 'off'}"
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -122,17 +145,16 @@ def _table(info: dict) -> str:
             f"frozen: {', '.join(info['backbone_init']['with_backbone_weights']['frozen']) or 'nothing'}; "
             f"{info['backbone_init']['with_backbone_weights']['trainable_parameters']:,} trainable",
         ),
-        (
-            "recipe",
-            ", ".join(f"{k} {v}" for k, v in info["recipe"].items()),
-        ),
+        (f"recipe of preset {info['preset']}", _recipe_text(info["preset_recipe"], info["preset"])),
         ("num_instances", info["num_instances"]),
         ("classes", ", ".join(info["classes"])),
         ("frame", "ego: x forward, y left, z up, metres, origin rear axle on the ground"),
     ]
-    for k in ("checkpoint", "sha256", "checkpoint_meta"):
+    for k in ("checkpoint", "sha256"):
         if k in info:
             rows.append((k, info[k]))
+    if "checkpoint_meta" in info:
+        rows.append(("checkpoint_meta", ", ".join(f"{k} {v}" for k, v in info["checkpoint_meta"].items()) or "none"))
     rows += _card_rows(info)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
@@ -145,7 +167,10 @@ def _card_rows(info: dict) -> list[tuple[str, str]]:
     if info.get("model_card_error"):
         return [("model card", f"not shown: {info['model_card_error']}")]
     if info.get("model_card") is None:
-        return [("model card", "none (the checkpoint records no training data or held-out results)")]
+        return [
+            ("model card", "none (the checkpoint records no training data or held-out results)"),
+            ("model card: trained", "not recorded (no model card: the recipe that trained these weights is unknown)"),
+        ]
     from scalablemap.model.card import summary
 
     return [(f"model card: {k}", v) for k, v in summary(info["model_card"])]
@@ -172,6 +197,8 @@ def main(args: argparse.Namespace) -> int:
         if problem:  # the weights load; the card is only documentation
             print(f"scalablemap info: warning: --checkpoint {problem}", file=sys.stderr)
             extra["model_card_error"] = problem
+        card = extra["model_card"]
+        extra["trained_with"] = None if card is None else card["training"]["runs"]  # the recipe that made them
     else:
         cfg = get_preset(args.preset)
     info = {**summarize(cfg), **extra}

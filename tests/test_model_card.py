@@ -181,6 +181,9 @@ def test_train_writes_the_card_into_every_checkpoint(trained):
         assert run["ema"] == (0.9 if "ema" in name else None)
         assert run["precision"] == "fp32" and run["torch"] == torch.__version__ and run["init"] is None
         assert run["machine"].startswith("cpu: ") and run["wall_time_s"] >= 0
+        cfg = tiny_cfg()  # the recipe the run used, recorded with it
+        assert (run["lr"], run["warmup_iters"]) == (cfg.optim.lr, cfg.optim.warmup_iters)
+        assert (run["photometric"], run["grid_mask"]) == (cfg.augment.photometric, cfg.augment.grid_mask)
         assert card["heldout"] == []
 
 
@@ -319,6 +322,41 @@ def test_info_shows_the_shipped_card():
     assert card["training_data"]["kind"] == "synthetic" and card == mc.read_card(default_checkpoint_path())
     table = cli("info", "--checkpoint", "embedded").stdout
     assert "model card: training data" in table and "synthetic, 11,500 samples, seed 1000" in table
+
+
+def test_info_shows_the_runs_that_trained_the_checkpoint_and_the_preset_recipe_under_its_name():
+    card = mc.read_card(default_checkpoint_path())
+    r = cli("info", "--checkpoint", "embedded", "--json")
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["trained_with"] == card["training"]["runs"] and "recipe" not in got
+    assert {run["batch_size"] for run in got["trained_with"]} == {4}  # what trained it: batch 4, never 64
+    assert got["preset_recipe"] == {"preset": "nano", "batch_size": 4, "lr": 1e-3, "epochs": 10.0,
+                                    "warmup_iters": 100, "photometric": True, "grid_mask": False}  # fmt: skip
+    table = cli("info", "--checkpoint", "embedded").stdout
+    assert re.search(r"^recipe of preset nano +batch 4 \(global\), lr 0.001, .*GridMask off$", table, re.M), table
+    last = re.search(r"^model card: trained: run 6 +(.*)$", table, re.M).group(1)
+    assert last.startswith("7,200 steps, 11,500 samples, batch 4 (1 process), lr 0.0006, bf16 autocast, EMA 0.999")
+    assert "batch_size 64" not in table and "GridMask on" not in table and "{" not in table
+    preset_only = cli("info", "--preset", "paper-r50-long", "--json")
+    recipe = json.loads(preset_only.stdout)["preset_recipe"]
+    assert (recipe["preset"], recipe["batch_size"], recipe["grid_mask"]) == ("paper-r50-long", 64, True)
+    assert "trained_with" not in json.loads(preset_only.stdout)  # a preset was trained by nothing yet
+
+
+def test_info_of_a_new_checkpoint_shows_its_recorded_warmup_and_augmentation(trained):
+    table = cli("info", "--checkpoint", trained / "b" / "model_final.safetensors").stdout
+    runs = re.findall(r"^model card: trained: run (\d) +(.*)$", table, re.M)
+    assert [n for n, _ in runs] == ["1", "2"], table
+    assert "warm-up 100, photometric jitter on, GridMask off, fp32" in runs[1][1]
+    assert runs[0][1].endswith("from scratch") and "from model_final.safetensors (sha256 " in runs[1][1]
+    assert re.search(r"^recipe of preset tiny +none: 'tiny' is not a built-in preset$", table, re.M), table
+    from scalablemap.model.checkpoint import save_checkpoint
+
+    model, cfg, _ = load_checkpoint(trained / "a" / "model_final.safetensors")
+    bare = save_checkpoint(trained / "bare.safetensors", model, cfg)  # no card
+    table = cli("info", "--checkpoint", bare).stdout
+    assert re.search(r"^model card: trained +not recorded", table, re.M), table
 
 
 def test_v1_model_shows_the_shipped_card():

@@ -3,7 +3,8 @@ constructors are `scalablemap.model.card`'s).
 
 The card of a run's weights: the data (what its dataset folder's dataset.json says about itself, and the sample
 count), this run's record (steps so far, seed, warm-start source, precision, EMA decay of these weights, global
-batch, processes, learning rate, wall time across resumes, torch version, machine, date) after the runs of the
+batch, processes, learning rate, warm-up iterations, photometric jitter and GridMask on or off, wall time across
+resumes, torch version, machine, date) after the runs of the
 --init checkpoint's own card, so a chain of warm starts keeps its whole history. Held-out results are not carried
 over from --init: they measured other weights (`scalablemap eval --record` adds new ones).
 """
@@ -71,6 +72,9 @@ def card_base(cfg, opts, sizes: list[int], batch_per_process: int, world: int, a
         "batch_size": int(batch_per_process * world),
         "processes": int(world),
         "lr": float(cfg.optim.lr),
+        "warmup_iters": int(cfg.optim.warmup_iters),
+        "photometric": bool(cfg.augment.photometric),
+        "grid_mask": bool(cfg.augment.grid_mask),
         "torch": torch.__version__,
         "machine": machine_description(opts.device),
     }
