@@ -302,16 +302,23 @@ def test_the_shipped_card_agrees_with_the_readme():
     assert card["training_data"]["kind"] == "synthetic" and card["training_data"]["seeds"] == [1000]
     assert card["training_data"]["samples"] == 11_500 and len(card["training"]["runs"]) == 6
     readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("## The default checkpoint") :]
-    assert f"--steps {card['training']['runs'][-1]['steps']} " in section
+    readme_section = readme[readme.index("## The default checkpoint") :].split("\n## ", 1)[0]
+    training = (ROOT / "docs" / "training.md").read_text()
+    log = training[training.index("## The default checkpoint: how it was made") :]
+    steps = [f"--steps {run['steps']} " for run in card["training"]["runs"]]
+    assert all(s in log for s in steps), steps  # every run's command is in the training log
+    assert "--steps 8800 " in log  # the fifth run's first command, cut at step 5,000 and resumed with 7700
     first = card["heldout"][0]
     assert first["data"]["seeds"] == [424242] and first["data"]["samples"] == 300
-    for cls, aps in first["AP"].items():
-        row = f"| {cls} | {aps['0.5']:.3f} | {aps['1.0']:.3f} | {aps['1.5']:.3f} | {aps['mean']:.3f} |"
-        assert row in section, row
-    assert f"**{first['mAP']:.3f}**" in section
     second = card["heldout"][1]
-    assert second["data"]["seeds"] == [31337] and re.search(rf"mAP\s+{second['mAP']:.3f} ", section)
+    for section in (readme_section, log):  # the held-out table in the README and in the log agree with the card
+        for cls, aps in first["AP"].items():
+            row = f"| {cls} | {aps['0.5']:.3f} | {aps['1.0']:.3f} | {aps['1.5']:.3f} | {aps['mean']:.3f} |"
+            assert row in section, row
+        assert f"**{first['mAP']:.3f}**" in section
+        assert second["data"]["seeds"] == [31337] and re.search(rf"mAP\s+{second['mAP']:.3f} ", section)
+    assert "trained from scratch on clean synthetic scenes only" in readme_section
+    assert "collapses on rich scenes" in readme_section and "0.054" in readme_section
     assert "not for real camera images" in card["limitations"] and "convert-nuscenes" in card["real_model"]
 
 
