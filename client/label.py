@@ -234,11 +234,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "x forward, y left, z up, metres, or --crs wgs84) written atomically, an index.jsonl, a failures.jsonl; "
         "resumable."
     )
-    add_label_arguments(parser, engine="http")
+    add_label_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
+    """`scalablemap label` with --engine http (the parser also holds the Ray engine's options)."""
+
     def label(options: LabelOptions, progress: Progress) -> LabelSummary:
+        if not args.server:
+            raise LabelUsageError("--server URL is needed with --engine http (the default); or use --engine ray")
+
         async def go() -> LabelSummary:
             stop = asyncio.Event()
             loop = asyncio.get_running_loop()

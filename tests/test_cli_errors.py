@@ -221,6 +221,6 @@ def test_train_never_writes_over_an_earlier_run(workdir, tmp_path):
     assert "--overwrite" in res.stderr and (run / "metrics.jsonl").read_text() == "an earlier run"
     res = _cli(workdir, "train", *base, "--resume", "--overwrite")
     assert res.returncode == 2 and "exclude each other" in res.stderr
-    _module, parser = command_parser("train", [*base, "--overwrite"])
+    _module, parser = command_parser("train")
     check_args(parser.parse_args([*base, "--overwrite"]))  # --overwrite clears the old run's files, only those
     assert sorted(p.name for p in run.iterdir()) == ["notes.txt"]

@@ -157,7 +157,7 @@ def parse_problem(argv: list[str]) -> str | None:
         return f"unknown command {name!r}"
     err = io.StringIO()
     try:
-        _module, parser = command_parser(name, rest)
+        _module, parser = command_parser(name)
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             parser.parse_args(rest)
     except SystemExit as e:

@@ -13,6 +13,7 @@ from map_util import ORIGIN, drives, town_features, write_world
 
 from scalablemap.maps import extract
 from scalablemap.maps.build import BuildOptions, build_elements
+from scalablemap.maps.draw import CHANGE_COLOURS
 from scalablemap.maps.evaluate import evaluate_map
 from scalablemap.maps.frames import MapInputError, load_frames
 from scalablemap.maps.grid import CELL, TILE
@@ -302,7 +303,7 @@ def test_diff_finds_the_edits_and_never_calls_unseen_removed(tmp_path):
 
     with Image.open(tmp_path / "changes.png") as im:
         px = np.asarray(im.convert("RGB")).reshape(-1, 3)
-    assert ((px == (220, 0, 0)).all(axis=1)).sum() > 50  # removed, drawn red
+    assert ((px == CHANGE_COLOURS["removed"]).all(axis=1)).sum() > 50  # removed, in its own colour
 
 
 def test_diff_refuses_what_is_not_a_map(world, tmp_path):

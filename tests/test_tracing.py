@@ -507,7 +507,7 @@ def test_label_options_take_traceparent_from_the_flag_or_the_environment():
     from scalablemap.labeling import LabelUsageError, add_label_arguments, options_from_args
 
     parser = argparse.ArgumentParser()
-    add_label_arguments(parser, engine="http")
+    add_label_arguments(parser)
     base = ["--manifest", "m.jsonl", "--server", "http://map", "--out", "o"]
     env = {"TRACEPARENT": TRACEPARENT, "TRACESTATE": "k=v"}
     o = options_from_args(parser.parse_args(base), environ=env)

@@ -13,6 +13,10 @@ import difflib
 import importlib
 import re
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from scalablemap.console import error_line, usage_error
 
 # name -> (module, one-line help, the extra it needs; None = the base install)
 COMMANDS: dict[str, tuple[str, str, str | None]] = {
@@ -30,6 +34,24 @@ COMMANDS: dict[str, tuple[str, str, str | None]] = {
 }
 
 
+@dataclass(frozen=True)
+class Variant:
+    """A second implementation of a command, chosen by the command's parsed arguments (never by reading argv)."""
+
+    module: str
+    extra: str | None
+    applies: Callable[[argparse.Namespace], bool]
+    adds_arguments: bool  # its module's add_arguments adds its own options to the command's one parser
+
+
+VARIANTS: dict[str, Variant] = {
+    # Ray Data: the model in Ray actors; the Ray options join the labeler's in one parser
+    "label": Variant("scalablemap.fleet.cli", "ray", lambda a: a.engine == "ray", adds_arguments=True),
+    # a whole map (map frame), its options declared with the rest of render's
+    "render": Variant("scalablemap.maps.render_cli", "geo", lambda a: a.map is not None, adds_arguments=False),
+}
+
+
 class CommandParser(argparse.ArgumentParser):
     """An argument parser whose usage errors are one sentence on stderr (exit 2): the problem, naming the option,
     the closest known option for a mistyped one, and where the help is. Sub-parsers inherit it."""
@@ -42,7 +64,11 @@ class CommandParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         hint = self._closest(message)
-        self.exit(2, f"{self.prog}: error: {message}{hint} (see `{self.prog} --help`)\n")
+        self.exit(
+            2,
+            error_line(self.prog.removeprefix("scalablemap").strip(), f"{message}{hint} (see `{self.prog} --help`)")
+            + "\n",
+        )
 
     def _closest(self, message: str) -> str:
         """'; did you mean --samples?' for the first mistyped option, given or behind a missing required one."""
@@ -69,8 +95,7 @@ def _missing(name: str, exc: ModuleNotFoundError, extra: str | None) -> int:
     err = explain(exc, f"scalablemap {name}", prefer=extra)
     if err is None:
         raise exc
-    print(f"error: {err}", file=sys.stderr)
-    return 2
+    return usage_error(name, err)
 
 
 def _top_parser() -> argparse.ArgumentParser:
@@ -83,63 +108,60 @@ def _top_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="store_true", help="print the version and exit")
     p.add_argument("command", nargs="?", help="one of the commands below")
+    p.add_argument("arguments", nargs=argparse.REMAINDER, help="the command's options (`scalablemap COMMAND -h`)")
     return p
 
 
-def _command_module(name: str, rest: list[str]) -> tuple[str, str | None]:
-    """(module, extra) that implements `scalablemap NAME` for these arguments (label --engine ray: the fleet)."""
-    module_name, _help, extra = COMMANDS[name]
-    engine = CommandParser(prog=f"scalablemap {name}", add_help=False)
-    engine.add_argument("--engine", choices=("http", "ray"), default="http")
-    if name == "label" and engine.parse_known_args(rest)[0].engine == "ray":  # Ray Data: scalablemap.fleet
-        module_name, extra = "scalablemap.fleet.cli", "ray"
-    if name == "render" and any(a == "--map" or a.startswith("--map=") for a in rest):  # a whole map
-        module_name, extra = "scalablemap.maps.render_cli", "geo"
-    return module_name, extra
-
-
-def command_parser(name: str, rest: list[str]):
-    """(module, parser) of the subcommand `name` as `main` builds them for the arguments `rest` (the docs' tests
-    parse every documented command line with it). ModuleNotFoundError when an optional extra is missing."""
-    module = importlib.import_module(_command_module(name, rest)[0])
+def command_parser(name: str):
+    """(module, parser) of the subcommand `name`: one parser holding every option of the command, its second
+    implementation's included (the docs' tests parse every documented command line with it).
+    ModuleNotFoundError when an optional extra is missing."""
+    module = importlib.import_module(COMMANDS[name][0])
     parser = CommandParser(prog=f"scalablemap {name}", description=COMMANDS[name][1])
-    if name == "label":
-        parser.add_argument(
-            "--engine",
-            choices=("http", "ray"),
-            default="http",
-            help="http: concurrent requests to running services (default); ray: a Ray Data job, the model in "
-            "Ray actors or, with --server, actors calling services (the [ray] extra; see docs/fleet.md)",
-        )
     module.add_arguments(parser)  # may read the model's config (the ablation rows, for `train`)
+    variant = VARIANTS.get(name)
+    if variant is not None and variant.adds_arguments:
+        importlib.import_module(variant.module).add_arguments(parser)
     return module, parser
 
 
+def implementation(name: str, args: argparse.Namespace) -> tuple[str, str | None]:
+    """(module, extra) that runs the parsed `scalablemap NAME` (label --engine ray: the fleet; render --map: a
+    whole map)."""
+    module, _help, extra = COMMANDS[name]
+    variant = VARIANTS.get(name)
+    if variant is not None and variant.applies(args):
+        return variant.module, variant.extra
+    return module, extra
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
     top = _top_parser()
-    if not argv or argv[0] in ("-h", "--help"):
-        top.print_help()
-        return 0
-    if argv[0] == "--version":
+    ns = top.parse_args(sys.argv[1:] if argv is None else argv)
+    if ns.version:
         from scalablemap import __version__
 
         print(__version__)
         return 0
-    name, rest = argv[0], argv[1:]
+    if ns.command is None:
+        top.print_help()
+        return 0
+    name = ns.command
+    if name not in COMMANDS:
+        top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
     if name in ("serve", "train", "eval", "bench", "info"):  # torch commands: allocator tuning before torch runs
         from scalablemap._malloc import tune_malloc
 
         tune_malloc()
-    if name not in COMMANDS:
-        top.error(f"unknown command {name!r}; choose from {', '.join(COMMANDS)}")
-    extra = _command_module(name, rest)[1]
     try:
-        module, parser = command_parser(name, rest)
+        module, parser = command_parser(name)
     except ModuleNotFoundError as e:  # an optional extra is missing (importing the module or building its options)
-        return _missing(name, e, extra)
-    args = parser.parse_args(rest)
+        return _missing(name, e, COMMANDS[name][2])
+    args = parser.parse_args(ns.arguments)
+    module_name, extra = implementation(name, args)
     try:
+        if module_name != module.__name__:
+            module = importlib.import_module(module_name)
         rc = module.main(args)
     except ModuleNotFoundError as e:  # a lazily imported optional dependency (e.g. torch for eval --checkpoint)
         return _missing(name, e, extra)

@@ -698,18 +698,27 @@ class _RefuseKey(argparse.Action):
         setattr(namespace, self.dest, option_string)
 
 
-def _add_source_arguments(parser: argparse.ArgumentParser, engine: str) -> None:
-    if engine == "ray":  # a URI must stay a string (Path would fold 's3://' into 's3:/')
-        parser.add_argument(
-            "--manifest",
-            required=True,
-            help="manifest.jsonl: a local path or a URI pyarrow reads (s3://, gs://, hdfs://, file://)",
-        )
-        server_help = "call these services from the model actors instead of loading the model (repeatable)"
-    else:
-        parser.add_argument("--manifest", required=True, type=Path, help="manifest.jsonl (ground truth is ignored)")
-        server_help = "server base URL; repeat for several (round robin with failover)"
-    parser.add_argument("--server", required=engine != "ray", action="append", metavar="URL", help=server_help)
+def _add_source_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--engine",
+        choices=("http", "ray"),
+        default="http",
+        help="http: concurrent requests to running services (default); ray: a Ray Data job, the model in "
+        "Ray actors or, with --server, actors calling services (the [ray] extra; see docs/fleet.md)",
+    )
+    parser.add_argument(  # a URI must stay a string (Path would fold 's3://' into 's3:/')
+        "--manifest",
+        required=True,
+        help="manifest.jsonl (ground truth is ignored); with --engine ray also a URI pyarrow reads (s3://, gs://, "
+        "hdfs://, file://)",
+    )
+    parser.add_argument(
+        "--server",
+        action="append",
+        metavar="URL",
+        help="server base URL; repeat for several (round robin with failover). Needed with --engine http; with "
+        "--engine ray the model actors call these services instead of loading the model",
+    )
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     parser.add_argument(
         "--overwrite",
@@ -719,9 +728,13 @@ def _add_source_arguments(parser: argparse.ArgumentParser, engine: str) -> None:
     )
 
 
-def _add_request_arguments(parser: argparse.ArgumentParser, engine: str) -> None:
-    per = "with --server: requests in flight per model actor" if engine == "ray" else "requests in flight"
-    parser.add_argument("--concurrency", type=int, default=DEFAULT_CONCURRENCY, help=f"{per} (default 8)")
+def _add_request_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--concurrency",
+        type=int,
+        default=DEFAULT_CONCURRENCY,
+        help="requests in flight (with --engine ray and --server: per model actor; default 8)",
+    )
     parser.add_argument(
         "--api-key-file",
         type=Path,
@@ -810,11 +823,11 @@ def _add_frame_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
 
 
-def add_label_arguments(parser: argparse.ArgumentParser, *, engine: str = "http") -> None:
-    """The arguments both engines take (`engine` "http" or "ray" picks the help and whether --server is
-    required); an engine adds its own after these."""
-    _add_source_arguments(parser, engine)
-    _add_request_arguments(parser, engine)
+def add_label_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments both engines take, `--engine` among them (`scalablemap label` has one parser: the Ray
+    engine adds its own options to it, `scalablemap.fleet.cli`)."""
+    _add_source_arguments(parser)
+    _add_request_arguments(parser)
     _add_input_arguments(parser)
     _add_frame_arguments(parser)
 

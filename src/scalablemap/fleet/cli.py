@@ -1,4 +1,4 @@
-"""`scalablemap label --engine ray`: the labelers' shared arguments (`scalablemap.labeling`) plus Ray's.
+"""`scalablemap label --engine ray`: Ray's options, beside the labelers' shared ones (`scalablemap.labeling`).
 
     scalablemap label --engine ray --manifest s3://bucket/fleet/manifest.jsonl --out labels/ \\
         [--checkpoint model.safetensors | --server http://gpu-a:8000 ...] [--ray-address auto] \\
@@ -21,15 +21,12 @@ from scalablemap._extras import require
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from scalablemap.labeling import add_label_arguments
-
-    parser.description = (
-        "Label a dataset manifest on a Ray cluster (Ray Data: CPU decode tasks, a pool of model actors): one "
-        "GeoJSON per sample (ego frame: x forward, y left, z up, metres, or --crs wgs84) written atomically, an "
-        "index.jsonl, a failures.jsonl; the HTTP labeler's layout, resumable by either."
+    """The Ray engine's own options, added to `scalablemap label`'s one parser after the labelers' shared ones."""
+    g = parser.add_argument_group(
+        "--engine ray",
+        "Label on a Ray cluster (Ray Data: CPU decode tasks, a pool of model actors); the HTTP labeler's folder "
+        "layout, resumable by either",
     )
-    add_label_arguments(parser, engine="ray")
-    g = parser.add_argument_group("Ray")
     g.add_argument("--checkpoint", default=None, help="weights the actors load (default: the embedded nano checkpoint)")
     g.add_argument("--preset", default="nano", help="preset when no --checkpoint is given (default nano)")
     g.add_argument(
