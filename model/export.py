@@ -221,6 +221,18 @@ def read_metadata(path: str | Path) -> dict:
     return json.loads(extra[METADATA_FILE]) if extra[METADATA_FILE] else {}
 
 
+def export_mismatch(meta: dict, checkpoint_sha256: str | None) -> str | None:
+    """Why an export whose metadata is `meta` (`read_metadata`) is not of the checkpoint `checkpoint_sha256`, in
+    words, or None when it is (an untrained model, sha256 None, takes any export). The one identity rule: the
+    service checks it before binding its port and again when it loads the graph."""
+    made_from = meta.get("scalablemap.checkpoint_sha256")
+    if checkpoint_sha256 is None or made_from == checkpoint_sha256:
+        return None
+    if made_from is None:
+        return "carries no scalablemap.checkpoint_sha256 metadata (it is not an export of `scalablemap export`)"
+    return f"was exported from checkpoint {made_from}, not the served {checkpoint_sha256}"
+
+
 def load_program(path: str | Path) -> torch.nn.Module:
     """An exported .pt2 as a callable module: (imgs, ego2img) -> tuple of raw outputs."""
     return torch.export.load(str(path)).module()
@@ -245,6 +257,7 @@ __all__ = [
     "as_output_dict",
     "example_inputs",
     "export_metadata",
+    "export_mismatch",
     "export_onnx",
     "export_program",
     "io_shapes",

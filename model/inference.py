@@ -62,6 +62,20 @@ def resolve_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
+def checkpoint_file(preset: str, checkpoint: str | Path | None, use_default: bool = True) -> Path | None:
+    """The file `Predictor.load` reads: `checkpoint`, else the embedded default for `nano` (when it is there),
+    else None (an untrained model). The service checks this file before it binds its port."""
+    if checkpoint is not None:
+        return Path(checkpoint)
+    if use_default and preset == "nano":
+        from scalablemap.model import checkpoint as ckpt
+
+        default = ckpt.default_checkpoint_path()
+        if default is not None and Path(default).exists():
+            return Path(default)
+    return None
+
+
 def resolve_batch_mode(batch_mode: str, device: torch.device) -> str:
     if batch_mode not in BATCH_MODES:
         raise ValueError(f"batch_mode must be one of {BATCH_MODES}, got {batch_mode!r}")
@@ -127,6 +141,7 @@ class Predictor:
         autocast = None if dtype == "float32" else DTYPES[dtype]
         self.engine = TorchEngine(self.model, self.device, autocast)  # `use_backend` swaps it for an exported graph
         self.backend_forward_ms: dict[str, float] | None = None  # what `auto` measured
+        self.graph_file: Path | None = None  # the ONNX file an exported-graph backend runs (`use_backend`)
         self.streams = 1  # forwards allowed at once (`set_streams`; the service's inference streams)
         self.shared_threads: int | None = None  # elastic streams: the threads the running forwards share
         self._lock = threading.BoundedSemaphore(1)
@@ -151,11 +166,7 @@ class Predictor:
         from scalablemap.model.card import card_for_display
 
         dev = resolve_device(device)
-        path = Path(checkpoint) if checkpoint is not None else None
-        if path is None and use_default_checkpoint and preset == "nano":
-            default = ckpt.default_checkpoint_path()
-            if default is not None and Path(default).exists():
-                path = Path(default)
+        path = checkpoint_file(preset, checkpoint, use_default_checkpoint)
         if path is not None:
             if not path.exists():
                 raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -288,6 +299,7 @@ class Predictor:
             )
         names = engines.installed_backends() if backend == "auto" else (backend,)
         graph = self._graph_file(onnx, cache_dir) if any(n != "torch" for n in names) else None
+        self.graph_file = graph
         built = {
             n: self.engine if n == "torch" else engines.GRAPH_ENGINES[n](graph, threads, self.streams) for n in names
         }
@@ -300,7 +312,7 @@ class Predictor:
 
     def _graph_file(self, onnx, cache_dir) -> Path:
         from scalablemap.model.engines import cached_onnx
-        from scalablemap.model.export import read_metadata
+        from scalablemap.model.export import export_mismatch, read_metadata
 
         if onnx is None:
             batch = "1" if self.batch_mode == "sequential" else "dynamic"
@@ -308,12 +320,9 @@ class Predictor:
         path = Path(onnx)
         if not path.is_file():
             raise FileNotFoundError(f"--onnx {path} does not exist")
-        meta = read_metadata(path)
-        made_from = meta.get("scalablemap.checkpoint_sha256")
-        if self.checkpoint_sha256 is not None and made_from != self.checkpoint_sha256:
-            raise ValueError(
-                f"--onnx {path} was exported from checkpoint {made_from}, not the loaded {self.checkpoint_sha256}"
-            )
+        mismatch = export_mismatch(read_metadata(path), self.checkpoint_sha256)
+        if mismatch:
+            raise ValueError(f"--onnx {path} {mismatch}")
         return path
 
     def predict(self, batch: Sequence, score_threshold=None, max_elements=None) -> list[list[dict]]:
@@ -375,6 +384,7 @@ class Predictor:
             "dtype": self.dtype,
             "backend": self.engine.name,
             "backend_version": self.engine.version,
+            **({"onnx_file": str(self.graph_file)} if self.graph_file and self.engine.name != "torch" else {}),
             "inference_streams": self.streams,
             **({"inference_threads": f"elastic, {self.shared_threads} shared"} if self.shared_threads else {}),
             **({"backend_forward_ms": dict(self.backend_forward_ms)} if self.backend_forward_ms else {}),
@@ -400,6 +410,7 @@ __all__ = [
     "InputBuilder",  # re-exported from scalablemap.model.preprocess
     "as_float32",  # re-exported from scalablemap.model.precision
     "Predictor",
+    "checkpoint_file",
     "resolve_batch_mode",
     "resolve_device",
 ]

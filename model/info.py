@@ -9,6 +9,7 @@ import argparse
 import json
 import sys
 
+from scalablemap.console import readable
 from scalablemap.geometry import EGO_FRAME
 from scalablemap.model.config import PRESETS, ModelConfig, get_preset
 
@@ -132,7 +133,7 @@ def _table(info: dict) -> str:
     ]
     for k in ("checkpoint", "sha256", "checkpoint_meta"):
         if k in info:
-            rows.append((k, info[k]))
+            rows.append((k, readable(info[k])))  # a dict in words, not its repr
     rows += _card_rows(info)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -164,6 +164,7 @@ def create_app(
     tracing = tracing_from_environment()  # OTEL_* (service/tracing.py); None: off, no middleware, no import
     if tracing is not None:  # outermost: the server span covers the whole request, its ids are in every log line
         app.add_middleware(TracingMiddleware, tracing=tracing)
+        runtime.tracing = tracing.summary()
     _include_routers(app, settings)
     _base_openapi = app.openapi
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from scalablemap.console import error_line, usage_error
+
 # flag -> Settings field
 _FLAGS = {
     "preset": ("--preset", str, "model preset when no checkpoint is given (default nano)"),
@@ -49,7 +51,7 @@ _FLAGS = {
 # Keys themselves are never accepted on argv (every local user can read a process list): these flags only say so.
 _REFUSED_KEY_FLAGS = ("--api-key", "--api-keys")
 _REFUSED_KEY_MESSAGE = (
-    "scalablemap serve: {flag} is not accepted: a key on the command line is visible in the process list; "
+    "{flag} is not accepted: a key on the command line is visible in the process list; "
     "set SCALABLEMAP_API_KEYS in the environment or pass --api-keys-file FILE (SCALABLEMAP_API_KEYS_FILE), "
     "one key per line"
 )
@@ -88,12 +90,17 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def startup_problem(settings) -> str | None:
-    """A sentence naming what makes the model load fail before the server starts (a --checkpoint that is not a
-    file, --device cuda on a machine without CUDA), or None. The model load states any other reason itself."""
+    """A sentence naming what makes the model load fail, found before the server binds its port by cheap checks
+    (a --checkpoint that is not a file or whose safetensors header does not parse, an --onnx that is not an ONNX
+    file or not an export of the checkpoint, --device cuda without CUDA), or None. The load, in the background
+    after binding, states any other reason itself (the file and the reason, in one line)."""
     path = settings.checkpoint
     if path is not None and not path.is_file():
         what = "is a folder" if path.is_dir() else "does not exist"
         return f"--checkpoint {path} {what} (or SCALABLEMAP_CHECKPOINT); give a .safetensors file"
+    problem = _file_problem(settings)
+    if problem:
+        return problem
     from .tracing import config_problem
 
     traces = config_problem()  # an OTEL_* value the service cannot honour
@@ -107,6 +114,36 @@ def startup_problem(settings) -> str | None:
 
         if not torch.cuda.is_available():
             return f"--device {settings.device}: CUDA is not available on this machine; use --device cpu or auto"
+    return None
+
+
+def _file_problem(settings) -> str | None:
+    """The checkpoint's safetensors header, and --onnx: its ONNX metadata and that it names the checkpoint
+    (`scalablemap.model.export.export_mismatch`). Reads headers and metadata only, never the weights' tensors."""
+    from scalablemap.model.checkpoint import CheckpointError, file_sha256, read_header
+    from scalablemap.model.inference import checkpoint_file
+
+    path = checkpoint_file(settings.preset, settings.checkpoint)
+    if path is not None:
+        try:
+            read_header(path)
+        except CheckpointError as e:
+            return f"--checkpoint {e}"
+    if settings.onnx is None or settings.backend == "torch" or not settings.onnx.is_file():
+        return None  # (_backend_problem words those)
+    from scalablemap._extras import MissingDependency
+    from scalablemap.model.export import export_mismatch, read_metadata
+
+    try:
+        meta = read_metadata(settings.onnx)
+    except MissingDependency:
+        return None  # the load reports the missing extra
+    except Exception as e:  # whatever the protobuf parser raises: the file is not ONNX
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return f"--onnx {settings.onnx} is not an ONNX file (its header does not parse: {reason[:200]})"
+    mismatch = export_mismatch(meta, file_sha256(path) if path is not None else None)
+    if mismatch:
+        return f"--onnx {settings.onnx} {mismatch}; export this checkpoint (`scalablemap export`) or drop --onnx"
     return None
 
 
@@ -134,8 +171,7 @@ def main(args: argparse.Namespace) -> int:
     require(*EXTRAS["serve"], extra="serve", what="scalablemap serve")
     refused = getattr(args, "refused_key_flag", None)
     if refused:
-        print(_REFUSED_KEY_MESSAGE.format(flag=refused), file=sys.stderr)
-        return 2
+        return usage_error("serve", _REFUSED_KEY_MESSAGE.format(flag=refused))
     from pydantic import ValidationError
 
     from .logs import setup_logging
@@ -147,13 +183,11 @@ def main(args: argparse.Namespace) -> int:
             loc = ".".join(str(p) for p in err["loc"])
             loc = _FLAGS[loc][0] if loc in _FLAGS else loc  # the option's name, e.g. --port
             msg = err["msg"].removeprefix("Value error, ")
-            line = f"scalablemap serve: invalid setting {loc}: {msg}" if loc else f"scalablemap serve: {msg}"
-            print(line, file=sys.stderr)
+            print(error_line("serve", f"invalid setting {loc}: {msg}" if loc else msg), file=sys.stderr)
         return 2
     problem = startup_problem(settings)
     if problem:
-        print(f"scalablemap serve: {problem}", file=sys.stderr)
-        return 2
+        return usage_error("serve", problem)
     setup_logging(settings.log_level, settings.log_json)
     from .server import serve
 

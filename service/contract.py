@@ -112,6 +112,9 @@ class ServiceInfo(BaseModel):
     body_min_rate: int
     max_decode_pixels: int | None = Field(description="full-size decode cap (PNG, progressive JPEG), pixels")
     memory_bound_bytes: int | None = Field(description="worst-case resident memory for these settings (bytes)")
+    tracing: dict[str, Any] | None = Field(
+        None, description="OpenTelemetry traces: enabled, and when on the exporters and the sampler (OTEL_*)"
+    )
 
 
 class ModelInfo(BaseModel):

@@ -187,6 +187,7 @@ class Runtime:
         self.factory = predictor_factory or default_predictor_factory
         self.state = "loading"
         self.reason = "model loading"
+        self.tracing: dict = {"enabled": False}  # what OTEL_* turned on (the app sets it; /v1/model shows it)
         self.predictor: Predictor | None = None
         self.model_info: dict = {}
         self.model_members: dict[int, dict] = {}  # a prediction's `model` member, per predictor (routes/info.py)
@@ -266,9 +267,12 @@ class Runtime:
                     "device": info.get("device"),
                     "backend": info.get("backend"),
                     "batch_mode": mode,
-                    "inference_streams": predictor.streams,
+                    "onnx_file": info.get("onnx_file"),  # the graph an exported-graph backend runs (else None)
+                    "tracing": self.tracing,
+                    "inference_streams": predictor.streams,  # forwards side by side, elastic ones included
+                    "inference_threads": info.get("inference_threads", self.cpu.plan.inference_threads),
                     "warm_batch_sizes": list(sizes or ()),
-                    "threads": vars(self.cpu.plan),  # cores, inference, decode, decode beside a forward
+                    "threads": self._thread_summary(),
                     "load_s": round(time.monotonic() - t0, 3),
                 },
             )
@@ -276,14 +280,26 @@ class Runtime:
             self._load_failed(e)
 
     def _load_failed(self, e: Exception) -> None:
-        """The reason first, in words (`model load failed: checkpoint not found: ...`); a traceback only for an
-        error that is not one of the loader's worded ones (a missing file, no CUDA, a bad config, a missing
-        extra, a factory that returns no predictor)."""
-        self.state, self.reason = "failed", f"model load failed: {e}"
+        """One line: the files being loaded (--checkpoint, --onnx, unless the reason names them) and the reason
+        in words (`model load failed (--onnx m.onnx): ...`); an error that is not one of the loader's worded
+        ones (a missing file, no CUDA, a bad config, a missing extra) is named by its type. No traceback at INFO
+        and above: it is logged at DEBUG (--log-level DEBUG)."""
         worded = isinstance(e, (OSError, ValueError, RuntimeError, TypeError, ImportError))
-        log.error(self.reason, exc_info=None if worded else e, extra={"error": type(e).__name__})
+        text = " ".join(str(e).split()) or type(e).__name__
+        text = text if worded else f"{type(e).__name__}: {text}"
+        s = self.settings
+        given = [(flag, v) for flag, v in (("--checkpoint", s.checkpoint), ("--onnx", s.onnx)) if v is not None]
+        files = ", ".join(f"{flag} {v}" for flag, v in given if str(v) not in text)
+        self.state, self.reason = "failed", f"model load failed{f' ({files})' if files else ''}: {text}"
+        log.error(self.reason, extra={"error": type(e).__name__})
+        log.debug("model load failed: the traceback", exc_info=e)
         if self.fatal_callback is not None:
             self.fatal_callback()
+
+    def _thread_summary(self) -> dict:
+        """The CPU plan's cores and decode threads; the streams and their threads are stated once, beside it."""
+        plan = vars(self.cpu.plan)
+        return {k: v for k, v in plan.items() if k not in ("inference_streams", "inference_threads")}
 
     def _compute_memory_bound(self, predictor: Predictor) -> None:
         from .parsing import Limits

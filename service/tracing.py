@@ -172,6 +172,13 @@ class Tracing:
         self.extract = propagate.extract
         self._closed = False
 
+    def summary(self) -> dict:
+        """What the log and /v1/model say of the traces: on, the exporters, the sampler (and its ratio)."""
+        out = {"enabled": True, "exporters": list(self.config.exporters), "sampler": self.config.sampler}
+        if self.config.sampler_arg is not None:
+            out["sampler_ratio"] = self.config.sampler_arg
+        return out
+
     def shutdown(self, wait_s: float | None = None) -> bool:
         """Export what is buffered and stop (once; the app's lifespan end calls it). Waits at most `wait_s`
         (default SHUTDOWN_FLUSH_S), so an unreachable collector cannot eat the drain's time budget; False when

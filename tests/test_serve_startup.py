@@ -2,8 +2,10 @@
 
 - A --checkpoint that is not a file, or --device cuda without CUDA: exit 2 with one sentence, before the port is
   bound, no traceback.
-- A model load that fails anyway: the log line is the reason in words (`model load failed: checkpoint not found:
-  ...`), with no traceback for the loader's worded errors and one for anything else.
+- Before binding, cheap checks of the files: the checkpoint's safetensors header, an --onnx that parses and is an
+  export of the checkpoint (exit 2, one sentence naming the file).
+- A model load that fails anyway: one log line, the files being loaded and the reason in words (`model load
+  failed: checkpoint not found: ...`), no traceback (the type names an unexpected error).
 - `scalablemap info` and `GET /v1/model` both give `input_size` (what each camera is resized to), `crop_top` and
   `padded_size` (the network's input), from the one `ModelConfig.input_description`.
 """
@@ -76,11 +78,69 @@ def test_a_failed_model_load_logs_its_reason_first_in_words(caplog):
     assert line["msg"] == record.getMessage() and "exc" not in line and line["error"] == "FileNotFoundError"
 
 
-def test_an_unexpected_load_error_keeps_its_traceback_after_the_reason(caplog):
+def test_an_unexpected_load_error_is_one_line_with_its_type_and_no_traceback(caplog):
     _, record = _failed_load(KeyError("backbone.stem.weight"), caplog)
-    assert record.getMessage() == "model load failed: 'backbone.stem.weight'"
+    assert record.getMessage() == "model load failed: KeyError: 'backbone.stem.weight'"
     line = json.loads(JsonFormatter().format(record))
-    assert list(line).index("msg") < list(line).index("exc") and "KeyError" in line["exc"]
+    assert "exc" not in line and record.exc_info is None
+
+
+def test_a_failed_load_names_the_files_it_was_loading(caplog, tmp_path):
+    onnx = tmp_path / "m.onnx"
+
+    def factory(settings):
+        raise RuntimeError("[ONNXRuntimeError] : 7 : INVALID_PROTOBUF : Load model failed")
+
+    from scalablemap.service.config import Settings
+
+    st = ServerThread(settings=Settings(port=0, backend="onnxruntime", onnx=str(onnx)), predictor_factory=factory)
+    with caplog.at_level(logging.ERROR, logger="scalablemap.service"):
+        st.start(wait_ready=False)
+        assert not st.runtime.wait_loaded(30)
+        st.stop()
+    msg = st.runtime.reason
+    assert msg == f"model load failed (--onnx {onnx}): [ONNXRuntimeError] : 7 : INVALID_PROTOBUF : Load model failed"
+    assert len(msg.splitlines()) == 1
+
+
+def _tiny_onnx(path, checkpoint_sha256=None):
+    """A one-node ONNX graph (Identity), with the export's identity metadata when given."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])
+    model = helper.make_model(helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y]))
+    if checkpoint_sha256 is not None:
+        helper.set_model_props(model, {"scalablemap.checkpoint_sha256": checkpoint_sha256})
+    onnx.save(model, str(path))
+    return path
+
+
+def test_serve_checks_the_files_before_binding(tmp_path):
+    """A corrupt checkpoint, a corrupt --onnx, an --onnx of another checkpoint or of no checkpoint: exit 2 and
+    one sentence naming the file, before the port is bound (--port 1 would fail to bind as non-root anyway: the
+    sentence is the check's, not the bind's)."""
+    pytest.importorskip("onnxruntime")
+    bad_ckpt = tmp_path / "bad.safetensors"
+    bad_ckpt.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!")
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\xff\xff\xff\xff this is not a protobuf" * 10)
+    other = _tiny_onnx(tmp_path / "other.onnx", "f" * 64)
+    foreign = _tiny_onnx(tmp_path / "foreign.onnx")
+    cases = [
+        (["--checkpoint", str(bad_ckpt)], f"--checkpoint {bad_ckpt}", "safetensors"),
+        (["--backend", "onnxruntime", "--onnx", str(corrupt)], f"--onnx {corrupt} is not an ONNX file", "parse"),
+        (["--backend", "onnxruntime", "--onnx", str(other)], f"--onnx {other} was exported from checkpoint", "f" * 64),
+        (["--backend", "onnxruntime", "--onnx", str(foreign)], f"--onnx {foreign} carries no", "scalablemap export"),
+    ]
+    for argv, named, detail in cases:
+        r = _serve(*argv)
+        err = r.stderr.strip()
+        assert r.returncode == 2, (argv, r.stdout[-1500:], err[-1500:])
+        assert err.startswith("scalablemap serve: error: ") and len(err.splitlines()) == 1, err
+        assert named in err and detail in err and "Traceback" not in err, err
+        assert "Uvicorn running" not in r.stdout + err  # refused before binding
 
 
 def test_info_and_v1_model_describe_the_input_alike(capsys):
@@ -115,3 +175,16 @@ def test_the_real_predictor_states_the_same_input_description():
     predictor = Predictor.load(preset="nano", device="cpu")
     info = predictor.info()
     assert {k: info[k] for k in ("input_size", "crop_top", "padded_size")} == predictor.cfg.input_description()
+
+
+def test_v1_model_and_the_ready_line_say_whether_tracing_is_on_and_state_the_streams_once(caplog):
+    pytest.importorskip("torch")
+    fake = FakePredictor(get_preset("nano"))
+    with caplog.at_level(logging.INFO, logger="scalablemap.service"):
+        with ServerThread(predictor_factory=lambda s: fake) as st:
+            model = httpx.get(st.url + "/v1/model", timeout=10).json()
+    assert model["service"]["tracing"] == {"enabled": False}
+    ready = [r for r in caplog.records if r.getMessage() == "model ready"]
+    assert len(ready) == 1
+    assert ready[0].tracing == {"enabled": False} and ready[0].onnx_file is None
+    assert ready[0].inference_streams == fake.streams and "inference_streams" not in ready[0].threads

@@ -61,6 +61,7 @@ async def model_route(rt: RuntimeDep, predictor: PredictorDep):
         "body_min_rate": s.body_min_rate,
         "max_decode_pixels": rt.memory.get("decode_pixel_cap"),
         "memory_bound_bytes": rt.memory.get("total"),
+        "tracing": rt.tracing,  # {"enabled": false} unless OTEL_* configures an exporter
     }
     ModelInfo.model_validate(info)  # the contract (service/contract.py); the members keep their order
     return JSONResponse(info)

@@ -20,6 +20,7 @@ import json
 import sys
 from pathlib import Path
 
+from scalablemap.console import readable
 from scalablemap.maps.frames import MapInputError
 
 
@@ -137,7 +138,7 @@ def _main_build(args) -> int:
         f"{doc.members['coverage']['area_m2'] / 1e6:.3f} km2 seen"
     )
     print(f"output: {args.out} (RFC 7946, WGS 84 [lon, lat] degrees)")
-    print(f"output: {map_frame_path(args.out)} (map frame: x east, y north, metres at {doc.origin})")
+    print(f"output: {map_frame_path(args.out)} (map frame: x east, y north, metres at {readable(doc.origin)})")
     return 0
 
 
