@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 
+from scalablemap.console import readable
 from scalablemap.geometry import EGO_FRAME
 from scalablemap.model.config import PRESETS, ModelConfig, get_preset
 
@@ -150,11 +151,9 @@ def _table(info: dict) -> str:
         ("classes", ", ".join(info["classes"])),
         ("frame", "ego: x forward, y left, z up, metres, origin rear axle on the ground"),
     ]
-    for k in ("checkpoint", "sha256"):
+    for k in ("checkpoint", "sha256", "checkpoint_meta"):
         if k in info:
-            rows.append((k, info[k]))
-    if "checkpoint_meta" in info:
-        rows.append(("checkpoint_meta", ", ".join(f"{k} {v}" for k, v in info["checkpoint_meta"].items()) or "none"))
+            rows.append((k, readable(info[k])))  # a dict in words, not its repr
     rows += _card_rows(info)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
