@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import tarfile
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -345,6 +346,7 @@ def test_sdist_builds_the_same_package(dist):
         names = {n.split("/", 1)[1] for n in tf.getnames() if "/" in n}
     for f in (
         "pyproject.toml",
+        "setup.py",
         "README.md",
         "src/scalablemap/assets/nano.safetensors",
         "src/scalablemap/assets/nuscenes_rig.json",
@@ -355,11 +357,18 @@ def test_sdist_builds_the_same_package(dist):
         assert f in names, f
 
 
-def test_wheel_install_predicts_with_the_embedded_checkpoint(dist, tmp_path_factory):
+@pytest.fixture(scope="module")
+def wheel_env(dist, tmp_path_factory):
+    """The built wheel installed with the [serve] extra in a clean venv."""
     wheel, _ = dist
     venv = Venv(tmp_path_factory.mktemp("wheel") / "venv")
     venv.install_cpu_torch()
     venv.sh(f'pip install -q -c constraints.txt "{wheel}[serve]"')
+    return venv
+
+
+def test_wheel_install_predicts_with_the_embedded_checkpoint(wheel_env, tmp_path_factory):
+    venv = wheel_env
     elsewhere = tmp_path_factory.mktemp("elsewhere")
     for cwd in (ROOT, elsewhere):
         import_probe(venv, ["scalablemap.model", "scalablemap.service", "scalablemap.client"], cwd)
@@ -379,6 +388,109 @@ def test_wheel_install_predicts_with_the_embedded_checkpoint(dist, tmp_path_fact
     assert res.returncode == 0, res.stderr[-3000:]
     got = json.loads(res.stdout.strip().splitlines()[-1])
     assert got["weights"] == "checkpoint" and "site-packages" in got["ckpt"] and got["n"] > 0, got
+
+
+# ---------------------------------------------------------------- every package, every command, from an install
+
+
+def tree_packages() -> dict[str, Path]:
+    """Every package of the source tree: each folder with an __init__.py under a folder that pyproject's
+    package-dir maps, by its import name."""
+    mapping = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    out = {}
+    for name, folder in mapping.items():
+        for init in sorted((ROOT / folder).rglob("__init__.py")):
+            rel = init.parent.relative_to(ROOT / folder).parts
+            out[".".join((name, *rel))] = init.parent
+    return out
+
+
+def test_wheel_holds_every_package_of_the_tree(dist):
+    """Packages are found, not listed: a subpackage (as scalablemap.maps once was) cannot be left out."""
+    names = set(zipfile.ZipFile(dist[0]).namelist())
+    packages = tree_packages()
+    assert {"scalablemap.maps", "scalablemap.formats", "scalablemap.service.routes"} <= set(packages), packages
+    for name, folder in packages.items():
+        for py in sorted(folder.glob("*.py")):
+            member = "/".join((*name.split("."), py.name))
+            assert member in names, f"{member} (from {py.relative_to(ROOT)}) is not in the wheel"
+    # a folder of Python files without an __init__.py would be a namespace package setup.py does not find
+    loose = [
+        d.relative_to(ROOT)
+        for pkg in packages.values()
+        for d in pkg.iterdir()
+        if d.is_dir() and d.name != "__pycache__" and any(d.glob("*.py")) and not (d / "__init__.py").exists()
+    ]
+    assert not loose, f"folders of Python files with no __init__.py: {loose}"
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """A small simulated town with two drives' labels and their manifest (tests/map_util.py), no model."""
+    from map_util import drives, town_features, write_world
+
+    root = tmp_path_factory.mktemp("world")
+    feats = town_features(length=120.0)
+    write_world(root, feats=feats, frames=drives(feats, n_frames=4, step=10.0)[:8])
+    return root
+
+
+def every_help(venv: Venv, cwd: Path) -> dict[str, subprocess.CompletedProcess]:
+    from scalablemap.cli import COMMANDS
+
+    argvs = [[name] for name in COMMANDS] + [["map", sub] for sub in ("build", "eval", "diff")]
+    return {" ".join(a): venv.sh(f"scalablemap {' '.join(a)} --help", cwd=cwd, check=False) for a in argvs}
+
+
+def test_client_env_runs_every_help_and_the_map_tools(client_env, tiny_world, tmp_path):
+    """From the README's `pip install .`: every subcommand answers --help (or, where it needs an extra, names it),
+    and the torch-free commands run: eval of a label folder, render, and `map build`, which asks for [geo]."""
+    from scalablemap.cli import COMMANDS
+
+    for argv, res in every_help(client_env, tmp_path).items():
+        extra = COMMANDS[argv.split()[0]][2]
+        if res.returncode == 0:
+            assert "usage: scalablemap" in res.stdout, (argv, res.stdout[-1000:])
+        else:  # only a command of an extra may refuse, and it names the extra to install (one line, no traceback)
+            named = re.search(r"scalablemap-serve\[\w+\]", res.stderr)
+            assert extra and res.returncode == 2 and named, (argv, res.returncode, res.stderr[-2000:])
+            assert "Traceback" not in res.stderr, (argv, res.stderr[-2000:])
+    w = tiny_world
+    res = client_env.sh(f"scalablemap eval --data {w} --predictions {w / 'labels'} --json {tmp_path / 'e.json'}")
+    assert json.loads((tmp_path / "e.json").read_text())["mAP"] > 0.5, res.stdout[-2000:]
+    label = sorted((w / "labels").rglob("*.geojson"))[0]
+    client_env.sh(f"scalablemap render --prediction {label} --out {tmp_path / 'p.png'}", cwd=tmp_path)
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = client_env.sh(
+        f"scalablemap map build --labels {w / 'labels'} --manifest {w / 'manifest.jsonl'} --out {tmp_path / 'm.geojson'}",
+        cwd=tmp_path,
+        check=False,
+    )
+    if res.returncode != 0:  # the map is written in WGS 84 too: pyproj, the [geo] extra, which the base lacks
+        assert res.returncode == 2 and "scalablemap-serve[geo]" in res.stderr, res.stderr[-3000:]
+        assert "Traceback" not in res.stderr and "No module named 'scalablemap" not in res.stderr, res.stderr
+
+
+def test_wheel_env_runs_every_help_and_builds_a_map(wheel_env, tiny_world, tmp_path):
+    """From the wheel with [serve]: every subcommand but the [ray]-only ones answers --help, and `map build`,
+    `map eval` and `map diff` run on a tiny label folder."""
+    for argv, res in every_help(wheel_env, tmp_path).items():
+        assert res.returncode == 0 and "usage: scalablemap" in res.stdout, (argv, res.stderr[-2000:])
+    w, m = tiny_world, tmp_path / "map.geojson"
+    res = wheel_env.sh(f"scalablemap map build --labels {w / 'labels'} --manifest {w / 'manifest.jsonl'} --out {m}")
+    doc = json.loads(m.read_text())
+    cats = {f["properties"]["category"] for f in doc["features"]}
+    assert cats == {"divider", "boundary", "ped_crossing"}, (cats, res.stdout[-2000:])
+    assert (tmp_path / "map.map-frame.geojson").exists()
+    wheel_env.sh(
+        f"scalablemap map eval --map {m} --truth {w / 'town.geojson'} --manifest {w / 'manifest.jsonl'} "
+        f"--json {tmp_path / 'score.json'}"
+    )
+    score = json.loads((tmp_path / "score.json").read_text())
+    assert score["frames"] == 8 and score["map"]["mAP"] > 0.5, score
+    wheel_env.sh(f"scalablemap map diff --prior {m} --map {m} --out {tmp_path / 'changes.geojson'}")
+    changes = json.loads((tmp_path / "changes.geojson").read_text())
+    assert changes["features"] == [], changes["features"][:3]  # a map against itself: nothing changed
 
 
 # ---------------------------------------------------------------- dev (the README's second command)
