@@ -18,6 +18,8 @@ import os
 import sys
 from pathlib import Path
 
+from scalablemap.console import error_line
+
 log = logging.getLogger("scalablemap.model.export")
 
 
@@ -93,17 +95,17 @@ def main(args: argparse.Namespace) -> int:
     if args.opset not in OPSETS:
         problem = f"--opset {args.opset}: give {OPSETS[0]} to {OPSETS[-1]} (GridSample needs 16; 20 is the newest)"
     if problem:
-        print(f"scalablemap export: {problem}", file=sys.stderr)
+        print(error_line("export", problem), file=sys.stderr)
         return 2
     try:
         if args.fmt == "onnx":
             require("onnx", extra="onnx", what="scalablemap export --format onnx")
         model, cfg, sha = load_for_export(args.checkpoint, args.preset, args.seed)
     except MissingDependency as e:
-        print(f"scalablemap export: {e}", file=sys.stderr)
+        print(error_line("export", str(e)), file=sys.stderr)
         return 2
     except ValueError as e:
-        print(f"scalablemap export: {e}", file=sys.stderr)
+        print(error_line("export", str(e)), file=sys.stderr)
         return 2
     from scalablemap.model.export import export_onnx, export_program, read_metadata
 
@@ -113,7 +115,7 @@ def main(args: argparse.Namespace) -> int:
         else:
             export_program(model, cfg, out, sha, batch=args.batch)
     except OSError as e:
-        print(f"scalablemap export: cannot write --out {out}: {e}", file=sys.stderr)
+        print(error_line("export", f"cannot write --out {out}: {e}"), file=sys.stderr)
         return 2
     meta = read_metadata(out)
     summary = {k.removeprefix("scalablemap."): v for k, v in meta.items() if k != "scalablemap.config"}

@@ -9,7 +9,7 @@ import argparse
 import json
 import sys
 
-from scalablemap.console import readable
+from scalablemap.console import error_line, readable
 from scalablemap.geometry import EGO_FRAME
 from scalablemap.model.config import PRESETS, ModelConfig, get_preset
 
@@ -154,7 +154,7 @@ def _card_rows(info: dict) -> list[tuple[str, str]]:
 
 def main(args: argparse.Namespace) -> int:
     if args.preset is None and args.checkpoint is None:
-        print("scalablemap info: give --preset NAME and/or --checkpoint PATH", file=sys.stderr)
+        print(error_line("info", "give --preset NAME and/or --checkpoint PATH"), file=sys.stderr)
         return 2
     extra = {}
     if args.checkpoint:
@@ -166,7 +166,7 @@ def main(args: argparse.Namespace) -> int:
             args.checkpoint = str(checkpoint_argument(args.checkpoint))  # `embedded`: the package's own checkpoint
             _, cfg, meta = load_checkpoint(args.checkpoint, cfg=cfg)
         except CheckpointError as e:  # a missing or unreadable file: a usage error naming the option
-            print(f"scalablemap info: --checkpoint {e}", file=sys.stderr)
+            print(error_line("info", f"--checkpoint {e}"), file=sys.stderr)
             return 2
         extra = {"checkpoint": str(args.checkpoint), "sha256": file_sha256(args.checkpoint), "checkpoint_meta": meta}
         extra["model_card"], problem = card_for_display(args.checkpoint)

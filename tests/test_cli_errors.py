@@ -173,6 +173,8 @@ def test_a_mistake_is_a_sentence_with_status_2(workdir, case):
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert 1 <= len(lines) <= 2, err  # a sentence, not a usage block or a log
     assert len(err) < 600, err
+    word = command.split()[0]  # one form for every command, argparse's: `scalablemap CMD[ SUB]: error: ...`
+    assert any(ln.startswith(f"scalablemap {word}") and ": error: " in ln for ln in lines), err
     if suggested is not None:
         assert f"did you mean {suggested}?" in err, err
     if absent is not None:

@@ -41,7 +41,9 @@ class Variant:
     module: str
     extra: str | None
     applies: Callable[[argparse.Namespace], bool]
-    adds_arguments: bool  # its module's add_arguments adds its own options to the command's one parser
+    # its module's add_arguments adds its own options to the command's one parser, and its misplaced(args) refuses
+    # them when the other implementation runs
+    adds_arguments: bool
 
 
 VARIANTS: dict[str, Variant] = {
@@ -159,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
         return _missing(name, e, COMMANDS[name][2])
     args = parser.parse_args(ns.arguments)
     module_name, extra = implementation(name, args)
+    variant = VARIANTS.get(name)
+    if variant is not None and variant.adds_arguments and module_name != variant.module:
+        problem = importlib.import_module(variant.module).misplaced(args)
+        if problem:
+            parser.error(problem)
     try:
         if module_name != module.__name__:
             module = importlib.import_module(module_name)

@@ -38,6 +38,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
+from scalablemap.console import error_line, usage_error
 from scalablemap.formats.manifest import ManifestError, iter_manifest_lines
 from scalablemap.imaging import DEFAULT_MAX_IMAGE_BYTES
 from scalablemap.labelfolder import (
@@ -893,18 +894,16 @@ def run_label_command(args: argparse.Namespace, label: Callable[[LabelOptions, P
     try:
         options = options_from_args(args)
     except LabelUsageError as e:
-        print(f"scalablemap label: {e}", file=sys.stderr)
-        return 2
+        return usage_error("label", str(e))
     if options.api_key is None and (note := near_miss_key_note()):
         print(f"scalablemap label: {note}", file=sys.stderr)
     progress = Progress(None, sys.stderr, enabled=not args.quiet)
     try:
         summary = label(options, progress)
     except LabelUsageError as e:
-        print(f"scalablemap label: {e}", file=sys.stderr)
-        return 2
+        return usage_error("label", str(e))
     except LabelJobError as e:
-        print(f"scalablemap label: {e}", file=sys.stderr)
+        print(error_line("label", str(e)), file=sys.stderr)
         return 1
     print(summary.text(Path(args.out).resolve()), file=sys.stderr)
     return 0 if summary.success else 1

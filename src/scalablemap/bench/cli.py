@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from scalablemap.console import usage_error
+
 
 def _add_model_parser(sub) -> None:
     m = sub.add_parser("model", help="model forward latency per stage")
@@ -301,8 +303,7 @@ def main(args) -> int:
 
     problem = _usage_problem(args)
     if problem:
-        log(f"scalablemap bench {args.what}: {problem}")
-        return 2
+        return usage_error(f"bench {args.what}", problem)
     if args.what == "plot":
         from scalablemap.bench.plot import plot_serve
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from scalablemap.console import usage_error
 from scalablemap.data.manifest import RANGES, write_dataset_info
 from scalablemap.formats.manifest import MANIFEST_NAME, sample_to_json
 from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
@@ -282,8 +283,7 @@ def main(args) -> int:
         effects = parse_effects(args.effects)
         resolve_effects(args.scene_style, effects)
     except EffectsError as e:
-        log.error("synth: %s", e)
-        return 2
+        return usage_error("synth", str(e))
 
     for flag, value, least in (
         ("--samples", args.samples, 1),
@@ -291,8 +291,7 @@ def main(args) -> int:
         ("--workers", args.workers, 1),
     ):
         if value < least:
-            log.error("synth: %s must be at least %d, got %d", flag, least, value)
-            return 2
+            return usage_error("synth", f"{flag} must be at least {least}, got {value}")
     try:
         stats = generate(
             args.out,
@@ -309,8 +308,7 @@ def main(args) -> int:
             effects,
         )
     except TargetError as e:
-        log.error("synth: %s", e)
-        return 2
+        return usage_error("synth", str(e))
     except SynthError as e:
         log.error("synth: %s", e)
         return 1

@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from scalablemap.console import usage_error
 from scalablemap.data.manifest import RANGES as _DATASET_RANGES
 from scalablemap.data.manifest import dataset_range
 from scalablemap.formats.manifest import ManifestError, manifest_path, read_manifest
@@ -371,7 +372,7 @@ def _record(args, result: dict) -> Path | None:
     try:
         written, n = record(args, Path(args.data), result)
     except (ValueError, OSError) as e:
-        sys.stderr.write(f"scalablemap eval: --record: {e}\n")
+        usage_error("eval", f"--record: {e}")
         return None
     sys.stderr.write(f"scalablemap eval: recorded in the model card of {written} ({n} held-out results)\n")
     return written
@@ -387,8 +388,7 @@ def main(args) -> int:
     try:
         result = run(args)
     except (EvalError, ValueError, OSError) as e:
-        sys.stderr.write(f"scalablemap eval: {e}\n")
-        return 2
+        return usage_error("eval", str(e))
     sys.stdout.write(format_table(result) + "\n")
     if getattr(args, "record", False) and _record(args, result) is None:
         return 2

@@ -18,6 +18,8 @@ import math
 import sys
 from pathlib import Path
 
+from scalablemap.console import usage_error
+
 
 def _ratio(a, b):
     """a / b, or None when either is n/a or b is 0."""
@@ -78,8 +80,7 @@ def main_several(args, folders: list[str]) -> int:
                 return 2
             results.append(result)
     except (EvalError, ValueError, OSError) as e:
-        sys.stderr.write(f"scalablemap eval: {e}\n")
-        return 2
+        return usage_error("eval", str(e))
     extra = ratios(results, names)
     sys.stdout.write("\n")
     for key, r in extra["mAP_ratio"].items():

@@ -19,6 +19,20 @@ import threading
 
 from scalablemap._extras import require
 
+# dest -> default of the Ray engine's own options; argparse leaves a dest out unless it is given (SUPPRESS), so
+# `misplaced` knows one given with --engine http
+RAY_DEFAULTS = {
+    "checkpoint": None,
+    "preset": "nano",
+    "ray_address": None,
+    "num_actors": None,
+    "actor_cpus": 1.0,
+    "decode_cpus": 1.0,
+    "device": "auto",
+    "batch_size": None,
+    "window": 5000,
+}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The Ray engine's own options, added to `scalablemap label`'s one parser after the labelers' shared ones."""
@@ -27,25 +41,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "Label on a Ray cluster (Ray Data: CPU decode tasks, a pool of model actors); the HTTP labeler's folder "
         "layout, resumable by either",
     )
-    g.add_argument("--checkpoint", default=None, help="weights the actors load (default: the embedded nano checkpoint)")
-    g.add_argument("--preset", default="nano", help="preset when no --checkpoint is given (default nano)")
+    unset = {"default": argparse.SUPPRESS}
+    g.add_argument("--checkpoint", **unset, help="weights the actors load (default: the embedded nano checkpoint)")
+    g.add_argument("--preset", **unset, help="preset when no --checkpoint is given (default nano)")
     g.add_argument(
         "--ray-address",
-        default=None,
+        **unset,
         metavar="ADDR",
         help="the cluster to join ('auto', host:port, ray://...; default $RAY_ADDRESS, else a local cluster)",
     )
-    g.add_argument("--num-actors", type=int, default=None, help="model actors (default: one per GPU, else 1)")
-    g.add_argument("--actor-cpus", type=float, default=1.0, help="CPUs reserved per model actor (default 1)")
-    g.add_argument("--decode-cpus", type=float, default=1.0, help="CPUs per decode task (default 1)")
+    g.add_argument("--num-actors", type=int, **unset, help="model actors (default: one per GPU, else 1)")
+    g.add_argument("--actor-cpus", type=float, **unset, help="CPUs reserved per model actor (default 1)")
+    g.add_argument("--decode-cpus", type=float, **unset, help="CPUs per decode task (default 1)")
     g.add_argument(
         "--device",
         choices=("auto", "cpu", "cuda"),
-        default="auto",
+        **unset,
         help="auto: cuda (num_gpus=1 per actor, batched forward) when the cluster has GPUs, else cpu",
     )
-    g.add_argument("--batch-size", type=int, default=None, help="samples per model call (default 16 GPU, 4 CPU)")
-    g.add_argument("--window", type=int, default=5000, help="samples handed to Ray at a time (default 5000)")
+    g.add_argument("--batch-size", type=int, **unset, help="samples per model call (default 16 GPU, 4 CPU)")
+    g.add_argument("--window", type=int, **unset, help="samples handed to Ray at a time (default 5000)")
+
+
+def misplaced(args: argparse.Namespace) -> str | None:
+    """The sentence for a Ray option given to the HTTP engine (it would be ignored), or None."""
+    given = [dest for dest in RAY_DEFAULTS if hasattr(args, dest)]
+    if not given:
+        return None
+    return f"--{given[0].replace('_', '-')} is an option of --engine ray; the engine here is {args.engine}"
 
 
 def main(args: argparse.Namespace) -> int:
@@ -53,6 +76,9 @@ def main(args: argparse.Namespace) -> int:
     from scalablemap.fleet.engine import RayOptions, label_manifest_ray
     from scalablemap.labeling import LabelJobError, LabelUsageError, run_label_command, stop_on_signal
 
+    for dest, default in RAY_DEFAULTS.items():  # the options not given (left out of the namespace)
+        if not hasattr(args, dest):
+            setattr(args, dest, default)
     ray_options = RayOptions(
         address=args.ray_address,
         num_actors=args.num_actors,
@@ -96,4 +122,4 @@ def main(args: argparse.Namespace) -> int:
     return run_label_command(args, label)
 
 
-__all__ = ["add_arguments", "main"]
+__all__ = ["RAY_DEFAULTS", "add_arguments", "main", "misplaced"]

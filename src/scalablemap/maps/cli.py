@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-from scalablemap.console import readable
+from scalablemap.console import readable, usage_error
 from scalablemap.maps.frames import MapInputError
 
 
@@ -107,8 +106,7 @@ def main(args: argparse.Namespace) -> int:
             return _main_eval(args)
         return _main_diff(args)
     except MapInputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return usage_error(f"map {args.what}", str(e))
 
 
 def _main_build(args) -> int:

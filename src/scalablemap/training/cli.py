@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+
+from scalablemap.console import usage_error
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -220,7 +221,7 @@ def main(args) -> int:
         _check_device(args.device)
         result = _run(args, cfg)
     except ValueError as e:  # usage errors, a bad manifest or checkpoint, a run that cannot resume
-        print(f"scalablemap train: {e}", file=sys.stderr)
+        usage_error("train", str(e))
         out = Path(args.out)
         if not out_existed and out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # leave no empty output folder behind
