@@ -302,6 +302,9 @@ def test_auto_backend_measures_and_picks_the_fastest(nano, onnx_files, tmp_path)
     figures = p.info()["backend_forward_ms"]
     assert set(figures) == set(installed_backends()) and all(v > 0 for v in figures.values())
     assert p.info()["backend"] == min(figures, key=figures.get)
+    q = Predictor(nano.cfg, nano.model, "cpu", nano.checkpoint_sha256, batch_mode="sequential")
+    q.use_backend("onnxruntime", onnx=onnx_files["1"])
+    assert q.info()["onnx_file"] == str(onnx_files["1"])  # /v1/model and the ready line say which file is served
     other = Predictor(nano.cfg, nano.model, "cpu", "0" * 64, batch_mode="sequential")
     with pytest.raises(ValueError, match="was exported from checkpoint"):
         other.use_backend("onnxruntime", onnx=shutil.copy(onnx_files["1"], tmp_path / "copy.onnx"))

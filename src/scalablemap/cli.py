@@ -3,7 +3,12 @@
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `main(args) -> int`.
 Only the chosen subcommand's module is imported, so torch-free commands (`label`, `render`, eval of a
 prediction file) work with the base install. Usage errors are one sentence on stderr with exit status 2
-(`CommandParser`); each command checks its paths and values before it starts work, with the same status.
+(`CommandParser`); each command checks its paths and values before it starts work, with the same status, in
+the same form (`scalablemap.console.error_line`).
+
+Dispatch is argparse's, in two steps and never by reading argv: the top parser takes the command's name and
+hands it the rest; the command builds one parser (with a second implementation's options, `VARIANTS`) and
+parses once; the parsed arguments choose what runs (`label --engine ray`: the fleet; `render --map`: a map).
 """
 
 from __future__ import annotations
