@@ -26,7 +26,7 @@ from shapely import affinity
 from shapely.geometry import LineString, Polygon, box
 from shapely.strtree import STRtree
 
-from scalablemap.console import usage_error
+from scalablemap.console import error_line
 from scalablemap.data.gt import extract_vectors, rasterize_polygons_png
 from scalablemap.data.manifest import RANGES, sample_to_json, write_dataset_info
 from scalablemap.geometry import CAMERA_ORDER, pose_matrix, quat_to_rot, rot_to_quat
@@ -370,7 +370,8 @@ def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     problem = check_args(args)
     if problem is not None:
-        return usage_error("convert-nuscenes", problem)
+        log.error("%s", error_line("convert-nuscenes", problem))
+        return 2
     if args.overwrite:
         from scalablemap.data.synth_target import clear_dataset
 
@@ -379,7 +380,7 @@ def main(args) -> int:
     try:
         n = convert(args.dataroot, args.version, args.split, args.out, args.range, skip_empty=args.skip_empty)
     except (NuScenesFormatError, RuntimeError, ValueError) as e:
-        usage_error("convert-nuscenes", str(e))
+        log.error("%s", error_line("convert-nuscenes", str(e)))
         if made and not any(p.is_file() for p in Path(args.out).rglob("*")):
             shutil.rmtree(args.out, ignore_errors=True)  # leave no empty output folder behind
         return 2

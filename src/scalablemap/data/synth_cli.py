@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from scalablemap.console import usage_error
+from scalablemap.console import error_line
 from scalablemap.data.manifest import RANGES, write_dataset_info
 from scalablemap.formats.manifest import MANIFEST_NAME, sample_to_json
 from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
@@ -283,7 +283,8 @@ def main(args) -> int:
         effects = parse_effects(args.effects)
         resolve_effects(args.scene_style, effects)
     except EffectsError as e:
-        return usage_error("synth", str(e))
+        log.error("%s", error_line("synth", str(e)))
+        return 2
 
     for flag, value, least in (
         ("--samples", args.samples, 1),
@@ -291,7 +292,8 @@ def main(args) -> int:
         ("--workers", args.workers, 1),
     ):
         if value < least:
-            return usage_error("synth", f"{flag} must be at least {least}, got {value}")
+            log.error("%s", error_line("synth", f"{flag} must be at least {least}, got {value}"))
+            return 2
     try:
         stats = generate(
             args.out,
@@ -308,9 +310,10 @@ def main(args) -> int:
             effects,
         )
     except TargetError as e:
-        return usage_error("synth", str(e))
+        log.error("%s", error_line("synth", str(e)))
+        return 2
     except SynthError as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 1
     log.info(
         "wrote %d samples to %s in %.1f s (%.2f samples/s); frame: %s (%s)",

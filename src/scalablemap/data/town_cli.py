@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from scalablemap.console import error_line
 from scalablemap.data.manifest import RANGES, write_dataset_info
 from scalablemap.data.town import DEFAULT_ORIGIN, TOWN_SIZE, TownError, parse_town_size
 from scalablemap.formats.manifest import MANIFEST_NAME, sample_to_json
@@ -279,17 +280,20 @@ def main_town(args) -> int:
         ("--workers", args.workers, 1, 256),
     ):
         if not lo <= value <= hi:
-            log.error("synth: %s must be in %d..%d, got %d", flag, lo, hi, value)
+            log.error("%s", error_line("synth", f"{flag} must be in {lo}..{hi}, got {value}"))
             return 2
     for flag, used in (("--seed", args.seed != 0), ("--samples", args.samples != 100), ("--start", args.start != 0),
                        ("--jitter", args.jitter), ("--preview", args.preview)):  # fmt: skip
         if used:
-            log.error("synth: %s does not apply to town mode (--town SEED seeds the town and its drives)", flag)
+            log.error(
+                "%s",
+                error_line("synth", f"{flag} does not apply to town mode (--town SEED seeds the town and its drives)"),
+            )
             return 2
     try:
         require("pyproj", extra="geo", what="synth --town (town.geojson is in WGS 84)")
     except MissingDependency as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 2
     from scalablemap.data.rich_effects import EffectsError, parse_effects
 
@@ -300,7 +304,7 @@ def main_town(args) -> int:
             getattr(args, "scene_style", "clean"), parse_effects(getattr(args, "effects", None)),
         )  # fmt: skip
     except (TownError, EffectsError) as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 2
     log.info(
         "wrote %d frames (%d drives) of town %d to %s in %.1f s (%.2f frames/s); frames in the ego frame (x forward, "
