@@ -3,7 +3,12 @@
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `main(args) -> int`.
 Only the chosen subcommand's module is imported, so torch-free commands (`label`, `render`, eval of a
 prediction file) work with the base install. Usage errors are one sentence on stderr with exit status 2
-(`CommandParser`); each command checks its paths and values before it starts work, with the same status.
+(`CommandParser`); each command checks its paths and values before it starts work, with the same status, in
+the same form (`scalablemap.console.error_line`).
+
+Dispatch is argparse's, in two steps and never by reading argv: the top parser takes the command's name and
+hands it the rest; the command builds one parser (with a second implementation's options, `VARIANTS`) and
+parses once; the parsed arguments choose what runs (`label --engine ray`: the fleet; `render --map`: a map).
 """
 
 from __future__ import annotations
@@ -41,7 +46,9 @@ class Variant:
     module: str
     extra: str | None
     applies: Callable[[argparse.Namespace], bool]
-    adds_arguments: bool  # its module's add_arguments adds its own options to the command's one parser
+    # its module's add_arguments adds its own options to the command's one parser, and its misplaced(args) refuses
+    # them when the other implementation runs
+    adds_arguments: bool
 
 
 VARIANTS: dict[str, Variant] = {
@@ -159,6 +166,11 @@ def main(argv: list[str] | None = None) -> int:
         return _missing(name, e, COMMANDS[name][2])
     args = parser.parse_args(ns.arguments)
     module_name, extra = implementation(name, args)
+    variant = VARIANTS.get(name)
+    if variant is not None and variant.adds_arguments and module_name != variant.module:
+        problem = importlib.import_module(variant.module).misplaced(args)
+        if problem:
+            parser.error(problem)
     try:
         if module_name != module.__name__:
             module = importlib.import_module(module_name)

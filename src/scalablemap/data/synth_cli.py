@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from scalablemap.console import error_line
 from scalablemap.data.manifest import RANGES, write_dataset_info
 from scalablemap.formats.manifest import MANIFEST_NAME, sample_to_json
 from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
@@ -282,7 +283,7 @@ def main(args) -> int:
         effects = parse_effects(args.effects)
         resolve_effects(args.scene_style, effects)
     except EffectsError as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 2
 
     for flag, value, least in (
@@ -291,7 +292,7 @@ def main(args) -> int:
         ("--workers", args.workers, 1),
     ):
         if value < least:
-            log.error("synth: %s must be at least %d, got %d", flag, least, value)
+            log.error("%s", error_line("synth", f"{flag} must be at least {least}, got {value}"))
             return 2
     try:
         stats = generate(
@@ -309,10 +310,10 @@ def main(args) -> int:
             effects,
         )
     except TargetError as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 2
     except SynthError as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 1
     log.info(
         "wrote %d samples to %s in %.1f s (%.2f samples/s); frame: %s (%s)",

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import sys
 
+from scalablemap.console import usage_error
 from scalablemap.evaluation.scoring import (
     EvalError,
     format_table,
@@ -96,8 +97,7 @@ def main(args) -> int:
     try:
         result = run(args)
     except (EvalError, ValueError, OSError) as e:
-        sys.stderr.write(f"scalablemap eval: {e}\n")
-        return 2
+        return usage_error("eval", str(e))
     sys.stdout.write(format_table(result) + "\n")
     if getattr(args, "record", False) and record_result(args, result) is None:
         return 2

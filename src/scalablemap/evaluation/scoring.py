@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from scalablemap.console import usage_error
 from scalablemap.data.manifest import RANGES as _DATASET_RANGES
 from scalablemap.data.manifest import dataset_range
 from scalablemap.formats.manifest import ManifestError, manifest_path, read_manifest
@@ -306,7 +307,7 @@ def record_result(args, result: dict) -> Path | None:
     try:
         written, n = record(args, Path(args.data), result)
     except (ValueError, OSError) as e:
-        sys.stderr.write(f"scalablemap eval: --record: {e}\n")
+        usage_error("eval", f"--record: {e}")
         return None
     sys.stderr.write(f"scalablemap eval: recorded in the model card of {written} ({n} held-out results)\n")
     return written
