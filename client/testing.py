@@ -34,7 +34,7 @@ from pydantic import ValidationError
 from scalablemap.formats import geojson as G
 from scalablemap.formats.manifest import write_manifest_lines
 from scalablemap.formats.problem import PROBLEM_MEDIA_TYPE, field_error, problem_document, pydantic_errors
-from scalablemap.geometry import CAMERA_ORDER
+from scalablemap.geometry import CAMERA_ORDER, CLASSES
 from scalablemap.schema import Calibration
 
 MODEL_INFO = {
@@ -45,6 +45,7 @@ MODEL_INFO = {
     "config_sha256": "stand-in",
     "x_range": [-60.0, 60.0],
     "y_range": [-15.0, 15.0],
+    "contract": G.ANSWER_CONTRACT,
 }
 
 
@@ -61,10 +62,11 @@ def _fake_elements(sample_id: str | None) -> list[dict]:
         ("ped_crossing", 0.72, [[xc, -5.0], [xc, 5.0], [xc + 4.0, 5.0], [xc + 4.0, -5.0], [xc, -5.0]], True),
         ("divider", 0.12, [[30.0, -9.0], [45.0, -9.5]], False),
     ]
-    return [
-        {"category": cat, "score": score, "points": pts, "closed": closed, "query_id": q}
+    return [  # one element per query (answer contract 2): its best category, every class's score beside
+        {"category": cat, "score": score, "points": pts, "closed": closed, "query_id": q,
+         "class_scores": {c: score if c == cat else round(score / 4, 6) for c in CLASSES}}
         for q, (cat, score, pts, closed) in enumerate(elems)
-    ]
+    ]  # fmt: skip
 
 
 def fake_prediction(sample_id: str | None, score_threshold: float = 0.0, max_elements: int | None = None) -> dict:

@@ -1,9 +1,16 @@
 """Post-processing: final-layer logits and points -> scored map elements in ego metres (OD-26, OD-27).
 
-Top-k over the N x C flattened sigmoid scores (one query may appear with two labels, OD-26, kept; the
-`query_id` lets a caller de-duplicate), a score threshold, de-normalisation to metres. Elements of the closed
-categories (pedestrian crossings) get an explicitly closed ring (last point == first point); open polylines
-(dividers, boundaries) keep every point as decoded, even when their ends lie close together (OD-37).
+Two modes (`MODES`):
+- "per_query" (the default: /v1/predict, OIP v2, both labelers): each decoder query once, with its best
+  category and that category's sigmoid score; the queries sorted by it, then the score threshold and the cap.
+- "topk" (the MapTR evaluation protocol, `scalablemap eval`'s default): the top k over the N x C flattened
+  sigmoid scores, so one query may appear with two labels (OD-26). It hedges for mAP: the second label of an
+  uncertain query scores as a separate, lower-ranked detection. A user, a labeler or the map builder would read
+  it as two elements, which is why the service does not answer with it.
+Every element carries `class_scores` ({category: sigmoid score}, every class of the config, its order), a
+score threshold, de-normalisation to metres. Elements of the closed categories (pedestrian crossings) get an
+explicitly closed ring (last point == first point); open polylines (dividers, boundaries) keep every point as
+decoded, even when their ends lie close together (OD-37).
 """
 
 from __future__ import annotations
@@ -25,9 +32,13 @@ def decayed_threshold(scores: torch.Tensor, threshold: float) -> float:
     return float("-inf")
 
 
+MODES = ("per_query", "topk")
+
+
 class PostProcess(nn.Module):
-    """PostProcess(cfg)(outputs, score_threshold=None, max_elements=None, decay=False) -> per sample list of
-    {"category", "score", "points" (P, 2) float64 metres, "closed", "query_id"}, sorted by score descending.
+    """PostProcess(cfg)(outputs, score_threshold=None, max_elements=None, decay=False, mode="per_query") -> per
+    sample list of {"category", "score", "points" (P, 2) float64 metres, "closed", "query_id", "class_scores"},
+    sorted by score descending.
 
     closed: True exactly for the classes in `closed_classes` (ped crossings), whose last point is set to the
     first; every other element is an open polyline with its points as decoded.
@@ -48,43 +59,58 @@ class PostProcess(nn.Module):
         score_threshold: float | None = None,
         max_elements: int | None = None,
         decay: bool = False,
-        dedupe: bool = False,
+        mode: str = "per_query",
     ) -> list[list[dict]]:
-        """dedupe=True keeps only the best label of each query (the top-k still runs over N x C first)."""
+        """mode: "per_query" (each query once, its best category) or "topk" (over query x class, MapTR)."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         logits, points = outputs["pred_logits"], outputs["pred_points"]  # (B, N, C), (B, N, P, 2)
         B, N, C = logits.shape
         thr0 = self.score_threshold if score_threshold is None else float(score_threshold)
-        k = min(self.max_dets if max_elements is None else int(max_elements), N * C)
-        scores_all = logits.detach().float().sigmoid().flatten(1).cpu()  # (B, N*C)
+        cap = self.max_dets if max_elements is None else int(max_elements)
+        probs = logits.detach().float().sigmoid().cpu()  # (B, N, C)
+        if mode == "per_query":
+            flat, cls = probs.max(dim=-1)  # the first class among equal bests
+            flat_index = torch.arange(N).unsqueeze(0) * C + cls  # (B, N) -> index into the N x C scores
+            k = min(cap, N)
+        else:
+            flat, flat_index, k = probs.flatten(1), torch.arange(N * C).expand(B, -1), min(cap, N * C)
         pts_m = denormalize(points.detach().float(), self.x_range, self.y_range).cpu().double().numpy()
+        class_scores = probs.double().numpy()
         results = []
         for b in range(B):
-            # stable descending sort: ties keep the lower flat index (deterministic)
-            scores, order = torch.sort(scores_all[b], descending=True, stable=True)
-            scores, order = scores[:k], order[:k]
+            # stable descending sort: ties keep the lower query (and class) index (deterministic)
+            scores, order = torch.sort(flat[b], descending=True, stable=True)
+            scores, idx = scores[:k], flat_index[b][order[:k]]
             thr = decayed_threshold(scores, thr0) if decay else thr0
-            elems, seen = [], set()
-            for s, idx in zip(scores.tolist(), order.tolist()):
-                if not s > thr:
-                    continue
-                q, c = divmod(idx, C)
-                if dedupe and q in seen:
-                    continue
-                seen.add(q)
-                p = pts_m[b, q].copy()  # (P, 2)
-                category = self.classes[c]
-                closed = category in self.closed_classes
-                if closed:
-                    p[-1] = p[0]
-                elems.append(
-                    {"category": category, "score": float(s), "points": p, "closed": bool(closed), "query_id": int(q)}
-                )
-            results.append(elems)
+            results.append(
+                [
+                    self._element(s, i, C, pts_m[b], class_scores[b])
+                    for s, i in zip(scores.tolist(), idx.tolist())
+                    if s > thr
+                ]
+            )
         return results
+
+    def _element(self, score: float, flat_index: int, C: int, pts_m, class_scores) -> dict:
+        q, c = divmod(flat_index, C)
+        p = pts_m[q].copy()  # (P, 2)
+        category = self.classes[c]
+        closed = category in self.closed_classes
+        if closed:
+            p[-1] = p[0]
+        return {
+            "category": category,
+            "score": float(score),
+            "points": p,
+            "closed": bool(closed),
+            "query_id": int(q),
+            "class_scores": {name: float(v) for name, v in zip(self.classes, class_scores[q])},
+        }
 
 
 def build_postprocess(cfg) -> PostProcess:
     return PostProcess(cfg)
 
 
-__all__ = ["PostProcess", "build_postprocess", "decayed_threshold"]
+__all__ = ["MODES", "PostProcess", "build_postprocess", "decayed_threshold"]

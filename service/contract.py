@@ -155,8 +155,11 @@ class FeatureProperties(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     category: Literal["divider", "ped_crossing", "boundary"]
-    score: float = Field(ge=0, le=1)
-    query_id: int | None = None
+    score: float = Field(ge=0, le=1, description="the score of `category`, the query's best")
+    query_id: int | None = Field(None, description="the decoder query; each comes once (answer contract 2)")
+    class_scores: dict[str, float] | None = Field(
+        None, description="every category's score for this query: {divider, ped_crossing, boundary}"
+    )
 
 
 class Feature(BaseModel):
@@ -175,7 +178,10 @@ class FeatureCollection(BaseModel):
     type: Literal["FeatureCollection"]
     profile: str
     frame: dict[str, Any]
-    model: dict[str, Any] | None
+    model: dict[str, Any] | None = Field(
+        description="preset, checkpoint_sha256, weights, config_sha256, version and contract (2: one element per "
+        "query, docs/service.md)"
+    )
     sample_id: str | None
     features: list[Feature]
     dropped_non_finite: int | None = None

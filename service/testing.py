@@ -91,7 +91,17 @@ class FakePredictor:
                 xs = np.linspace(x0 + 1, x1 - 1, 17)
                 ys = np.full(17, rng.uniform(y0 + 1, y1 - 1))
                 pts, closed = np.stack([xs, ys], 1), False
-            out.append({"category": cat, "score": score, "points": pts, "closed": closed, "query_id": q})
+            class_scores = {c: score if c == cat else round(score / 4, 6) for c in CLASSES}  # one per query
+            out.append(
+                {
+                    "category": cat,
+                    "score": score,
+                    "points": pts,
+                    "closed": closed,
+                    "query_id": q,
+                    "class_scores": class_scores,
+                }
+            )
         t = self.cfg.score_threshold if thr is None else thr
         c = self.cfg.max_dets if cap is None else cap
         return [e for e in out if e["score"] > t][:c]

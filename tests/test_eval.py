@@ -520,6 +520,23 @@ def test_cli_checkpoint_runs_the_model(tmp_path, capsys):
     assert b["mAP"] == pytest.approx(a["mAP"], abs=1e-12)
     assert b["AP"] == a["AP"] and b["bands"] == a["bands"]
     assert "mAP" in capsys.readouterr().out
+    assert a["elements"] == "top k over query x class (the MapTR evaluation protocol)"
+    assert b["elements"] == "as given (--predictions)"
+    # --per-query scores the service's answer: each query once, with its best category
+    saved_q, out_q = tmp_path / "per-query.jsonl", tmp_path / "q.json"
+    args = ["--data", str(data), "--checkpoint", str(ckpt), "--score-threshold", "0.0", "--per-query"]
+    assert run_cli([*args, "--save-predictions", str(saved_q), "--json", str(out_q)]) == 0
+    q = json.loads(out_q.read_text())
+    assert q["elements"] == "one per query, its best category (the service's answer)" and 0.0 <= q["mAP"] <= 1.0
+    assert "elements: one per query" in capsys.readouterr().out
+    for x, topk in zip((json.loads(x) for x in saved_q.read_text().splitlines()), lines):
+        queries = [e["query_id"] for e in x["elements"]]
+        assert sorted(queries) == list(range(cfg.num_instances))  # threshold 0: every query, once
+        best = {e["query_id"]: e["score"] for e in topk["elements"][::-1]}  # the first (best) of each query wins
+        assert {e["query_id"]: e["score"] for e in x["elements"]} == pytest.approx(best)
+    assert len(lines[0]["elements"]) > cfg.num_instances  # the top-k rule scores some queries twice
+    assert run_cli(["--data", str(data), "--predictions", str(saved), "--per-query"]) == 2
+    assert "--per-query" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------------ label folders

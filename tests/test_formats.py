@@ -282,3 +282,21 @@ def test_formats_are_torch_and_framework_free():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_class_scores_and_the_answer_contract_round_trip():
+    """Each element's `class_scores` is written after its query id, rounded as its score, and read back as one
+    of the element's other properties; a document's answer contract is its `model.contract`, else 1."""
+    from scalablemap.formats import geojson as G
+
+    el = {"category": "boundary", "score": 0.30000004, "points": [[0.0, 0.0], [1.0, 0.5]], "closed": False,
+          "query_id": 4, "class_scores": {"divider": 0.2000001, "ped_crossing": 0.01, "boundary": 0.30000004}}  # fmt: skip
+    doc = G.feature_collection([el], model_info={"preset": "nano", "contract": G.ANSWER_CONTRACT})
+    props = doc["features"][0]["properties"]
+    assert list(props) == ["category", "score", "query_id", "class_scores"]
+    assert props["class_scores"] == {"divider": 0.2, "ped_crossing": 0.01, "boundary": 0.3} and props["score"] == 0.3
+    decoded = G.decode_feature_collection(json.loads(G.dumps(doc))).elements[0]
+    assert decoded["properties"]["class_scores"] == props["class_scores"]
+    assert G.answer_contract(doc) == 2
+    assert G.answer_contract({"model": {"preset": "nano"}}) == G.answer_contract({}) == 1
+    assert G.answer_contract({"model": {"contract": True}}) == 1

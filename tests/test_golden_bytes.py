@@ -166,13 +166,14 @@ def _compare_element(where: str, rec: dict, got: dict, degrees: bool) -> list[st
     extra = {k: v for k, v in rec["properties"].items() if k not in ("score", "class_scores")}
     if extra != {k: v for k, v in got["properties"].items() if k not in ("score", "class_scores")}:
         out.append(f"{where}: properties {extra} became {got['properties']}")
-    for name in ("score", "class_scores"):
-        r, g = rec["properties"].get(name), got["properties"].get(name)
-        pairs = list(zip(r, g, strict=False)) if isinstance(r, list) and isinstance(g, list) else [(r, g)]
-        if r is not None and (len(pairs) != len(r if isinstance(r, list) else [r]) or any(
-            not isinstance(y, (int, float)) or abs(x - y) > TOL_SCORE for x, y in pairs
-        )):  # fmt: skip
-            out.append(f"{where}: {name} {r} became {g} (tolerance {TOL_SCORE})")
+    r, g = rec["properties"]["score"], got["properties"].get("score")
+    if not isinstance(g, (int, float)) or abs(r - g) > TOL_SCORE:
+        out.append(f"{where}: score {r} became {g} (tolerance {TOL_SCORE})")
+    r, g = rec["properties"].get("class_scores"), got["properties"].get("class_scores")
+    if r is not None and (
+        not isinstance(g, dict) or list(r) != list(g) or any(abs(r[k] - g[k]) > TOL_SCORE for k in r)
+    ):  # fmt: skip
+        out.append(f"{where}: class_scores {r} became {g} (tolerance {TOL_SCORE})")
     return out
 
 
@@ -247,6 +248,12 @@ def test_predict_answers_match_the_recorded_ones(predictor):
     assert set(got) == set(recorded), "the cases and tests/golden_bytes.json list different names"
     changed = case_differences(recorded, got)
     assert not changed, f"/v1/predict answers changed: {changed}"
+    for name in CASES:  # one element per query (answer contract 2): no query comes twice, in either frame
+        answer = got[name]["answer"]
+        assert answer["model"]["contract"] == 2
+        for member in ELEMENT_LISTS:
+            queries = [f["properties"]["query_id"] for f in answer.get(member, [])]
+            assert len(queries) == len(set(queries)), (name, member)
 
 
 def test_the_fixture_records_every_case_with_a_distinct_answer():
@@ -293,6 +300,8 @@ def test_the_comparison_sees_a_real_change():
         ),
         "a score": lambda a: a["features"][1]["properties"].__setitem__("score", 0.9),
         "another query": lambda a: a["features"][0]["properties"].__setitem__("query_id", 999),
+        "a class score": lambda a: a["features"][0]["properties"]["class_scores"].__setitem__("boundary", 0.99),
+        "no class scores": lambda a: a["features"][0]["properties"].pop("class_scores"),
         "the model member": lambda a: a["model"].__setitem__("preset", "other"),
         "the sample id": lambda a: a.__setitem__("sample_id", "x"),
     }

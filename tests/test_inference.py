@@ -57,7 +57,7 @@ def test_batched_equals_sequential():
     b = bat.predict(batch, score_threshold=0.0, max_elements=10)
     assert len(a) == len(b) == 3
     for ea, eb in zip(a, b):
-        assert len(ea) == len(eb) == 10
+        assert len(ea) == len(eb) == 6  # one element per query (num_instances 6), the cap of 10 not reached
         for (ca, qa, sa, pa), (cb, qb, sb, pb) in zip(_flat(ea), _flat(eb)):
             assert (ca, qa) == (cb, qb)
             assert sa == pytest.approx(sb, abs=1e-5)
@@ -84,13 +84,14 @@ def test_bfloat16_autocast_close_to_float32():
     batch = samples(1)
     a = ref.predict(batch, score_threshold=0.0, max_elements=18)[0]
     b = low.predict(batch, score_threshold=0.0, max_elements=18)[0]
-    sa = {(e["category"], e["query_id"]): e for e in a}
-    sb = {(e["category"], e["query_id"]): e for e in b}
-    common = set(sa) & set(sb)
-    assert len(common) >= 12  # the ranking may swap a few near-ties
-    for k in common:
+    sa = {e["query_id"]: e for e in a}
+    sb = {e["query_id"]: e for e in b}
+    assert set(sa) == set(sb) == set(range(6))  # every query once (threshold 0); a near-tie may change its class
+    for k in sa:
         assert isinstance(sb[k]["score"], float)
         assert sb[k]["score"] == pytest.approx(sa[k]["score"], abs=0.05)
+        for c, v in sa[k]["class_scores"].items():
+            assert sb[k]["class_scores"][c] == pytest.approx(v, abs=0.05)
         np.testing.assert_allclose(np.asarray(sb[k]["points"]), np.asarray(sa[k]["points"]), atol=1.5)
     assert low.info()["dtype"] == "bfloat16"
 

@@ -14,7 +14,15 @@ import pytest
 from scalablemap.cli import main as cli_main
 from scalablemap.client.label import label_manifest
 from scalablemap.client.testing import StandInServer, write_synthetic_manifest
-from scalablemap.labelfolder import INDEX_NAME, document_frame, folder_frame, index_entries, label_files
+from scalablemap.formats.geojson import ANSWER_CONTRACT
+from scalablemap.labelfolder import (
+    INDEX_NAME,
+    document_frame,
+    folder_contract,
+    folder_frame,
+    index_entries,
+    label_files,
+)
 from scalablemap.labeling import LabelUsageError, near_miss_key_note
 
 GEO = ["--crs", "wgs84", "--location", "boston-seaport"]
@@ -206,3 +214,62 @@ def test_the_ray_engine_refuses_a_resume_in_another_frame(tmp_path):
     with pytest.raises(LabelUsageError, match="ego frame.*--overwrite"):  # before Ray starts
         label_manifest_ray(str(m), out, servers=["http://127.0.0.1:9"], crs="wgs84", location="boston-seaport")
     assert folder_frame(out) == "ego"
+
+
+# --- one element per query (issue 31, point 2): a folder of the older answers is not resumed --------------------
+def _as_before_the_change(out) -> None:
+    """Rewrite a label folder's files as a labeler wrote them before answers had one element per query: no
+    `model.contract` (answer contract 1)."""
+    for p in label_files(out):
+        doc = json.loads(p.read_bytes())
+        del doc["model"]["contract"]
+        p.write_text(json.dumps(doc))
+
+
+def test_labels_hold_one_element_per_query_and_say_so(tmp_path):
+    m = write_synthetic_manifest(tmp_path / "ds", 2)
+    out = tmp_path / "labels"
+    with StandInServer() as srv:
+        assert _label(m, srv.url, out) == 0
+    assert folder_contract(out) == ANSWER_CONTRACT == 2
+    for p in label_files(out):
+        doc = json.loads(p.read_bytes())
+        queries = [f["properties"]["query_id"] for f in doc["features"]]
+        assert len(queries) == len(set(queries)) > 0
+        assert all(
+            set(f["properties"]["class_scores"]) == {"divider", "ped_crossing", "boundary"} for f in doc["features"]
+        )
+
+
+def test_a_resume_of_labels_written_before_one_element_per_query_is_refused(tmp_path, capsys):
+    m = write_synthetic_manifest(tmp_path / "ds", 3)
+    out = tmp_path / "labels"
+    with StandInServer() as srv:
+        assert _label(m, srv.url, out) == 0
+        _as_before_the_change(out)
+        before = {p.name: p.read_bytes() for p in label_files(out)}
+        assert folder_contract(out) == 1
+        capsys.readouterr()
+        assert _label(m, srv.url, out) == 2
+        err = capsys.readouterr().err
+        assert "one element per query" in err and "contract 1" in err and "Traceback" not in err
+        assert "new folder" in err and "--overwrite" in err  # the two ways out
+        assert {p.name: p.read_bytes() for p in label_files(out)} == before  # nothing claimed or written
+        assert _label(m, srv.url, out, "--overwrite") == 0
+        assert "labelled 3, skipped 0" in capsys.readouterr().err
+        assert folder_contract(out) == ANSWER_CONTRACT
+        assert _label(m, srv.url, out) == 0  # the folder of today's answers resumes
+        assert "skipped 3 (already done)" in capsys.readouterr().err
+
+
+def test_the_ray_engine_refuses_a_resume_of_the_older_answers(tmp_path):
+    pytest.importorskip("ray")
+    from scalablemap.fleet.engine import label_manifest_ray
+
+    m = write_synthetic_manifest(tmp_path / "ds", 2)
+    out = tmp_path / "labels"
+    with StandInServer() as srv:
+        asyncio.run(label_manifest(m, [srv.url], out, retries=0))
+    _as_before_the_change(out)
+    with pytest.raises(LabelUsageError, match="one element per query.*--overwrite"):  # before Ray starts
+        label_manifest_ray(str(m), out, servers=["http://127.0.0.1:9"])

@@ -1,5 +1,6 @@
-"""PostProcess: top-k over instances x classes, thresholds, decay, de-normalisation, closed rings only for the
-closed categories (open polylines keep their decoded points)."""
+"""PostProcess: one element per query (the service's answer) or the top k over instances x classes (the MapTR
+evaluation rule), class scores, thresholds, decay, de-normalisation, closed rings only for the closed categories
+(open polylines keep their decoded points)."""
 
 import math
 
@@ -35,23 +36,44 @@ def _outputs():
 
 
 def test_topk_threshold_and_sorting():
-    res = PostProcess(CFG)(_outputs())
+    res = PostProcess(CFG)(_outputs(), mode="topk")
     assert len(res) == 2
     r0 = res[0]
     assert [e["category"] for e in r0] == ["divider", "ped_crossing", "boundary", "divider"]
     assert [e["query_id"] for e in r0] == [0, 1, 2, 2]
     np.testing.assert_allclose([e["score"] for e in r0], [0.9, 0.6, 0.3, 0.2], rtol=1e-5)
     assert res[1] == []  # everything at 0.01 < 0.1
-    dedup = PostProcess(CFG)(_outputs(), dedupe=True)[0]
-    assert [(e["query_id"], e["category"]) for e in dedup] == [(0, "divider"), (1, "ped_crossing"), (2, "boundary")]
     # explicit threshold and max_elements
-    r = PostProcess(CFG)(_outputs(), score_threshold=0.5)[0]
+    r = PostProcess(CFG)(_outputs(), score_threshold=0.5, mode="topk")[0]
     assert [e["score"] for e in r] == pytest.approx([0.9, 0.6], rel=1e-5)
-    r = PostProcess(CFG)(_outputs(), max_elements=2, score_threshold=0.0)[0]
+    r = PostProcess(CFG)(_outputs(), max_elements=2, score_threshold=0.0, mode="topk")[0]
     assert len(r) == 2 and r[0]["query_id"] == 0
-    r = PostProcess(CFG)(_outputs(), score_threshold=0.0)[1]
+    r = PostProcess(CFG)(_outputs(), score_threshold=0.0, mode="topk")[1]
     assert len(r) == 12  # N * C with a zero threshold, ties in input order
     assert [(e["query_id"], e["category"]) for e in r[:3]] == [(0, "divider"), (0, "ped_crossing"), (0, "boundary")]
+
+
+def test_one_element_per_query_is_the_default():
+    """Each query once, with its best category and score, every class's score beside it; the query that is
+    also a 0.2 divider (a second element under the top-k rule) comes once, as the 0.3 boundary."""
+    post = PostProcess(CFG)
+    r0 = post(_outputs())[0]
+    assert [(e["query_id"], e["category"]) for e in r0] == [(0, "divider"), (1, "ped_crossing"), (2, "boundary")]
+    np.testing.assert_allclose([e["score"] for e in r0], [0.9, 0.6, 0.3], rtol=1e-5)
+    cs = r0[2]["class_scores"]
+    assert list(cs) == list(CFG.classes) and cs["boundary"] == r0[2]["score"]
+    assert cs["divider"] == pytest.approx(0.2, rel=1e-5) and cs["ped_crossing"] == pytest.approx(0.01, rel=1e-4)
+    assert all(e["score"] == max(e["class_scores"].values()) for e in r0)
+    everything = post(_outputs(), score_threshold=0.0)
+    assert [len(r) for r in everything] == [4, 4]  # N queries, not N x C elements
+    assert [e["query_id"] for e in everything[1]] == [0, 1, 2, 3]  # equal scores: query order, first class
+    assert {e["category"] for e in everything[1]} == {CFG.classes[0]}
+    assert len(post(_outputs(), score_threshold=0.0, max_elements=2)[0]) == 2
+    assert [e["query_id"] for e in post(_outputs(), score_threshold=0.5)[0]] == [0, 1]
+    topk = post(_outputs(), mode="topk")[0]
+    assert topk[-1]["class_scores"] == r0[2]["class_scores"]  # the top-k rule carries them too
+    with pytest.raises(ValueError, match="mode must be one of"):
+        post(_outputs(), mode="dedupe")
 
 
 def test_denormalisation_and_closed_rings():
@@ -72,7 +94,7 @@ def test_open_polylines_keep_their_decoded_points():
     decoded; only the ped crossing (a closed category) has its ring closed."""
     out = _outputs()
     out["pred_logits"][0, 2, 0] = _logit(0.25)  # the near-ring query as a divider too
-    res = PostProcess(CFG)(out)[0]
+    res = PostProcess(CFG)(out, mode="topk")[0]
     expected_last = np.array([0.502 * 120 - 60, 0.505 * 30 - 15])
     for e in res:
         if e["query_id"] != 2:

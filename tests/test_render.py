@@ -280,3 +280,16 @@ def test_render_cli_draws_a_wgs84_file_like_its_ego_original(tmp_path):
     assert (
         diff.max(axis=-1) > 0
     ).mean() < 0.001  # a millimetre round trip moves no pixel (a few anti-aliased edges at most)
+
+
+def test_an_answer_of_the_top_k_rule_draws_each_query_once():
+    """A prediction written before answers had one element per query (contract 1) lists one query as a boundary
+    (0.4) and as a divider (0.6): the picture is that of the divider alone."""
+    doc = _doc([("boundary", [[-25, -10], [-20, -10]], False), ("divider", [[20, 10], [25, 10]], False)])
+    doc["features"][0]["properties"].update(query_id=3, score=0.4)
+    doc["features"][1]["properties"].update(query_id=3, score=0.6)
+    kw = {"x_range": (-30, 30), "y_range": (-15, 15), "size": 300}
+    alone = {**doc, "features": doc["features"][1:]}
+    assert np.array_equal(np.asarray(render_bev(doc, **kw)), np.asarray(render_bev(alone, **kw)))
+    doc["features"][1]["properties"]["query_id"] = 4  # two queries: both drawn
+    assert not np.array_equal(np.asarray(render_bev(doc, **kw)), np.asarray(render_bev(alone, **kw)))

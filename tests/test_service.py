@@ -125,13 +125,16 @@ def test_prediction_is_a_feature_collection_in_the_ego_frame(client, sample, fak
     assert doc["type"] == "FeatureCollection" and doc["frame"] == EGO_FRAME
     assert doc["sample_id"] == "synthetic-0"
     assert doc["model"]["preset"] == "nano" and doc["model"]["checkpoint_sha256"] == "fake" * 16
+    assert doc["model"]["contract"] == 2  # one element per query (docs/service.md)
     t = doc["timing"]
     assert set(t) >= {"queue_ms", "inference_ms", "total_ms"} and t["total_ms"] >= t["queue_ms"] >= 0
     cats = set()
     for i, f in enumerate(doc["features"]):
         assert f["type"] == "Feature" and f["id"] == i
         props = f["properties"]
-        assert set(props) == {"category", "score", "query_id"}
+        assert list(props) == ["category", "score", "query_id", "class_scores"]
+        assert list(props["class_scores"]) == ["divider", "ped_crossing", "boundary"]
+        assert props["class_scores"][props["category"]] == props["score"] == max(props["class_scores"].values())
         cats.add(props["category"])
         g = f["geometry"]
         if props["category"] == "ped_crossing":
@@ -148,6 +151,8 @@ def test_prediction_is_a_feature_collection_in_the_ego_frame(client, sample, fak
         assert (ring[:, 1] >= -15).all() and (ring[:, 1] <= 15).all()
         assert all(len(str(v).split(".")[-1]) <= 3 for v in ring.ravel())  # mm rounding
     assert cats == {"divider", "ped_crossing", "boundary"}
+    queries = [f["properties"]["query_id"] for f in doc["features"]]
+    assert len(queries) == len(set(queries))  # each query once
     # global frame: the same features through the ego pose (90 degrees yaw, +100/+200 m)
     gf = doc["global_features"]
     assert doc["global_frame"]["ego_pose"]["translation"] == [100.0, 200.0, 0.5]

@@ -6,6 +6,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from scalablemap import __version__
+from scalablemap.formats.geojson import ANSWER_CONTRACT
 from scalablemap.geometry import EGO_FRAME
 
 from ..contract import MODEL_RESPONSES, ModelInfo
@@ -33,6 +34,7 @@ def model_member(rt: Runtime, predictor: Predictor) -> dict:
             "weights": info.get("weights", "checkpoint"),
             "config_sha256": info.get("config_sha256"),
             "version": __version__,
+            "contract": ANSWER_CONTRACT,  # one element per query (docs/service.md, "One element per query")
         }
     return rt.model_members[key]
 

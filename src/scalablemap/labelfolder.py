@@ -7,6 +7,8 @@ evaluation and the map builder, goes through it) and the writer's file rules (na
 the lock, the folder's frame), which both labelers use through `scalablemap.labeling`.
 
 One folder holds one frame: `folder_frame` says which, and a labeler refuses to resume a folder in another one.
+It also holds one answer contract (`folder_contract`): a labeler refuses to resume a folder written before
+answers had one element per query.
 
 Frames: an ego-frame document is in the nuScenes ego frame (x forward, y left, z up, metres, origin at the rear
 axle on the ground); a WGS 84 document records its georeference (origin and ego pose) and is converted back to
@@ -309,6 +311,20 @@ def folder_origin(folder: Path | str) -> tuple[float, float] | None:
         return None
 
 
+def folder_contract(folder: Path | str) -> int | None:
+    """The answer contract (`scalablemap.formats.geojson.answer_contract`) of a label folder's first sample
+    file: 1 for labels written before answers had one element per query, None when the folder has none."""
+    from scalablemap.formats.geojson import answer_contract
+
+    files = label_files(folder)
+    if not files:
+        return None
+    try:
+        return answer_contract(read_record(files[0]).document)
+    except LabelFolderError:
+        return None
+
+
 def clear_folder(folder: Path | str) -> int:
     """Remove what a labeler wrote in `folder` (its sample files, index, failures and temp files; nothing else,
     the lock stays). Returns how many sample files were removed."""
@@ -336,6 +352,7 @@ __all__ = [
     "LabelRecord",
     "clear_folder",
     "document_frame",
+    "folder_contract",
     "folder_frame",
     "folder_lock",
     "folder_origin",

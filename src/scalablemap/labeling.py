@@ -38,6 +38,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
+from scalablemap.formats.geojson import ANSWER_CONTRACT
 from scalablemap.formats.manifest import ManifestError, iter_manifest_lines
 from scalablemap.imaging import DEFAULT_MAX_IMAGE_BYTES
 from scalablemap.labelfolder import (
@@ -49,6 +50,7 @@ from scalablemap.labelfolder import (
     LabelFolderError,
     clear_folder,
     document_frame,
+    folder_contract,
     folder_frame,
     folder_lock,
     folder_origin,
@@ -592,6 +594,13 @@ def _prepare_folder(out_dir: Path, options: LabelOptions, geo_origin, summary: L
         raise LabelUsageError(
             f"--out {out_dir} holds labels in {FRAME_WORDS[frame]}, but this run asks for --crs {options.crs} "
             f"({FRAME_WORDS[options.crs]}); resuming would mix frames in one folder: {relabel}"
+        )
+    contract = folder_contract(out_dir)
+    if contract is not None and contract < ANSWER_CONTRACT:
+        raise LabelUsageError(
+            f"--out {out_dir} holds labels written before answers had one element per query (answer contract "
+            f"{contract}: a query could appear twice, under two categories; this run writes contract "
+            f"{ANSWER_CONTRACT}); resuming would mix the two in one folder: {relabel}"
         )
     if frame == WGS84 and geo_origin is not None:
         held = folder_origin(out_dir)

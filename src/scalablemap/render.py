@@ -77,7 +77,7 @@ def _as_elements(obj: Any, score_threshold: float = 0.0) -> list[tuple[str, np.n
         items = obj
     else:
         raise TypeError(f"cannot draw {type(obj).__name__}: pass a MapPrediction, GeoJSON dict or element list")
-    out = []
+    out, seen = [], {}  # query id -> its place in `out`
     for e in items:
         d = e if isinstance(e, Mapping) else e.model_dump()
         cat = d.get("category")
@@ -85,8 +85,16 @@ def _as_elements(obj: Any, score_threshold: float = 0.0) -> list[tuple[str, np.n
             raise ValueError(f"unknown category {cat!r}")
         pts = np.asarray(d["points"], dtype=np.float64).reshape(-1, 2)
         score = float(d.get("score", 1.0))
-        if score >= score_threshold and len(pts) >= 2:
-            out.append((cat, pts, bool(d.get("closed", False)), score))
+        if score < score_threshold or len(pts) < 2:
+            continue
+        item, q = (cat, pts, bool(d.get("closed", False)), score), d.get("query_id")
+        if q is None:
+            out.append(item)
+        elif q not in seen:
+            seen[q] = len(out)
+            out.append(item)
+        elif out[seen[q]][3] < score:  # an answer of contract 1 (top k over query x class): a query drawn once
+            out[seen[q]] = item
     return out
 
 

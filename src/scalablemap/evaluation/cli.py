@@ -2,7 +2,7 @@
 
     scalablemap eval --data DIR --predictions preds.jsonl [--json metrics.json]
     scalablemap eval --data DIR --predictions labels/          (a `scalablemap label` folder, ego or WGS 84)
-    scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl]
+    scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl] [--per-query]
     scalablemap eval --data DIR --checkpoint model.safetensors --record [--out copy.safetensors]
     scalablemap eval --data CLEAN RICH --checkpoint model.safetensors [--json metrics.json]   (one table per set)
 
@@ -12,7 +12,12 @@ have predictions and says how many were left out.
 
 GT comes from DIR/manifest.jsonl (every sample needs `vectors`). The evaluation range is, first found:
 `--range`, DIR/dataset.json (x_range, y_range), the checkpoint's config, the long range (x +-60 m, y +-15 m).
-Torch is imported only for `--checkpoint`. `--record` adds the result to the checkpoint's model card
+Torch is imported only for `--checkpoint`.
+
+Elements scored with `--checkpoint`: by default the MapTR evaluation protocol, the top k over query x class
+(one query may be scored twice, under two categories: it hedges for mAP), which is what published mAPs use;
+`--per-query` scores the service's answer instead (each query once, its best category; `PostProcess` mode
+"per_query"). `--predictions` scores the elements given (a label folder holds the service's answers). `--record` adds the result to the checkpoint's model card
 (`scalablemap.evaluation.record`: header only, tensor bytes unchanged; the packaged checkpoint only into an
 `--out` copy).
 """
@@ -88,9 +93,18 @@ def resolve_range(args, root: Path, cfg=None):
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size: int, score_threshold=None):
+ELEMENT_RULES = {
+    "topk": "top k over query x class (the MapTR evaluation protocol)",
+    "per_query": "one per query, its best category (the service's answer)",
+}
+
+
+def predict_with_checkpoint(
+    root: Path, checkpoint: str, device: str, batch_size: int, score_threshold=None, mode: str = "topk"
+):
     """Run a checkpoint over the dataset: (cfg, {sample_id: elements}). Post-processing as the official eval:
-    the config's score threshold (unless given) with the 0.9 decay when nothing passes."""
+    the config's score threshold (unless given) with the 0.9 decay when nothing passes, and `mode` "topk" (the
+    MapTR rule) or "per_query" (the service's answer; `scalablemap.model.postprocess.MODES`)."""
     import torch
 
     from scalablemap.data.dataset import MapDataset, collate_fn
@@ -107,7 +121,7 @@ def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size
         for start in range(0, len(ds), batch_size):
             batch = collate_fn([ds[i] for i in range(start, min(start + batch_size, len(ds)))])
             out = model(batch["images"].to(device), batch["ego2img"].to(device))
-            dets = post(out, score_threshold=thr, decay=True)
+            dets = post(out, score_threshold=thr, decay=True, mode=mode)
             for sid, els in zip(batch["sample_id"], dets):
                 preds[sid] = [
                     {
@@ -160,6 +174,7 @@ def format_table(result: dict) -> str:
         "ego-centred patch",
         f"frame: {EGO_FRAME['name']} ({EGO_FRAME['axes']['x']} x, {EGO_FRAME['axes']['y']} y, "
         f"{EGO_FRAME['units']}); x {result['x_range']} m, y {result['y_range']} m; {_samples_line(result)}",
+        *([f"elements: {result['elements']}"] if result.get("elements") else []),
         head,
         "-" * len(head),
     ]
@@ -225,6 +240,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--score-threshold", type=float, help="--checkpoint: override the config's score threshold")
     parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
     parser.add_argument(
+        "--per-query",
+        action="store_true",
+        help="--checkpoint: score the service's answer (each query once, its best category) instead of the top "
+        "k over query x class (the MapTR protocol, default)",
+    )
+    parser.add_argument(
         "--record",
         action="store_true",
         help="--checkpoint: add the result to the checkpoint's model card (only its header is rewritten; the "
@@ -267,6 +288,10 @@ def _check_args(args) -> Path:
     else:
         if not Path(args.predictions).exists():
             raise EvalError(f"--predictions {args.predictions}: no such file or label folder")
+        if getattr(args, "per_query", False):
+            raise EvalError(
+                "--per-query chooses the elements a --checkpoint run scores; --predictions are scored as given"
+            )
         for flag in ("save_predictions", "score_threshold"):
             if getattr(args, flag, None) is not None:
                 raise EvalError(f"--{flag.replace('_', '-')} needs --checkpoint")
@@ -335,7 +360,10 @@ def run(args) -> dict:
     gts = load_ground_truth(root)
     cfg, left_out = None, 0
     if args.checkpoint:
-        cfg, preds = predict_with_checkpoint(root, args.checkpoint, args.device, args.batch_size, args.score_threshold)
+        mode = "per_query" if getattr(args, "per_query", False) else "topk"
+        cfg, preds = predict_with_checkpoint(
+            root, args.checkpoint, args.device, args.batch_size, args.score_threshold, mode=mode
+        )
         if args.save_predictions:
             write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
     else:
@@ -343,6 +371,7 @@ def run(args) -> dict:
     x_range, y_range, source = resolve_range(args, root, cfg)
     result = evaluate(gts, preds, x_range=x_range, y_range=y_range)
     result["range_source"] = source
+    result["elements"] = ELEMENT_RULES[mode] if args.checkpoint else "as given (--predictions)"
     result["samples_without_predictions"] = left_out
     result["scores"] = "fractions in [0, 1]"
     result["frame"] = EGO_FRAME

@@ -48,6 +48,7 @@ from scalablemap.fleet.stages import (
     join_uri,
     prepare_rows,
 )
+from scalablemap.formats.geojson import ANSWER_CONTRACT
 from scalablemap.formats.manifest import ManifestError, count_manifest_lines
 from scalablemap.labeling import (
     Job,
@@ -132,6 +133,7 @@ def resolve_model(checkpoint: str | Path | None, preset: str = "nano") -> ModelC
         "weights": "checkpoint",
         "config_sha256": hashlib.sha256(cfg.to_json().encode()).hexdigest(),
         "version": __version__,
+        "contract": ANSWER_CONTRACT,
     }
     return ModelChoice(str(Path(path).resolve()), cfg.name, cfg.to_json(), member)
 

@@ -7,8 +7,11 @@ serialise to identical bytes.
 - closed elements -> Polygon with one ring, first position repeated last, wound counter-clockwise (the RFC 7946
   exterior rule, in the right-handed x-forward/y-left plane); a closed element of fewer than three distinct
   points stays a LineString;
-- properties: `category` (decoders also take `class`: a name or a class index), `score` in [0, 1], `query_id`;
-  `closed: true` marks a closed LineString; any other property is kept by the decoder;
+- properties: `category` (decoders also take `class`: a name or a class index), `score` in [0, 1], `query_id`,
+  `class_scores` ({category: score}, every class's score for that query); `closed: true` marks a closed
+  LineString; any other property is kept by the decoder;
+- answer contract `ANSWER_CONTRACT` (the `model` member's `contract`): 2 = one element per query, with its best
+  category; an answer without it (contract 1) took the top k over query x class, so a query could come twice;
 - `id` = rank (0 = best score);
 - foreign members: `profile`, `frame` (EGO_FRAME), `model`, `sample_id`; with an ego pose also `global_frame` and
   `global_features` (the same features in the request's global frame, [x, y, z] metres, via the ego pose; still
@@ -53,6 +56,20 @@ DECIMALS = 9
 """Decimals of degrees written: 1e-9 degrees is 0.11 mm of latitude (8 would be 1.1 mm; centimetres need 7)."""
 EGO_FRAME_NAME = "ego"
 KNOWN_PROPERTIES = frozenset({"category", "class", "score", "query_id", "closed"})
+ANSWER_CONTRACT = 2
+"""What a prediction's elements are, recorded as `model.contract` in every answer of the service and both
+labelers: 2 = each decoder query once, with its best category and score and every class's score in
+`properties.class_scores`. Answers without the member (contract 1, before it was recorded) took the top k over
+query x class (the MapTR evaluation protocol), so one query could appear twice under two categories."""
+
+
+def answer_contract(doc: Any) -> int:
+    """The answer contract of a prediction document (its `model.contract`; 1 when it has none)."""
+    model = doc.get("model") if isinstance(doc, Mapping) else None
+    value = model.get("contract") if isinstance(model, Mapping) else None
+    return value if isinstance(value, int) and not isinstance(value, bool) else 1
+
+
 _TOP_MEMBERS = ("type", "features", "frame", "model", "sample_id")
 
 
@@ -104,6 +121,11 @@ def encode_feature(
     props["score"] = score if score_decimals is None else round(score, score_decimals)
     if element.get("query_id") is not None:
         props["query_id"] = int(element["query_id"])
+    if element.get("class_scores") is not None:
+        props["class_scores"] = {
+            str(k): float(v) if score_decimals is None else round(float(v), score_decimals)
+            for k, v in element["class_scores"].items()
+        }
     if closed_property:
         props["closed"] = closed
     feat: dict[str, Any] = {"type": "Feature"}
@@ -462,6 +484,7 @@ def from_wgs84(doc: Mapping, georef: GeoReference | None = None, decimals: int |
 
 
 __all__ = [
+    "ANSWER_CONTRACT",
     "CRS_NAME",
     "DECIMALS",
     "GEOJSON_PROFILE",
@@ -470,6 +493,7 @@ __all__ = [
     "WGS84_PROFILE",
     "DecodedCollection",
     "GeoJSONError",
+    "answer_contract",
     "category",
     "close_ring",
     "closed_flag",
