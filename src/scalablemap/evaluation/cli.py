@@ -2,7 +2,7 @@
 
     scalablemap eval --data DIR --predictions preds.jsonl [--json metrics.json]
     scalablemap eval --data DIR --predictions labels/          (a `scalablemap label` folder, ego or WGS 84)
-    scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl]
+    scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl] [--per-query]
     scalablemap eval --data DIR --checkpoint model.safetensors --record [--out copy.safetensors]
     scalablemap eval --data CLEAN RICH --checkpoint model.safetensors [--json metrics.json]   (one table per set)
 
@@ -12,7 +12,12 @@ have predictions and says how many were left out.
 
 GT comes from DIR/manifest.jsonl (every sample needs `vectors`). The evaluation range is, first found:
 `--range`, DIR/dataset.json (x_range, y_range), the checkpoint's config, the long range (x +-60 m, y +-15 m).
-Torch is imported only for `--checkpoint`. `--record` adds the result to the checkpoint's model card
+Torch is imported only for `--checkpoint`.
+
+Elements scored with `--checkpoint`: by default the MapTR evaluation protocol, the top k over query x class
+(one query may be scored twice, under two categories: it hedges for mAP), which is what published mAPs use;
+`--per-query` scores the service's answer instead (each query once, its best category; `PostProcess` mode
+"per_query"). `--predictions` scores the elements given (a label folder holds the service's answers). `--record` adds the result to the checkpoint's model card
 (`scalablemap.evaluation.record`: header only, tensor bytes unchanged; the packaged checkpoint only into an
 `--out` copy).
 """
@@ -74,6 +79,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default="cpu", help="--checkpoint: torch device (default cpu)")
     parser.add_argument("--score-threshold", type=float, help="--checkpoint: override the config's score threshold")
     parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
+    parser.add_argument(
+        "--per-query",
+        action="store_true",
+        help="--checkpoint: score the service's answer (each query once, its best category) instead of the top "
+        "k over query x class (the MapTR protocol, default)",
+    )
     parser.add_argument(
         "--record",
         action="store_true",

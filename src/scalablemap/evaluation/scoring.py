@@ -78,9 +78,18 @@ def resolve_range(args, root: Path, cfg=None):
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size: int, score_threshold=None):
+ELEMENT_RULES = {
+    "topk": "top k over query x class (the MapTR evaluation protocol)",
+    "per_query": "one per query, its best category (the service's answer)",
+}
+
+
+def predict_with_checkpoint(
+    root: Path, checkpoint: str, device: str, batch_size: int, score_threshold=None, mode: str = "topk"
+):
     """Run a checkpoint over the dataset: (cfg, {sample_id: elements}). Post-processing as the official eval:
-    the config's score threshold (unless given) with the 0.9 decay when nothing passes."""
+    the config's score threshold (unless given) with the 0.9 decay when nothing passes, and `mode` "topk" (the
+    MapTR rule) or "per_query" (the service's answer; `scalablemap.model.postprocess.MODES`)."""
     import torch
 
     from scalablemap.data.dataset import MapDataset, collate_fn
@@ -97,7 +106,7 @@ def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size
         for start in range(0, len(ds), batch_size):
             batch = collate_fn([ds[i] for i in range(start, min(start + batch_size, len(ds)))])
             out = model(batch["images"].to(device), batch["ego2img"].to(device))
-            dets = post(out, score_threshold=thr, decay=True)
+            dets = post(out, score_threshold=thr, decay=True, mode=mode)
             for sid, els in zip(batch["sample_id"], dets):
                 preds[sid] = [
                     {
@@ -150,6 +159,7 @@ def format_table(result: dict) -> str:
         "ego-centred patch",
         f"frame: {EGO_FRAME['name']} ({EGO_FRAME['axes']['x']} x, {EGO_FRAME['axes']['y']} y, "
         f"{EGO_FRAME['units']}); x {result['x_range']} m, y {result['y_range']} m; {_samples_line(result)}",
+        *([f"elements: {result['elements']}"] if result.get("elements") else []),
         head,
         "-" * len(head),
     ]
@@ -203,6 +213,10 @@ def check_args(args) -> Path:
     else:
         if not Path(args.predictions).exists():
             raise EvalError(f"--predictions {args.predictions}: no such file or label folder")
+        if getattr(args, "per_query", False):
+            raise EvalError(
+                "--per-query chooses the elements a --checkpoint run scores; --predictions are scored as given"
+            )
         for flag in ("save_predictions", "score_threshold"):
             if getattr(args, flag, None) is not None:
                 raise EvalError(f"--{flag.replace('_', '-')} needs --checkpoint")
@@ -271,7 +285,10 @@ def run(args) -> dict:
     gts = load_ground_truth(root)
     cfg, left_out = None, 0
     if args.checkpoint:
-        cfg, preds = predict_with_checkpoint(root, args.checkpoint, args.device, args.batch_size, args.score_threshold)
+        mode = "per_query" if getattr(args, "per_query", False) else "topk"
+        cfg, preds = predict_with_checkpoint(
+            root, args.checkpoint, args.device, args.batch_size, args.score_threshold, mode=mode
+        )
         if args.save_predictions:
             write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
     else:
@@ -279,6 +296,7 @@ def run(args) -> dict:
     x_range, y_range, source = resolve_range(args, root, cfg)
     result = evaluate(gts, preds, x_range=x_range, y_range=y_range)
     result["range_source"] = source
+    result["elements"] = ELEMENT_RULES[mode] if args.checkpoint else "as given (--predictions)"
     result["samples_without_predictions"] = left_out
     result["scores"] = "fractions in [0, 1]"
     result["frame"] = EGO_FRAME
