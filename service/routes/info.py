@@ -6,6 +6,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from scalablemap import __version__
+from scalablemap.formats.mapworld import window_member
 from scalablemap.geometry import EGO_FRAME
 
 from ..contract import MODEL_RESPONSES, ModelInfo
@@ -33,6 +34,8 @@ def model_member(rt: Runtime, predictor: Predictor) -> dict:
             "weights": info.get("weights", "checkpoint"),
             "config_sha256": info.get("config_sha256"),
             "version": __version__,
+            # the frame window of the answer's elements (the map tools read it from each label file)
+            **(window_member(info["x_range"], info["y_range"]) if "x_range" in info and "y_range" in info else {}),
         }
     return rt.model_members[key]
 

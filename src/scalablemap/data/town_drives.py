@@ -191,7 +191,7 @@ def pose_noise(drive: Drive, metres: float, degrees: float, seed: int) -> tuple[
     return np.stack(out[:2], axis=1), out[2]
 
 
-def window(x: float, y: float, yaw: float, x_range=(-60.0, 60.0), y_range=(-15.0, 15.0)) -> Polygon:
+def window(x: float, y: float, yaw: float, x_range, y_range) -> Polygon:
     """A frame's GT window (the ego-frame box x_range x y_range) as a polygon in the map frame."""
     c, s = math.cos(yaw), math.sin(yaw)
     corners = [(x_range[0], y_range[0]), (x_range[1], y_range[0]), (x_range[1], y_range[1]), (x_range[0], y_range[1])]

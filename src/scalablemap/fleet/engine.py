@@ -112,6 +112,7 @@ def resolve_model(checkpoint: str | Path | None, preset: str = "nano") -> ModelC
     """The checkpoint (or the embedded default for `nano`) read on the driver without loading the weights: its
     config and the `model` member the service would put in each prediction."""
     from scalablemap import __version__
+    from scalablemap.formats.mapworld import window_member
     from scalablemap.model import checkpoint as ckpt
     from scalablemap.model.config import ModelConfig
 
@@ -132,6 +133,7 @@ def resolve_model(checkpoint: str | Path | None, preset: str = "nano") -> ModelC
         "weights": "checkpoint",
         "config_sha256": hashlib.sha256(cfg.to_json().encode()).hexdigest(),
         "version": __version__,
+        **window_member(cfg.x_range, cfg.y_range),  # as the service's member: the frame window of the elements
     }
     return ModelChoice(str(Path(path).resolve()), cfg.name, cfg.to_json(), member)
 

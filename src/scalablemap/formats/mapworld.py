@@ -36,6 +36,35 @@ ELEMENT_MATCH_M = 1.0  # a map element is the same element as a truth or prior o
 CHANGE_MATCH_M = 2.0  # a reported change is a known change of its kind and category: mean distance within this
 
 
+# The frame window: the ego-frame box a label file's elements can lie in, the range of the model that predicted
+# them. A label file records it in its `model` member (`x_range`, `y_range`, ego metres, as /v1/model says); a
+# file written before it was recorded is read with ASSUMED_WINDOW, the long range of the nano preset
+# (x -60..60 m, y -15..15 m), and the map build's summary says how many frames that was.
+ASSUMED_WINDOW: tuple[tuple[float, float], tuple[float, float]] = ((-60.0, 60.0), (-15.0, 15.0))
+
+
+def label_window(doc: Mapping[str, Any]) -> tuple[tuple[float, float], tuple[float, float], bool]:
+    """(x_range, y_range, recorded) of a label document: its `model` member's ranges (recorded True), else
+    ASSUMED_WINDOW (recorded False). A range that is there but malformed is a ValueError naming the member."""
+    model = doc.get("model")
+    if not isinstance(model, Mapping) or ("x_range" not in model and "y_range" not in model):
+        return (*ASSUMED_WINDOW, False)
+    out = []
+    for key in ("x_range", "y_range"):
+        v = model.get(key)
+        ok = isinstance(v, (list, tuple)) and len(v) == 2
+        ok = ok and all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in v)
+        if not (ok and v[0] < v[1]):
+            raise ValueError(f"model.{key}: expected [min, max] in ego metres with min < max, got {v!r}")
+        out.append((float(v[0]), float(v[1])))
+    return out[0], out[1], True
+
+
+def window_member(x_range, y_range) -> dict:
+    """The ranges as a label file's `model` member records them (lists of floats, ego metres)."""
+    return {"x_range": [float(v) for v in x_range], "y_range": [float(v) for v in y_range]}
+
+
 def map_frame_member(origin: Mapping[str, Any] | Any) -> dict:
     """The `map_frame` member of a town, map or change set, at `origin` ({lat, lon, ellipsoid} or a
     `scalablemap.geo.MapOrigin`)."""
@@ -57,6 +86,7 @@ def yaw_quaternion(yaw: float) -> list[float]:
 
 
 __all__ = [
+    "ASSUMED_WINDOW",
     "CHANGES_PROFILE",
     "CHANGE_MATCH_M",
     "ELEMENT_MATCH_M",
@@ -68,6 +98,8 @@ __all__ = [
     "METRE_DECIMALS",
     "TOWN_PROFILE",
     "TRUTH_POSES_NAME",
+    "label_window",
     "map_frame_member",
+    "window_member",
     "yaw_quaternion",
 ]

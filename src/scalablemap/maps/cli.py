@@ -137,6 +137,8 @@ def _main_build(args) -> int:
         f"{len(frames)} frames of {len(doc.members['map']['drives'])} drive(s), "
         f"{doc.members['coverage']['area_m2'] / 1e6:.3f} km2 seen"
     )
+    if doc.members["map"].get("frame_windows", {}).get("note"):
+        print(f"note: {doc.members['map']['frame_windows']['note']}")
     print(f"output: {args.out} (RFC 7946, WGS 84 [lon, lat] degrees)")
     print(f"output: {map_frame_path(args.out)} (map frame: x east, y north, metres at {doc.origin})")
     return 0

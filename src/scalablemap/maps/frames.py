@@ -17,11 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from scalablemap.formats.manifest import ManifestError, read_manifest
+from scalablemap.formats.mapworld import ASSUMED_WINDOW, label_window
 from scalablemap.geometry import quat_to_rot
 from scalablemap.labelfolder import LabelFolderError, LabelRecord
 
-WINDOW_X = (-60.0, 60.0)  # the per-frame perception window (the long range of the model), ego metres
-WINDOW_Y = (-15.0, 15.0)
+# The window of a frame that no label file describes (a manifest's frame, a simulated one), ego metres; a frame
+# read from a label file has the window that file records (scalablemap.formats.mapworld.label_window).
+WINDOW_X, WINDOW_Y = ASSUMED_WINDOW
 
 
 class MapInputError(ValueError):
@@ -50,6 +52,9 @@ class Frame:
     yaw: float  # radians, ego x axis from the map's east axis, counter-clockwise
     elements: list[Element] = field(default_factory=list)
     origin: dict | None = None  # a WGS 84 label's map origin ({"lat", "lon", ...}), else None
+    window_x: tuple[float, float] = WINDOW_X  # the frame window (the labelling model's range), ego metres
+    window_y: tuple[float, float] = WINDOW_Y
+    window_recorded: bool | None = None  # read from a label file: did it record its window (else assumed)?
 
     def rotation(self) -> np.ndarray:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
@@ -64,8 +69,8 @@ class Frame:
         return (np.asarray(points, dtype=np.float64) - self.translation) @ self.rotation()
 
     def window(self) -> np.ndarray:
-        """The frame's perception window (120 x 30 m) as a closed (5, 2) map-frame ring."""
-        (x0, x1), (y0, y1) = WINDOW_X, WINDOW_Y
+        """The frame's perception window (window_x x window_y) as a closed (5, 2) map-frame ring."""
+        (x0, x1), (y0, y1) = self.window_x, self.window_y
         return self.to_map(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]))
 
     def with_pose(self, translation, yaw: float) -> Frame:
@@ -137,9 +142,13 @@ def _record_frame(rec: LabelRecord, info: ManifestInfo | None, manifest: Path | 
         for el in decoded.elements
         if len(el["points"]) >= 2
     ]
+    try:
+        wx, wy, recorded = label_window(rec.document)
+    except ValueError as e:
+        raise MapInputError(rec.path, str(e)) from None
     drive = info.drive_id if info is not None and info.drive_id else "drive"
     ts = info.timestamp if info is not None else None
-    return Frame(rec.sample_id, drive, ts, t, yaw, elements, rec.origin)
+    return Frame(rec.sample_id, drive, ts, t, yaw, elements, rec.origin, wx, wy, recorded)
 
 
 def label_jobs(label_dirs: Sequence[Path | str]) -> list[tuple[str, str | None]]:

@@ -122,14 +122,8 @@ def window_cells(frame) -> tuple[np.ndarray, np.ndarray]:
     ii, jj = np.mgrid[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1]
     cells = np.stack([ii.ravel(), jj.ravel()], axis=1)
     ego = frame.to_ego((cells + 0.5) * CELL)
-    from scalablemap.maps.frames import WINDOW_X, WINDOW_Y
-
-    inside = (
-        (ego[:, 0] >= WINDOW_X[0])
-        & (ego[:, 0] <= WINDOW_X[1])
-        & (ego[:, 1] >= WINDOW_Y[0])
-        & (ego[:, 1] <= WINDOW_Y[1])
-    )
+    (x0, x1), (y0, y1) = frame.window_x, frame.window_y
+    inside = (ego[:, 0] >= x0) & (ego[:, 0] <= x1) & (ego[:, 1] >= y0) & (ego[:, 1] <= y1)
     return cells[inside], ego[inside, 0]
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from scalablemap.formats.mapworld import MAP_PROFILE
+from scalablemap.formats.mapworld import ASSUMED_WINDOW, MAP_PROFILE
 from scalablemap.maps.align import align_drives
 from scalablemap.maps.build import BuildOptions, BuiltElement, build_elements
 from scalablemap.maps.frames import Frame, MapInputError, load_frames
@@ -62,7 +62,7 @@ def coverage(frames: Sequence[Frame]):
 def coverage_member(area) -> dict:
     geom = shapely.geometry.mapping(area)
     return {
-        "description": "union of the frames' 120 x 30 m windows, map metres",
+        "description": "union of the frames' windows (each label file's model range), map metres",
         "area_m2": round(area.area, 1),
         "map_geometry": json.loads(json.dumps(geom)),
     }
@@ -109,6 +109,21 @@ def assemble(frames: Sequence[Frame], origin, manifest, opt: BuildOptions):
     return list(frames), map_origin, summary
 
 
+def window_summary(frames: Sequence[Frame]) -> dict:
+    """How many frames' label files recorded their window, and how many were read with the assumed one."""
+    assumed = sum(f.window_recorded is False for f in frames)
+    (x0, x1), (y0, y1) = ASSUMED_WINDOW
+    return {
+        "recorded": sum(f.window_recorded is True for f in frames),
+        "assumed": assumed,
+        "assumed_window": {"x_range": [x0, x1], "y_range": [y0, y1]},
+        "note": None
+        if not assumed
+        else f"{assumed} label file(s) record no window (written before it was recorded): read with "
+        f"{x1 - x0:g} x {y1 - y0:g} m (x {x0:g}..{x1:g}, y {y0:g}..{y1:g} m)",
+    }
+
+
 def to_document(elements, frames, map_origin, summary, label_dirs, manifest, opt, engine="local") -> MapDocument:
     drive_ids = sorted({f.drive_id for f in frames})
     members = {
@@ -121,6 +136,7 @@ def to_document(elements, frames, map_origin, summary, label_dirs, manifest, opt
             "options": opt.to_json(),
             "tracks": {d: [np.round(f.translation, 1).tolist() for f in frames if f.drive_id == d] for d in drive_ids},
             "alignment": {"per_drive_mean_correction": summary, "units": "[east m, north m, yaw deg]"},
+            "frame_windows": window_summary(frames),
             "properties": "observations: frames that saw the element; in_view: frames that had its place in "
             "view; support = observed / in view; score: fused evidence per view in [0, 1]; first_seen / "
             "last_seen: timestamps (microseconds) of the first and last frame that saw it",

@@ -1,6 +1,6 @@
 """Simulated labels of a known map, for the map tools' tests and benchmarks (no model, no rendering).
 
-A frame at a pose "sees" the truth clipped to its 120 x 30 m window in its ego frame (x forward, y left,
+A frame at a pose "sees" the truth clipped to its window (Frame.window_x x window_y, 120 x 30 m) in its ego frame (x forward, y left,
 metres), with the errors a per-frame model makes: lateral noise growing with range, misses, a few short false
 positives and scores in [0.4, 0.9]. The frames are written as a label folder (the ego-frame profile with the
 pose in `global_frame`, as `scalablemap label` writes), so the map tools read them through their public path.
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scalablemap.formats.mapworld import yaw_quaternion
-from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Element, Frame
+from scalablemap.formats.mapworld import window_member, yaw_quaternion
+from scalablemap.maps.frames import Element, Frame
 from scalablemap.maps.mapfile import MapFeature
 from scalablemap.shapes import clip_lines, clip_polygon
 
@@ -36,9 +36,9 @@ def observe(frame: Frame, truth: Sequence[MapFeature], rng: np.random.Generator,
     for f in truth:
         ego = frame.to_ego(f.points)
         if f.category == "ped_crossing":
-            parts = [np.asarray(p.exterior.coords) for p in clip_polygon(ego, WINDOW_X, WINDOW_Y)]
+            parts = [np.asarray(p.exterior.coords) for p in clip_polygon(ego, frame.window_x, frame.window_y)]
         else:
-            parts = clip_lines(ego, WINDOW_X, WINDOW_Y, merge=False, min_length=1.0)
+            parts = clip_lines(ego, frame.window_x, frame.window_y, merge=False, min_length=1.0)
         for part in parts:
             if rng.random() < noise.miss:
                 continue
@@ -79,6 +79,7 @@ def label_document(frame: Frame) -> dict:
         "sample_id": frame.sample_id,
         "features": feats,
         "global_frame": {"name": "global", "units": "metres", "ego_pose": pose},
+        "model": {"preset": "simulated", **window_member(frame.window_x, frame.window_y)},
     }
 
 
