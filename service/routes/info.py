@@ -7,6 +7,7 @@ from fastapi import APIRouter
 
 from scalablemap import __version__
 from scalablemap.formats.geojson import ANSWER_CONTRACT
+from scalablemap.formats.mapworld import window_member
 from scalablemap.geometry import EGO_FRAME
 
 from ..contract import MODEL_RESPONSES, ModelInfo
@@ -35,6 +36,8 @@ def model_member(rt: Runtime, predictor: Predictor) -> dict:
             "config_sha256": info.get("config_sha256"),
             "version": __version__,
             "contract": ANSWER_CONTRACT,  # one element per query (docs/service.md, "One element per query")
+            # the frame window of the answer's elements (the map tools read it from each label file)
+            **(window_member(info["x_range"], info["y_range"]) if "x_range" in info and "y_range" in info else {}),
         }
     return rt.model_members[key]
 
