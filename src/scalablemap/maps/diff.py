@@ -325,7 +325,7 @@ def crossing_changes(prior, new, thr, seen: SeenArea) -> list[Change]:
                 "distance_m": round(d[j], 3),
                 "new_element_id": nc[j].element_id,
                 "evidence": _evidence(nc[j]),
-                "prior_map_geometry": {"type": "Polygon", "coordinates": [np.round(f.points, 3).tolist()]},
+                "prior_map_geometry": {"type": "Polygon", "coordinates": [np.round(f.points, METRE_DECIMALS).tolist()]},
             }
             out.append(Change("moved", "ped_crossing", nc[j].points, True, props))
             continue
