@@ -201,7 +201,9 @@ def test_runs_are_deterministic_and_independent_of_workers(runs):
 def test_manifest_and_dataset_describe_drives(runs):
     a = runs["a"]
     recs = _lines(a / "manifest.jsonl")
-    assert [r["drive_id"] for r in recs] == ["drive-00", "drive-00", "drive-01", "drive-01"]
+    assert [r["drive_id"] for r in recs] == ["town-3-d00", "town-3-d00", "town-3-d01", "town-3-d01"]
+    assert recs[0]["sample_id"] == "town-3-d00-f000"
+    assert _lines(runs["edits"] / "manifest.jsonl")[0]["sample_id"] == "town-3-e4-d00-f000"  # towns never mix
     assert recs[1]["timestamp"] - recs[0]["timestamp"] == FRAME_INTERVAL_US
     truth = _lines(a / "truth-poses.jsonl")
     assert [t["sample_id"] for t in truth] == [r["sample_id"] for r in recs]

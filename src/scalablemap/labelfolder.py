@@ -101,29 +101,58 @@ def index_entries(folder: Path | str) -> list[dict]:
     return _ok_lines(Path(folder) / INDEX_NAME)
 
 
-def _ok_lines(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    out = []
-    for raw in path.read_bytes().splitlines():
-        try:
-            doc = json.loads(raw)
-        except ValueError:
-            continue
-        if isinstance(doc, dict) and doc.get("status") == "ok" and isinstance(doc.get("sample_id"), str):
-            out.append(doc)
-    return out
+def index_lines(folder: Path | str) -> tuple[list[dict], list[int]]:
+    """(the 'ok' lines of the folder's index.jsonl, the numbers of the lines that are not JSON objects): for a
+    reader that names what it ignored. Other statuses (a failure line) are neither."""
+    return _ok_lines(Path(folder) / INDEX_NAME, bad=True)
 
 
-def label_files(folder: Path | str) -> list[Path]:
-    """The finished sample files of a label folder, sorted by name. Raises LabelFolderError for a path that is
-    not a folder."""
+def _ok_lines(path: Path, bad: bool = False):
+    out: list[dict] = []
+    garbage: list[int] = []
+    if path.is_file():
+        for n, raw in enumerate(path.read_bytes().splitlines(), 1):
+            try:
+                doc = json.loads(raw)
+            except ValueError:
+                doc = None
+            if not isinstance(doc, dict):
+                if raw.strip():
+                    garbage.append(n)
+                continue
+            if doc.get("status") == "ok" and isinstance(doc.get("sample_id"), str):
+                out.append(doc)
+    return (out, garbage) if bad else out
+
+
+def scan_folder(folder: Path | str) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """(the finished sample files of a label folder, sorted by name; the entries passed over, with why): a
+    symbolic link that leads out of the folder (or nowhere) is never followed. Raises LabelFolderError for a
+    path that is not a folder."""
     folder = Path(folder)
     if not folder.exists():
         raise LabelFolderError(folder, "no such label folder")
     if not folder.is_dir():
         raise LabelFolderError(folder, "not a folder (expected a label folder written by `scalablemap label`)")
-    return sorted(p for p in folder.iterdir() if p.suffix == SUFFIX and p.is_file() and not TEMP_RE.match(p.name))
+    root = folder.resolve()
+    files, passed = [], []
+    for p in sorted(folder.iterdir()):
+        if p.suffix != SUFFIX or TEMP_RE.match(p.name):
+            continue
+        if p.is_symlink():
+            target = p.resolve()
+            if target.parent != root or not target.is_file():
+                passed.append((p, f"a symbolic link out of the folder (to {target}): not followed"))
+                continue
+        if p.is_file():
+            files.append(p)
+    return files, passed
+
+
+def label_files(folder: Path | str) -> list[Path]:
+    """The finished sample files of a label folder, sorted by name (never a link out of it, `scan_folder`).
+    Raises LabelFolderError for a path that is not a folder."""
+    return scan_folder(folder)[0]
 
 
 def read_record(path: Path, sample_id: str | None = None) -> LabelRecord:
@@ -340,6 +369,7 @@ __all__ = [
     "folder_lock",
     "folder_origin",
     "index_entries",
+    "index_lines",
     "is_label_folder",
     "iter_records",
     "label_files",
@@ -349,5 +379,6 @@ __all__ = [
     "read_record",
     "remove_temp_files",
     "safe_name",
+    "scan_folder",
     "write_atomic",
 ]

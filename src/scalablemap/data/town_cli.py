@@ -114,7 +114,8 @@ def _frame_job(job) -> tuple[str, str]:
     st = _STATE
     town, drive, out = st["town"], st["drives"][d], st["out"]
     pose = (float(drive.xy[k, 0]), float(drive.xy[k, 1]), float(drive.yaw[k]))
-    sid = f"town-{town.plan.seed}-d{d:02d}-f{k:03d}"
+    drive_id = f"{st['tag']}-d{d:02d}"  # ids name the town and its edits seed: towns never mix
+    sid = f"{drive_id}-f{k:03d}"
     rng = np.random.default_rng([int(town.plan.seed), 7, d, k])
     words = [int(town.plan.seed), 8, d, k]  # the effects' streams (rich style), apart from the main stream
     images, quality, info = render_frame_styled(town, pose, st["image_size"], rng, st["style"], st["effects"], words)
@@ -139,7 +140,7 @@ def _frame_job(job) -> tuple[str, str]:
         "vectors": frame_vectors(town, pose, st["x_range"], st["y_range"]),
         "drivable_mask": mask_rel,
         "timestamp": drive.timestamps[k],
-        "drive_id": drive.drive_id,
+        "drive_id": drive_id,
         "meta": {
             "generator": GENERATOR,
             "town_seed": int(town.plan.seed),
@@ -151,7 +152,7 @@ def _frame_job(job) -> tuple[str, str]:
     }
     if st["style"] != "clean":
         record["meta"].update({"scene_style": st["style"], "effects": list(st["effects"]), **info})
-    return sample_to_json(record), truth_pose_line(sid, drive.drive_id, drive.timestamps[k], true_t, true_q)
+    return sample_to_json(record), truth_pose_line(sid, drive_id, drive.timestamps[k], true_t, true_q)
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
@@ -246,7 +247,8 @@ def generate_town(
     write_dataset_info(out, r["x_range"], r["y_range"], range_name, GENERATOR, town=obj,
                        image_size=list(image_size), **styled)  # fmt: skip
     _write_documents(out, prior, town, changes, geo_origin, obj)
-    _STATE.update(town=town, drives=runs, out=out, image_size=tuple(image_size), noise=noise,
+    tag = f"town-{seed}" + ("" if edits_seed is None else f"-e{edits_seed}")
+    _STATE.update(tag=tag, town=town, drives=runs, out=out, image_size=tuple(image_size), noise=noise,
                   x_range=r["x_range"], y_range=r["y_range"], style=scene_style, effects=fx)  # fmt: skip
     prepare(town)
     jobs = [(d, k) for d in range(drives) for k in range(frames)]

@@ -206,12 +206,15 @@ def changes_document(changes: list[dict], origin, town_obj: dict) -> dict:
     from scalablemap.data.town_io import CHANGES_PROFILE, geometry_pair, georef_for, map_frame_member
 
     georef = georef_for(origin)
-    feats = []
+    feats, seen = [], {}
     for c in changes:
+        fid = f"{c['change']}:{c['element_id']}"
+        seen[fid] = seen.get(fid, 0) + 1
+        fid += "" if seen[fid] == 1 else f"#{seen[fid]}"  # two edits of one element: ids stay unique in the file
         geo, mp = geometry_pair(c["geom"], georef)
         props = {"change": c["change"], "category": c["category"], "element_id": c["element_id"],
                  "distance_m": c.get("distance_m"), "description": c["description"]}  # fmt: skip
-        f = {"type": "Feature", "id": f"{c['change']}:{c['element_id']}", "geometry": geo, "properties": props,
+        f = {"type": "Feature", "id": fid, "geometry": geo, "properties": props,
              "map_geometry": mp}  # fmt: skip
         if c["change"] == "moved":
             f["prior_map_geometry"] = geometry_pair(c["prior_geom"], georef)[1]

@@ -336,6 +336,9 @@ def build_elements(frames: Sequence[Frame], opt: BuildOptions, grid: TileGrid | 
 
 def tile_work(grid: TileGrid, key: tuple[int, int], opt: BuildOptions) -> list[Piece]:
     """Every piece of one tile, from the local grid."""
+    from scalablemap.maps.faults import fault_point
+
+    fault_point("tiles")
     return tile_pieces_of_block({c: grid_block(grid, key, c) for c in GRID_CATEGORIES}, opt)
 
 

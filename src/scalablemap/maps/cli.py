@@ -16,7 +16,9 @@ file or option), 1 when a scored goal is not met is never used: scores are repor
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -63,6 +65,11 @@ def _add_eval(sub) -> None:
     p.add_argument("--labels", type=Path, nargs="+", help="the per-frame labels, scored side by side")
     p.add_argument("--truth-poses", type=Path, help="true poses (default: truth-poses.jsonl beside the manifest)")
     p.add_argument("--json", type=Path, help="write the scores as JSON")
+    p.add_argument(
+        "--allow-missing",
+        action="store_true",
+        help="score manifest frames without labels as empty (default: an error that counts them)",
+    )
 
 
 def _add_diff(sub) -> None:
@@ -95,7 +102,9 @@ def _check_out(path: Path, option: str) -> None:
 
 def _write_json(path: Path | None, doc: dict) -> None:
     if path is not None:
-        path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        from scalablemap.maps.mapfile import write_atomic
+
+        write_atomic(path, (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode("utf-8"))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -110,41 +119,110 @@ def main(args: argparse.Namespace) -> int:
         return 2
 
 
+@contextlib.contextmanager
+def _out_lock(out: Path):
+    """One `map build` per output folder at a time: an exclusive lock on the folder (released by the OS even on
+    SIGKILL); a second build is refused (exit 2) rather than interleaved."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows: no lock
+        yield
+        return
+    fd = os.open(out.parent, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise MapInputError(
+                "--out", f"another `map build` is writing in {out.parent}; try again when it ends"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _read_prior(args):
+    """The --prior, read and checked before any work (never written: refused as --out)."""
+    from scalablemap.maps.mapfile import map_frame_path, read_map
+
+    if args.prior is None:
+        return None
+    outs = {args.out.resolve(), map_frame_path(args.out).resolve()}
+    if args.prior.resolve() in outs:
+        raise MapInputError("--prior", f"{args.prior} is also the output; write the new map to another file")
+    prior = read_map(args.prior)
+    from scalablemap.maps.mapfile import same_origin
+    from scalablemap.maps.pipeline import dataset_origin
+
+    known = dataset_origin(args.manifest)
+    if args.origin is not None:
+        known = {"lat": args.origin[0], "lon": args.origin[1]}
+    if known is not None and not same_origin(prior.origin, known):
+        raise MapInputError("--prior", f"{args.prior}: another origin ({prior.origin}) than the new map's {known}")
+    return prior
+
+
 def _main_build(args) -> int:
-    from scalablemap.maps.mapfile import map_frame_path, write_document
+    from scalablemap.maps.build import BuildOptions
+    from scalablemap.maps.mapfile import map_frame_path, remove_stale_temps, same_origin, write_document
     from scalablemap.maps.pipeline import build_map
 
     _check_out(args.out, "--out")
+    prior = _read_prior(args)
     if args.engine == "ray":
         from scalablemap.maps.ray_build import build_map_ray as builder
     else:
         builder = build_map
-    from scalablemap.maps.build import BuildOptions
+    with _out_lock(args.out):
+        for p in (args.out, map_frame_path(args.out)):
+            remove_stale_temps(p)
+        opt = BuildOptions(align=not args.no_align)
+        doc, frames = builder(args.labels, manifest=args.manifest, origin=args.origin, options=opt)
+        if prior is not None:
+            from scalablemap.maps.update import merge_prior
 
-    doc, frames = builder(
-        args.labels, manifest=args.manifest, origin=args.origin, options=BuildOptions(align=not args.no_align)
-    )
-    if args.prior is not None:
-        from scalablemap.maps.update import merge_prior
+            if not same_origin(prior.origin, doc.origin):
+                raise MapInputError(
+                    "--prior", f"{args.prior}: another origin ({prior.origin}) than the new map's {doc.origin}"
+                )
+            doc = merge_prior(doc, prior, frames)
+        write_document(map_frame_path(args.out), doc, map_frame_only=True)
+        write_document(args.out, doc)
+    _print_build(args, doc, frames)
+    return 0
 
-        doc = merge_prior(doc, args.prior, frames)
-    write_document(args.out, doc)
-    write_document(map_frame_path(args.out), doc, map_frame_only=True)
+
+def _print_build(args, doc, frames) -> None:
+    from scalablemap.maps.mapfile import map_frame_path
+
     counts = {c: sum(f.category == c for f in doc.features) for c in ("divider", "ped_crossing", "boundary")}
     print(
         f"map: {len(doc.features)} elements ({', '.join(f'{v} {k}' for k, v in counts.items())}) from "
         f"{len(frames)} frames of {len(doc.members['map']['drives'])} drive(s), "
         f"{doc.members['coverage']['area_m2'] / 1e6:.3f} km2 seen"
     )
+    skipped = doc.members["map"].get("skipped") or {"count": 0, "files": []}
+    if skipped["count"]:
+        print(f"skipped: {skipped['count']} label file(s) or index line(s) (listed in the map's map.skipped):")
+        for s in skipped["files"][:10]:
+            print(f"  {s['path']}: {s['why']}")
     print(f"output: {args.out} (RFC 7946, WGS 84 [lon, lat] degrees)")
     print(f"output: {map_frame_path(args.out)} (map frame: x east, y north, metres at {doc.origin})")
-    return 0
 
 
 def _main_eval(args) -> int:
     from scalablemap.maps.evaluate import evaluate_map, format_report
 
-    report = evaluate_map(args.map, args.truth, args.manifest, labels=args.labels, truth_poses=args.truth_poses)
+    if args.json is not None:
+        _check_out(args.json, "--json")
+    report = evaluate_map(
+        args.map,
+        args.truth,
+        args.manifest,
+        labels=args.labels,
+        truth_poses=args.truth_poses,
+        allow_missing=args.allow_missing,
+    )
     print(format_report(report))
     _write_json(args.json, report)
     return 0
@@ -156,4 +234,6 @@ def _main_diff(args) -> int:
     _check_out(args.out, "--out")
     if args.json is not None and args.truth_changes is None:
         raise MapInputError("--json", "scores need --truth-changes (the known edits)")
+    if args.json is not None:
+        _check_out(args.json, "--json")
     return diff_main(args)

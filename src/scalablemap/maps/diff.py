@@ -32,6 +32,7 @@ from scalablemap.maps.mapfile import (
     read_changes,
     read_map,
     same_origin,
+    write_atomic,
     write_document,
 )
 
@@ -408,27 +409,35 @@ def new_frames(doc: MapDocument, labels, manifest):
     """The frames the new map was built from (its recorded label folders, or `labels`), aligned as the build
     aligned them; None when those labels are not there (the diff then judges by the map alone)."""
     from scalablemap.maps.align import align_drives
-    from scalablemap.maps.frames import load_frames
+    from scalablemap.maps.frames import load_frames_report
 
     meta = doc.members.get("map") or {}
     dirs = labels or [Path(d) for d in meta.get("labels") or []]
     if not dirs or not all(Path(d).is_dir() for d in dirs):
         return None
     man = manifest or (Path(meta["manifest"]) if meta.get("manifest") and Path(meta["manifest"]).is_file() else None)
-    frames = load_frames(dirs, man)
+    frames, skipped = load_frames_report(dirs, man)
+    if skipped:
+        print(
+            f"evidence: skipped {len(skipped)} label file(s) or index line(s), first: {skipped[0][0]}: {skipped[0][1]}"
+        )
     if (meta.get("options") or {}).get("align", True):
         frames, _ = align_drives(frames)
     return frames
 
 
 def diff_main(args) -> int:
+    """`map diff`: every input read and checked first (both maps, the known changes, the manifest, the labels),
+    then the diff; the outputs are written last, atomically (a failed command leaves none)."""
     from scalablemap.maps.evidence import Evidence
 
     prior, new = read_map(args.prior), read_map(args.map)
-    if args.manifest is not None:
-        seen = seen_from_manifest(args.manifest)
-    else:
-        seen = seen_from_map(new)
+    if not same_origin(prior.origin, new.origin):
+        raise MapInputError(
+            new.path, f"maps of different origins: the prior's is {prior.origin}, this one's {new.origin}"
+        )
+    truth = read_changes(args.truth_changes) if args.truth_changes is not None else None
+    seen = seen_from_manifest(args.manifest) if args.manifest is not None else seen_from_map(new)
     frames = new_frames(new, args.labels, args.manifest)
     if frames is not None:
         seen.evidence = Evidence(frames)
@@ -441,19 +450,19 @@ def diff_main(args) -> int:
         "area_seen": "manifest windows" if args.manifest is not None else "the map's coverage",
         "area_seen_m2": round(float(seen.area.area), 1),
     }
+    report = score_changes(changes, truth, seen) if truth is not None else None
     write_document(args.out, changes_document(changes, new.origin, meta))
+    if report is not None and args.json is not None:
+        write_atomic(Path(args.json), (json.dumps(report, indent=2) + "\n").encode("utf-8"))
     counts = {k: sum(c.kind == k for c in changes) for k in ("added", "removed", "moved")}
     print(
         f"changes: {len(changes)} ({', '.join(f'{v} {k}' for k, v in counts.items())}) over "
         f"{seen.area.area / 1e6:.3f} km2 seen; nothing outside it is judged"
     )
     print(f"output: {args.out} (RFC 7946, WGS 84 [lon, lat] degrees; map_geometry in map metres)")
-    if args.truth_changes is not None:
-        report = score_changes(changes, read_changes(args.truth_changes), seen)
+    if report is not None:
         print(
             f"against {args.truth_changes}: precision {report['precision']:.3f}, recall {report['recall']:.3f} "
             f"({report['known_in_area_seen']} of {report['known_total']} known changes in the area seen)"
         )
-        if args.json is not None:
-            Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return 0

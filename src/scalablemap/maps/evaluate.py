@@ -27,7 +27,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from scalablemap.evaluation.chamfer import evaluate
+from scalablemap.data.gt import MARGIN as GT_MARGIN
+from scalablemap.evaluation.chamfer import evaluate, greedy_tpfp, resample_polylines, voc_area_ap
 from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Frame, MapInputError, manifest_samples, pose_to_2d
 from scalablemap.maps.mapfile import MapFeature, read_map, read_town, same_origin
 from scalablemap.shapes import clip_lines, clip_polygon
@@ -49,62 +50,85 @@ def read_truth_poses(path: Path) -> dict[str, dict]:
     return out
 
 
-def window_frames(manifest: Path, truth_poses: Path | None) -> tuple[list[Frame], dict[str, list]]:
-    """Frames at their TRUE poses (no elements) and sample_id -> ground-truth vectors (ego)."""
+def window_frames(manifest: Path, truth_poses: Path | None) -> list[Frame]:
+    """The manifest's frames at their TRUE poses (no elements)."""
     tp_path = truth_poses or Path(manifest).parent / "truth-poses.jsonl"
-    poses = read_truth_poses(tp_path) if tp_path.exists() else {}
     if truth_poses is not None and not tp_path.exists():
         raise MapInputError("--truth-poses", f"{tp_path} does not exist")
-    frames, gts = [], {}
+    poses = read_truth_poses(tp_path) if tp_path.exists() else {}
+    frames = []
     for line_no, s in manifest_samples(manifest):
         pose = poses.get(s.sample_id) or (s.ego_pose.model_dump() if s.ego_pose is not None else None)
         if pose is None:
             raise MapInputError(f"{manifest} line {line_no}", "a frame without ego_pose cannot be placed")
-        if s.vectors is None:
-            raise MapInputError(f"{manifest} line {line_no}", "no ground truth (vectors) to score against")
         t, yaw = pose_to_2d(pose, f"{manifest} line {line_no}")
         frames.append(Frame(s.sample_id, s.drive_id or "drive", None, t, yaw))
-        gts[s.sample_id] = [v.model_dump() for v in s.vectors]
-    return frames, gts
+    return frames
 
 
-def _clip_feature(f: MapFeature, frame: Frame) -> list[dict]:
+def clip_feature(f: MapFeature, frame: Frame) -> list[dict]:
+    """One map (or truth) element cut to a frame's window, in its ego frame: THE routine that cuts both sides of
+    `map eval`, by the ground truth's rules (`scalablemap.data.gt`): a divider's parts are each an instance; a
+    boundary is cut to the window shrunk by the GT margin and its parts that meet end to end are one (a kerb
+    ring's start is no cut); a crossing is clipped as a polygon."""
     ego = frame.to_ego(f.points)
     score = float(f.properties.get("score", 1.0))
     if f.category == "ped_crossing" and f.closed:
         parts = [np.asarray(p.exterior.coords) for p in clip_polygon(ego, WINDOW_X, WINDOW_Y)]
         return [{"category": f.category, "points": p, "closed": True, "score": score} for p in parts]
-    parts = clip_lines(ego, WINDOW_X, WINDOW_Y, merge=False)
+    if f.category == "boundary":
+        parts = clip_lines(ego, WINDOW_X, WINDOW_Y, margin=-GT_MARGIN, merge=True)
+    else:
+        parts = clip_lines(ego, WINDOW_X, WINDOW_Y, merge=False)
     return [{"category": f.category, "points": p, "closed": False, "score": score} for p in parts]
 
 
 def map_windows(features: Sequence[MapFeature], frames: Sequence[Frame]) -> dict[str, list[dict]]:
-    """sample_id -> the map's elements clipped to that frame's window, in its ego frame."""
+    """sample_id -> the elements clipped to that frame's window (`clip_feature`), in its ego frame."""
     geoms = [LineString(f.points) for f in features]
     tree = shapely.STRtree(geoms) if geoms else None
     out = {}
     for fr in frames:
         preds = []
         if tree is not None:
-            for k in tree.query(Polygon(fr.window()), predicate="intersects"):
-                preds.extend(_clip_feature(features[int(k)], fr))
+            for k in sorted(int(i) for i in tree.query(Polygon(fr.window()), predicate="intersects")):
+                preds.extend(clip_feature(features[k], fr))
         out[fr.sample_id] = preds
     return out
 
 
-def label_windows(label_dirs: Sequence[Path], gts: dict) -> tuple[dict[str, list[dict]], int]:
-    from scalablemap.labelfolder import LabelFolderError, read_label_folder
+def label_windows(
+    label_dirs: Sequence[Path], frames: Sequence[Frame], allow_missing: bool, manifest
+) -> tuple[dict, dict]:
+    """(sample_id -> the per-frame labels' elements, {"missing_samples", "skipped"}). Labels of samples the
+    manifest lacks are refused (naming the towns); manifest frames without labels are an error that counts
+    them unless `allow_missing`; damaged files are skipped and named, as `map build` does."""
+    from scalablemap.maps.frames import LabelSkipped, ReadResult, label_jobs, read_checked, settle
 
-    preds: dict[str, list[dict]] = {}
-    for d in label_dirs:
+    ids = {f.sample_id for f in frames}
+    jobs, passed = label_jobs(label_dirs)
+    results = []
+    for j in jobs:
         try:
-            records = read_label_folder(d)
-        except LabelFolderError as e:
-            raise MapInputError(e.path, e.message) from None
-        for rec in records:
-            if rec.sample_id in gts and rec.sample_id not in preds:
-                preds[rec.sample_id] = rec.decoded().elements
-    return preds, len(gts) - len(preds)
+            rec, els = read_checked(j)
+        except LabelSkipped as e:
+            results.append(ReadResult(j.path, None, skipped=e.message))
+            continue
+        results.append(ReadResult(j.path, rec.sample_id, elements=els, in_manifest=rec.sample_id in ids))
+    skipped = settle(results, manifest, ids)
+    preds: dict[str, list[dict]] = {}
+    for r in results:
+        if r.skipped is None and r.sample_id not in preds:
+            preds[r.sample_id] = r.elements
+    missing = len(ids) - len(preds)
+    if missing and not allow_missing:
+        first = next(f.sample_id for f in frames if f.sample_id not in preds)
+        why = f"; {len(skipped)} damaged file(s) skipped, first: {skipped[0][0]}: {skipped[0][1]}" if skipped else ""
+        raise MapInputError(
+            "--labels", f"{missing} of the manifest's {len(ids)} frames have no label (first: {first!r}{why}); "
+            "give every frame's labels, or --allow-missing to score those frames as empty"
+        )  # fmt: skip
+    return preds, {"missing_samples": missing, "skipped": [{"path": p, "why": w} for p, w in passed + skipped]}
 
 
 def _clip_to_area(features: Sequence[MapFeature], area, category: str) -> list[tuple[np.ndarray, float]]:
@@ -200,33 +224,130 @@ def _summary(res: dict) -> dict:
     }
 
 
-def evaluate_map(map_path, truth_path, manifest, *, labels=None, truth_poses=None) -> dict:
+def evaluate_map(map_path, truth_path, manifest, *, labels=None, truth_poses=None, allow_missing=False) -> dict:
+    """`map eval`: every input is read and checked first (the map, the truth, the manifest, the labels), then
+    scored: window scores of the map (and of the labels), whole-map figures and GlobalMapNet's global AP."""
     built, truth = read_map(map_path), read_town(truth_path)
     if not same_origin(built.origin, truth.origin):
         raise MapInputError(map_path, f"the map's origin {built.origin} is not the truth's {truth.origin}")
-    frames, gts = window_frames(Path(manifest), truth_poses)
-    report: dict = {"frames": len(frames), "frame": "scores in the frames' ego windows at their true poses"}
+    frames = window_frames(Path(manifest), truth_poses)
+    _same_town(truth, frames, truth_path, manifest)
+    preds, label_info = label_windows(labels, frames, allow_missing, manifest) if labels else (None, None)
+    if labels and not preds:
+        raise MapInputError("--labels", "no labelled sample of the manifest in these folders")
+    gts = {k: [{"category": e["category"], "points": e["points"], "closed": e["closed"]} for e in v]
+           for k, v in map_windows(truth.features, frames).items()}  # fmt: skip
+    report: dict = {
+        "frames": len(frames),
+        "frame": "scores in the frames' ego windows at their true poses; the map and the truth cut by one "
+        "routine (maps.evaluate.clip_feature)",
+    }
     report["map"] = _summary(evaluate(gts, map_windows(built.features, frames)))
-    if labels:
-        preds, missing = label_windows(labels, gts)
-        if not preds:
-            raise MapInputError("--labels", "no labelled sample of the manifest in these folders")
+    if preds is not None:
         report["per_frame"] = _summary(evaluate(gts, preds))
-        report["per_frame"]["missing_samples"] = missing
+        report["per_frame"].update(label_info)
         report["gain"] = report["map"]["mAP"] - report["per_frame"]["mAP"]
     area = shapely.union_all([Polygon(f.window()) for f in frames])
     report["map"]["whole_map"] = whole_map(built.features, truth.features, area)
+    report["gap"] = global_ap(built.features, truth.features, area)
     return report
+
+
+def _same_town(truth, frames, truth_path, manifest) -> None:
+    """A town truth and a manifest of another town (or of its edited version) are refused, naming both."""
+    from scalablemap.maps.frames import town_of
+
+    t = truth.members.get("town") if isinstance(truth.members.get("town"), dict) else {}
+    if "seed" not in t:
+        return
+    name = f"town-{t['seed']}" + (f"-e{t['edits_seed']}" if t.get("edits_seed") is not None else "")
+    towns = {town_of(f.sample_id) for f in frames} - {None}
+    if towns and towns != {name}:
+        raise MapInputError(manifest, f"frames of {', '.join(sorted(towns))}, but {truth_path} is {name}")
+
+
+# --- GlobalMapNet's protocol: the global map against the global truth -----------------------------------------------
+GAP_POINTS = 200  # points per instance after resampling (GlobalMapNet's INTERP_NUM)
+GAP_THRESHOLDS = {"0.5/1.0/1.5": (0.5, 1.0, 1.5), "1.0/1.5/2.0": (1.0, 1.5, 2.0)}
+GAP_CLIPPING = (
+    "the built map and the town truth are both cut to the union of the frames' 120 x 30 m windows at their true "
+    "poses; every part of a cut element is one instance (a crossing's outline is a polyline); one sample per map"
+)
+
+
+def _area_parts(features: Sequence[MapFeature], area, category: str) -> tuple[list[np.ndarray], np.ndarray]:
+    """(the parts of the category's elements inside `area`, each (V, 2); their scores)."""
+    lines, scores = [], []
+    for f in features:
+        if f.category != category:
+            continue
+        part = LineString(f.points).intersection(area)
+        for g in getattr(part, "geoms", [part]):
+            if g.geom_type == "LineString" and g.length > 0:
+                lines.append(np.asarray(g.coords, dtype=np.float64)[:, :2])
+                scores.append(float(f.properties.get("score", 1.0)))
+    return lines, np.asarray(scores, dtype=np.float64)
+
+
+def _gap_matrix(P: np.ndarray, G: np.ndarray, p_lines, g_lines, reach: float) -> np.ndarray:
+    """-CD of every pair within `reach` metres of each other, -inf elsewhere (a pair farther apart than the
+    largest threshold cannot match: the chamfer distance is at least the distance between the lines)."""
+    M = np.full((len(P), len(G)), -np.inf)
+    if not len(P) or not len(G):
+        return M
+    tree = shapely.STRtree([LineString(g) for g in g_lines])
+    pi, gi = tree.query([LineString(p) for p in p_lines], predicate="dwithin", distance=reach)
+    for a, b in zip(pi.tolist(), gi.tolist()):
+        d = np.linalg.norm(P[a][:, None, :] - G[b][None, :, :], axis=2)
+        M[a, b] = -0.5 * (d.min(axis=1).mean() + d.min(axis=0).mean())
+    return M
+
+
+def global_ap(built: Sequence[MapFeature], truth: Sequence[MapFeature], area) -> dict:
+    """GlobalMapNet's global chamfer AP (its `scene_eval`, in our frames): per class, the map's parts inside the
+    area seen against the truth's, 200-point resampling, no buffer gate, greedy best-GT-once matching, VOC area
+    AP at each threshold set; mAP over the classes with truth in the area."""
+    out: dict = {"protocol": "GlobalMapNet global map AP (chamfer)", "clipping": GAP_CLIPPING,
+                 "points_per_instance": GAP_POINTS, "thresholds": {k: list(v) for k, v in GAP_THRESHOLDS.items()}}  # fmt: skip
+    per = {}
+    for c in CATS:
+        p_lines, scores = _area_parts(built, area, c)
+        g_lines, _ = _area_parts(truth, area, c)
+        P = resample_polylines(p_lines, GAP_POINTS) if p_lines else np.zeros((0, GAP_POINTS, 2))
+        G = resample_polylines(g_lines, GAP_POINTS) if g_lines else np.zeros((0, GAP_POINTS, 2))
+        M = _gap_matrix(P, G, p_lines, g_lines, max(max(t) for t in GAP_THRESHOLDS.values()))
+        order = np.argsort(-scores, kind="stable")
+        per[c] = {"num_pred": len(P), "num_gt": len(G)}
+        for name, thr in GAP_THRESHOLDS.items():
+            tp = greedy_tpfp(M, scores, thr)
+            aps = [voc_area_ap(tp[t][order], len(G)) for t in range(len(thr))]
+            per[c][name] = {"AP": float(np.mean(aps)), "AP_by_threshold": dict(zip(map(str, thr), aps))}
+    for name in GAP_THRESHOLDS:
+        vals = [per[c][name]["AP"] for c in CATS if per[c]["num_gt"]]
+        out[name] = {"mAP": float(np.mean(vals)) if vals else float("nan"), "AP": {c: per[c][name]["AP"] for c in CATS}}
+    out["per_class"] = per
+    return out
 
 
 def format_report(r: dict) -> str:
     lines = [f"{r['frames']} frames; scores are fractions (0-1), chamfer AP on the frames' windows at true poses"]
     rows = [("map", r["map"])] + ([("per_frame", r["per_frame"])] if "per_frame" in r else [])
-    lines.append(f"{'':10s} {'mAP':>7s} " + " ".join(f"{c:>13s}" for c in CATS))
+    lines.append(f"{'':16s} {'mAP':>7s} " + " ".join(f"{c:>13s}" for c in CATS))
     for name, s in rows:
-        lines.append(f"{name:10s} {s['mAP']:7.4f} " + " ".join(f"{s['AP'].get(c, float('nan')):13.4f}" for c in CATS))
+        lines.append(f"{name:16s} {s['mAP']:7.4f} " + " ".join(f"{s['AP'].get(c, float('nan')):13.4f}" for c in CATS))
     if "gain" in r:
         lines.append(f"map - per_frame mAP: {r['gain']:+.4f}")
+    for name in GAP_THRESHOLDS:
+        g = r["gap"][name]
+        lines.append(f"{'gap ' + name:16s} {g['mAP']:7.4f} " + " ".join(f"{g['AP'][c]:13.4f}" for c in CATS))
+    lines.append("  (gap: GlobalMapNet's global AP, the whole map against the truth inside the windows' union)")
+    if "per_frame" in r:
+        pf = r["per_frame"]
+        if pf["missing_samples"]:
+            lines.append(f"per_frame: {pf['missing_samples']} manifest frame(s) without labels scored as empty")
+        if pf["skipped"]:
+            lines.append(f"per_frame: {len(pf['skipped'])} label file(s) or index line(s) skipped, first: "
+                         f"{pf['skipped'][0]['path']}: {pf['skipped'][0]['why']}")  # fmt: skip
     w = r["map"]["whole_map"]
     lines.append(
         f"whole map over {w['area_seen_m2'] / 1e6:.3f} km2 seen: precision {w['precision']:.3f}, recall {w['recall']:.3f}"

@@ -10,6 +10,7 @@ is wrong.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -103,7 +104,8 @@ def manifest_samples(path: Path | str) -> list[tuple[int, object]]:
     try:
         out = list(read_manifest(path))
     except ManifestError as e:
-        raise MapInputError(e.path, str(e).split(": ", 1)[-1]) from None
+        where = e.path if e.line_no is None else f"{e.path} line {e.line_no}"
+        raise MapInputError(where + (f", field {e.field}" if e.field else ""), e.message) from None
     except OSError as e:
         raise MapInputError(path, f"cannot read the manifest: {e.strerror or e}") from None
     if not out:
@@ -120,7 +122,103 @@ def read_manifest_info(path: Path | str) -> dict[str, ManifestInfo]:
     return out
 
 
-def _record_frame(rec: LabelRecord, info: ManifestInfo | None, manifest: Path | None) -> Frame:
+# --- reading label files: what is skipped (counted, named) and what is refused -----------------------------------
+MAX_FILE_BYTES = 32 * 2**20  # a label file larger than this is not read (a frame's labels are a few kB)
+MAX_POINTS = 10_000  # per element (the model writes at most a few hundred)
+MAX_ELEMENTS = 5_000  # per file
+MAX_EGO_M = 1_000.0  # an ego-frame point farther than this from the ego is no observation of the frame's window
+_TOWN_ID = re.compile(r"^(town-\d+(?:-e\d+)?)-d\d+-f\d+$")
+
+
+class LabelSkipped(MapInputError):
+    """One label file the map tools pass over (counted and named in the summary), not a reason to stop."""
+
+
+@dataclass(frozen=True)
+class LabelJob:
+    path: str
+    index_id: str | None  # the sample id the folder's index gives the file
+    folder_frame: str | None  # "ego" or "wgs84": the frame the folder's index records, None when it records none
+
+
+@dataclass
+class ReadResult:
+    path: str
+    sample_id: str | None
+    frame: Frame | None = None
+    skipped: str | None = None  # why the file is passed over
+    elements: list | None = None  # the decoded elements (ego), for readers that need no pose
+    in_manifest: bool = True  # False: a sample the manifest lacks (refused by `settle`)
+
+
+def town_of(sample_id: str) -> str | None:
+    """'town-7-e5' of 'town-7-e5-d00-f003' (a town's sample ids name their town and edits seed), else None."""
+    m = _TOWN_ID.match(sample_id)
+    return m.group(1) if m else None
+
+
+def _checked_elements(rec: LabelRecord) -> list[dict]:
+    """The decoded elements of a record, within the limits; LabelSkipped naming the problem otherwise."""
+    try:
+        decoded = rec.decoded()
+    except LabelFolderError as e:
+        raise LabelSkipped(e.path, e.message) from None
+    except ImportError as e:
+        raise MapInputError(rec.path, f"a WGS 84 label file needs the [geo] extra: {e}") from None
+    els = decoded.elements
+    if len(els) > MAX_ELEMENTS:
+        raise LabelSkipped(rec.path, f"{len(els)} elements, more than {MAX_ELEMENTS} in one frame")
+    for k, el in enumerate(els):
+        pts = np.asarray(el["points"], dtype=np.float64)
+        if len(pts) > MAX_POINTS:
+            raise LabelSkipped(rec.path, f"element {k} has {len(pts)} points, more than {MAX_POINTS}")
+        if len(pts) and not (np.isfinite(pts).all() and np.abs(pts).max() <= MAX_EGO_M):
+            raise LabelSkipped(rec.path, f"element {k} has a point beyond {MAX_EGO_M:.0f} m of the ego (or not finite)")
+    return els
+
+
+def _raw_points(ft) -> int:
+    """How many positions a raw feature's geometry holds (a Polygon: its first ring), before any decoding."""
+    geom = ft.get("geometry") if isinstance(ft, dict) else None
+    coords = geom.get("coordinates") if isinstance(geom, dict) else None
+    if not isinstance(coords, list):
+        return 0
+    if geom.get("type") == "Polygon" and coords and isinstance(coords[0], list):
+        coords = coords[0]
+    return len(coords)
+
+
+def read_checked(job: LabelJob) -> tuple[LabelRecord, list[dict]]:
+    """One label file -> (record, decoded elements); LabelSkipped for a file to pass over."""
+    from scalablemap.labelfolder import read_record
+
+    path = Path(job.path)
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise LabelSkipped(path, f"cannot read: {e.strerror or e}") from None
+    if size == 0:
+        raise LabelSkipped(path, "an empty file")
+    if size > MAX_FILE_BYTES:
+        raise LabelSkipped(path, f"{size} bytes, more than {MAX_FILE_BYTES} for one frame's labels")
+    try:
+        rec = read_record(path, job.index_id)
+    except LabelFolderError as e:
+        raise LabelSkipped(e.path, e.message) from None
+    for k, ft in enumerate(rec.document["features"]):  # before decoding: a huge line costs nothing to refuse
+        if _raw_points(ft) > MAX_POINTS:
+            raise LabelSkipped(path, f"element {k} has {_raw_points(ft)} points, more than {MAX_POINTS}")
+    profile = rec.document.get("profile")
+    if isinstance(profile, str) and profile.startswith(
+        ("scalablemap-map/", "scalablemap-town/", "scalablemap-changes/")
+    ):
+        raise LabelSkipped(path, f"a {profile} file, not a frame's labels")
+    if job.folder_frame is not None and rec.frame != job.folder_frame:
+        raise LabelSkipped(path, f"a {rec.frame} file in a {job.folder_frame} label folder (one frame per folder)")
+    return rec, _checked_elements(rec)
+
+
+def _record_frame(rec: LabelRecord, els: list[dict], info: ManifestInfo | None, manifest: Path | None) -> Frame:
     pose = rec.ego_pose
     where = str(rec.path)
     if pose is None and info is not None and info.ego_pose is not None:
@@ -131,15 +229,9 @@ def _record_frame(rec: LabelRecord, info: ManifestInfo | None, manifest: Path | 
             rec.path, f"sample {rec.sample_id!r} has no ego pose{hint}; give --manifest with the samples' ego_pose"
         )
     t, yaw = pose_to_2d(pose, where)
-    try:
-        decoded = rec.decoded()
-    except LabelFolderError as e:
-        raise MapInputError(e.path, e.message) from None
-    except ImportError as e:
-        raise MapInputError(rec.path, f"a WGS 84 label file needs the [geo] extra: {e}") from None
     elements = [
         Element(el["category"], float(el["score"]), np.asarray(el["points"], dtype=np.float64), bool(el["closed"]))
-        for el in decoded.elements
+        for el in els
         if len(el["points"]) >= 2
     ]
     drive = info.drive_id if info is not None and info.drive_id else "drive"
@@ -147,62 +239,130 @@ def _record_frame(rec: LabelRecord, info: ManifestInfo | None, manifest: Path | 
     return Frame(rec.sample_id, drive, ts, t, yaw, elements, rec.origin)
 
 
-def label_jobs(label_dirs: Sequence[Path | str]) -> list[tuple[str, str | None]]:
-    """(file, the sample id the folder's index gives it) of every labelled sample, folder by folder; an empty
-    or missing folder is a MapInputError naming it."""
-    from scalablemap.labelfolder import index_entries, label_files
+def _dataset_folder(d: Path) -> bool:
+    from scalablemap.labelfolder import INDEX_NAME
+
+    return (d / "manifest.jsonl").is_file() and not (d / INDEX_NAME).is_file()
+
+
+def label_jobs(label_dirs: Sequence[Path | str]) -> tuple[list[LabelJob], list[tuple[str, str]]]:
+    """(a LabelJob per label file, folder by folder; what was passed over, (path, why)): links out of a folder
+    and garbage index lines. An empty or missing folder, or a dataset folder, is a MapInputError naming it."""
+    from scalablemap.labelfolder import EGO, INDEX_NAME, WGS84, index_lines, scan_folder
 
     if not label_dirs:
         raise MapInputError("--labels", "give at least one label folder")
-    jobs = []
-    for d in label_dirs:
+    jobs, passed = [], []
+    for d in map(Path, label_dirs):
+        if d.is_dir() and _dataset_folder(d):
+            raise MapInputError(d, "a dataset folder (it has manifest.jsonl), not a label folder: give the folder "
+                                "that `scalablemap label` wrote")  # fmt: skip
         try:
-            files = label_files(d)
+            files, links = scan_folder(d)
         except LabelFolderError as e:
             raise MapInputError(e.path, e.message) from None
+        passed += [(str(p), why) for p, why in links]
         if not files:
             raise MapInputError(d, "no labelled samples (*.geojson) in this folder; run `scalablemap label` first")
-        by_file = {e.get("file"): e["sample_id"] for e in index_entries(d)}
-        jobs.extend((str(f), by_file.get(f.name)) for f in files)
-    return jobs
+        entries, garbage = index_lines(d)
+        passed += [(f"{d / INDEX_NAME} line {n}", "not a JSON object: ignored") for n in garbage]
+        crs = [e.get("crs") for e in entries if e.get("crs") in (EGO, WGS84)]
+        frame = max((EGO, WGS84), key=crs.count) if crs else None
+        by_file = {e.get("file"): e["sample_id"] for e in entries}
+        jobs.extend(LabelJob(str(f), by_file.get(f.name), frame) for f in files)
+    return jobs, passed
 
 
-def read_frame_file(path: str, index_id: str | None, info: dict | None, manifest) -> tuple[str, Frame | None]:
-    """One label file -> (sample id, Frame); the Frame is None when a manifest is given and lacks the sample."""
-    from scalablemap.labelfolder import read_record
+def read_frame_file(job: LabelJob, info: dict | None, manifest) -> ReadResult:
+    """One label file -> ReadResult: its Frame, or why it is skipped; the Frame is None (and nothing skipped)
+    when a manifest is given and lacks the sample."""
+    from scalablemap.maps.faults import fault_point
 
+    fault_point("read")
     try:
-        rec = read_record(Path(path), index_id)
-    except LabelFolderError as e:
-        raise MapInputError(e.path, e.message) from None
+        rec, els = read_checked(job)
+    except LabelSkipped as e:
+        return ReadResult(job.path, None, skipped=e.message)
     if info is not None and rec.sample_id not in info:
-        return rec.sample_id, None
-    return rec.sample_id, _record_frame(rec, None if info is None else info[rec.sample_id], manifest)
+        return ReadResult(job.path, rec.sample_id, in_manifest=False)
+    return ReadResult(
+        job.path, rec.sample_id, _record_frame(rec, els, None if info is None else info[rec.sample_id], manifest)
+    )
 
 
-def finish_frames(read: Sequence[tuple[str, Frame | None]], manifest) -> list[Frame]:
-    """Drop repeats (the first folder wins), refuse samples the manifest lacks, sort by drive and time."""
+def _refuse_unknown(unknown: list[ReadResult], manifest, known: Iterable[str]) -> None:
+    if not unknown:
+        return
+    towns = sorted({town_of(r.sample_id) or "?" for r in unknown})
+    theirs = sorted({t for t in map(town_of, known) if t})
+    which = ""
+    if theirs and towns != ["?"] and not set(towns) & set(theirs):
+        which = f"; the labels are of {', '.join(towns)}, the manifest of {', '.join(theirs)}"
+    raise MapInputError(
+        unknown[0].path,
+        f"sample {unknown[0].sample_id!r} is not in the manifest {manifest} ({len(unknown)} labelled sample(s) "
+        f"are not: the manifest does not match the labels{which})",
+    )
+
+
+def _drop_duplicates(read: list[ReadResult]) -> None:
+    """Two files of one folder that claim one sample: the file named after the sample (the labeler's name) is
+    kept, the other skipped; when neither is, both are."""
+    from scalablemap.labelfolder import safe_name
+
+    groups: dict[tuple[str, str], list[ReadResult]] = {}
+    for r in read:
+        if r.skipped is None and r.sample_id is not None:
+            groups.setdefault((str(Path(r.path).parent), r.sample_id), []).append(r)
+    for (_, sid), rs in groups.items():
+        if len(rs) < 2:
+            continue
+        names = [Path(r.path).name for r in rs]
+        for r in rs:
+            if Path(r.path).stem != safe_name(sid):
+                others = ", ".join(n for n in names if n != Path(r.path).name)
+                r.frame, r.skipped = None, f"claims sample {sid!r}, as {others} does: not the labeler's file for it"
+
+
+def settle(read: list[ReadResult], manifest, known: Iterable[str] = ()) -> list[tuple[str, str]]:
+    """Refuse labelled samples the manifest lacks (MapInputError naming the file and the towns), resolve
+    duplicate files of one folder (marking the losers skipped); returns [(path, why)] of every skipped file."""
+    _refuse_unknown([r for r in read if r.skipped is None and not r.in_manifest], manifest, known)
+    _drop_duplicates(read)
+    return [(r.path, r.skipped) for r in read if r.skipped is not None]
+
+
+def finish_frames(read: Sequence[ReadResult], manifest, known: Iterable[str] = ()) -> tuple[list[Frame], list]:
+    """(frames in drive and time order, [(path, why skipped)]): `settle`d, repeats across folders dropped (the
+    first folder wins); MapInputError when no file was readable."""
+    read = list(read)
+    skipped = settle(read, manifest, known)
     frames: dict[str, Frame] = {}
-    unknown = [sid for sid, f in read if f is None]
-    if unknown:
-        raise MapInputError(
-            manifest,
-            f"the manifest does not match the labels: {len(unknown)} labelled sample(s) are not in it "
-            f"(first: {', '.join(repr(s) for s in unknown[:3])})",
-        )
-    for sid, f in read:
-        frames.setdefault(sid, f)
-    return sort_frames(frames.values())
+    for r in read:
+        if r.frame is not None:
+            frames.setdefault(r.sample_id, r.frame)
+    if not frames:
+        raise MapInputError("--labels", f"no readable label file: all {len(read)} were skipped ({skipped[0][0]}: "
+                            f"{skipped[0][1]})")  # fmt: skip
+    return sort_frames(frames.values()), skipped
+
+
+def load_frames_report(label_dirs: Sequence[Path | str], manifest: Path | str | None = None):
+    """(every readable labelled sample of the folders as a Frame, in drive then time (then id) order; the files
+    and index lines passed over, [(path, why)]).
+
+    A sample in two folders is kept once (the first folder wins). With a manifest, every labelled sample must be
+    one of its lines (else the manifest does not match the labels: refused) and drive ids / timestamps come from
+    it."""
+    jobs, passed = label_jobs(label_dirs)
+    info = read_manifest_info(manifest) if manifest is not None else None
+    frames, skipped = finish_frames([read_frame_file(j, info, manifest) for j in jobs], manifest, info or ())
+    return frames, passed + skipped
 
 
 def load_frames(label_dirs: Sequence[Path | str], manifest: Path | str | None = None) -> list[Frame]:
-    """Every labelled sample of the folders as a Frame, in drive then time (then id) order.
-
-    A sample in two folders is kept once (the first folder wins). With a manifest, every labelled sample must be
-    one of its lines (else the manifest does not match the labels) and drive ids / timestamps come from it."""
-    jobs = label_jobs(label_dirs)
-    info = read_manifest_info(manifest) if manifest is not None else None
-    return finish_frames([read_frame_file(p, sid, info, manifest) for p, sid in jobs], manifest)
+    """The frames of `load_frames_report`, without the list of what was passed over."""
+    return load_frames_report(label_dirs, manifest)[0]
 
 
 def sort_frames(frames: Iterable[Frame]) -> list[Frame]:

@@ -13,7 +13,10 @@ Dividers are LineStrings, boundaries LineStrings (closed rings repeat their firs
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,8 +132,47 @@ def document_json(doc: MapDocument, *, map_frame_only: bool = False) -> dict:
 
 
 def write_document(path: Path | str, doc: MapDocument, *, map_frame_only: bool = False) -> None:
+    """Write the document atomically (`write_atomic`): the old file stays whole until the new one is."""
     data = json.dumps(document_json(doc, map_frame_only=map_frame_only), ensure_ascii=False, allow_nan=False)
-    Path(path).write_text(data + "\n", encoding="utf-8")
+    write_atomic(Path(path), (data + "\n").encode("utf-8"))
+
+
+def temp_name(path: Path) -> Path:
+    return path.parent / f".{path.name}.{os.getpid()}.tmp"
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """`data` to a temporary file beside `path` (fsync'ed), then renamed over it: a reader, or a crash at any
+    moment, sees the old file or the new one, never a part. The temporary file is removed on any error; one
+    left by a SIGKILL is removed by the next `remove_stale_temps` of that path."""
+    from scalablemap.maps.faults import fault_point
+
+    tmp = temp_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        fault_point("write")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def remove_stale_temps(path: Path) -> int:
+    """Remove the temporary files an interrupted writer of `path` left (`.<name>.<pid>.tmp`); how many."""
+    path = Path(path)
+    pat = re.compile(r"^\." + re.escape(path.name) + r"\.\d+\.tmp$")
+    n = 0
+    if path.parent.is_dir():
+        for entry in os.scandir(path.parent):
+            if pat.match(entry.name) and entry.is_file(follow_symlinks=False):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(entry.path)
+                    n += 1
+    return n
 
 
 def map_frame_path(path: Path | str) -> Path:

@@ -12,7 +12,8 @@ from shapely.geometry import Polygon
 
 from scalablemap.maps.align import align_drives
 from scalablemap.maps.build import BuildOptions, BuiltElement, build_elements
-from scalablemap.maps.frames import Frame, MapInputError, load_frames
+from scalablemap.maps.faults import fault_point
+from scalablemap.maps.frames import Frame, MapInputError, load_frames_report
 from scalablemap.maps.mapfile import MAP_PROFILE, MapDocument, MapFeature, same_origin
 
 CATEGORY_PREFIX = {"divider": "div", "ped_crossing": "ped", "boundary": "bnd"}
@@ -103,6 +104,7 @@ def assemble(frames: Sequence[Frame], origin, manifest, opt: BuildOptions):
     """(aligned frames, the map origin, the alignment summary) of frames read from label files."""
     map_origin = resolve_origin(frames, origin, manifest)
     summary: dict = {}
+    fault_point("align")
     if opt.align:
         frames, summary = align_drives(frames)
     return list(frames), map_origin, summary
@@ -138,6 +140,18 @@ def build_map(
 ) -> tuple[MapDocument, list[Frame]]:
     """The map of the labelled frames, and the (aligned) frames it was built from."""
     opt = options or BuildOptions()
-    frames, map_origin, summary = assemble(load_frames(label_dirs, manifest), origin, manifest, opt)
+    frames, skipped = load_frames_report(label_dirs, manifest)
+    frames, map_origin, summary = assemble(frames, origin, manifest, opt)
     elements = build_elements(frames, opt)
-    return to_document(elements, frames, map_origin, summary, label_dirs, manifest, opt), frames
+    doc = to_document(elements, frames, map_origin, summary, label_dirs, manifest, opt)
+    return with_skipped(doc, skipped), frames
+
+
+MAX_SKIPPED_LISTED = 100
+
+
+def with_skipped(doc: MapDocument, skipped: Sequence[tuple[str, str]]) -> MapDocument:
+    """Record in the map what the build passed over: {"count", "files": [{"path", "why"}] (the first 100)}."""
+    listed = [{"path": p, "why": why} for p, why in list(skipped)[:MAX_SKIPPED_LISTED]]
+    doc.members["map"]["skipped"] = {"count": len(skipped), "files": listed}
+    return doc

@@ -24,6 +24,7 @@ import numpy as np
 from scalablemap._extras import require
 from scalablemap.maps import extract
 from scalablemap.maps.build import Block, BuildOptions, Piece, build_elements_from_pieces
+from scalablemap.maps.faults import fault_point
 from scalablemap.maps.frames import Frame
 from scalablemap.maps.grid import GRID_CATEGORIES, TILE, frame_cells, quantize, range_weight, window_cells
 
@@ -75,6 +76,7 @@ def frame_contributions(frame: Frame) -> list[dict]:
 
 def reduce_tile(rows, opt: BuildOptions) -> list[dict]:
     """All contributions to one tile -> its centre-line pieces (as rows)."""
+    fault_point("ray-tile")
     ti, tj = int(rows["tile_i"][0]), int(rows["tile_j"][0])
     h = extract.HALO
     n = TILE + 2 * h
@@ -116,11 +118,11 @@ def _reader(info, manifest):
     from scalablemap.maps.frames import read_frame_file
 
     def read(batch) -> dict:
-        out = [read_frame_file(p, s or None, info, manifest) for p, s in zip(batch["path"], batch["sid"])]
+        fault_point("ray-read")
+        out = [read_frame_file(pickle.loads(j), info, manifest) for j in batch["job"]]
         return {
             "i": np.asarray(batch["i"]),
-            "sid": np.array([o[0] for o in out], dtype=object),
-            "frame": np.array([pickle.dumps(o[1]) for o in out], dtype=object),  # bytes: Arrow stores them as is
+            "result": np.array([pickle.dumps(o) for o in out], dtype=object),  # bytes: Arrow stores them as is
         }
 
     return read
@@ -135,15 +137,16 @@ def build_map_ray(label_dirs, *, manifest=None, origin=None, options: BuildOptio
     """`build_map` on Ray Data (same arguments, same result)."""
     require("ray", extra="ray", what="scalablemap map build --engine ray")
     from scalablemap.maps.frames import finish_frames, label_jobs, read_manifest_info
-    from scalablemap.maps.pipeline import assemble, to_document
+    from scalablemap.maps.pipeline import assemble, to_document, with_skipped
 
     opt = options or BuildOptions()
-    jobs = label_jobs(label_dirs)
+    jobs, passed = label_jobs(label_dirs)
     info = read_manifest_info(manifest) if manifest is not None else None
     with _ray() as ray:
-        ds = ray.data.from_items([{"i": k, "path": p, "sid": s or ""} for k, (p, s) in enumerate(jobs)])
+        ds = ray.data.from_items([{"i": k, "job": pickle.dumps(j)} for k, j in enumerate(jobs)])
         rows = sorted(ds.map_batches(_reader(info, manifest), batch_size=16).iter_rows(), key=lambda r: r["i"])
-        frames = finish_frames([(r["sid"], pickle.loads(r["frame"])) for r in rows], manifest)
+        frames, skipped = finish_frames([pickle.loads(r["result"]) for r in rows], manifest, info or ())
+        fault_point("align")
         frames, doc_origin, summary = assemble(frames, origin, manifest, opt)
         items = [{"frame": pickle.dumps(f)} for f in frames]
         rows = ray.data.from_items(items).flat_map(lambda r: frame_contributions(pickle.loads(r["frame"])))
@@ -152,7 +155,8 @@ def build_map_ray(label_dirs, *, manifest=None, origin=None, options: BuildOptio
         )
         piece_rows = list(pieces.iter_rows())
     elements = build_elements_from_pieces(frames, _pieces_from_rows(piece_rows), opt)
-    return to_document(elements, frames, doc_origin, summary, label_dirs, manifest, opt, engine="ray"), frames
+    doc = to_document(elements, frames, doc_origin, summary, label_dirs, manifest, opt, engine="ray")
+    return with_skipped(doc, passed + skipped), frames
 
 
 def _as_batch(rows: list[dict]) -> dict:

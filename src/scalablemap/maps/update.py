@@ -73,8 +73,10 @@ def _views(f: MapFeature, windows: list[Polygon]) -> int:
 
 
 def merge_prior(doc: MapDocument, prior_path, frames: Sequence[Frame], opt: BuildOptions | None = None) -> MapDocument:
+    """`doc` with the prior map (a path, or a MapDocument already read) merged in; the prior is only read."""
     opt = opt or BuildOptions()
-    prior = read_map(prior_path)
+    prior = prior_path if isinstance(prior_path, MapDocument) else read_map(prior_path)
+    prior_path = prior.path
     if not same_origin(prior.origin, doc.origin):
         raise MapInputError(
             "--prior", f"maps of different origins: the prior's is {prior.origin}, the new one's {doc.origin}"
