@@ -253,8 +253,9 @@ def test_the_truth_scored_as_the_map_gives_one_on_a_real_town(tmp_path):
     from map_util import ORIGIN
 
     from scalablemap.data.town import build_town
-    from scalablemap.data.town_drives import plan_drives, yaw_quaternion
+    from scalablemap.data.town_drives import plan_drives
     from scalablemap.data.town_io import town_document, town_member, write_json
+    from scalablemap.formats.mapworld import yaw_quaternion
     from scalablemap.geo import MapOrigin
     from scalablemap.maps.evaluate import evaluate_map
 

@@ -22,6 +22,7 @@ import os
 import sys
 from pathlib import Path
 
+from scalablemap.geometry import CLASSES
 from scalablemap.maps.frames import MapInputError
 
 
@@ -195,7 +196,7 @@ def _main_build(args) -> int:
 def _print_build(args, doc, frames) -> None:
     from scalablemap.maps.mapfile import map_frame_path
 
-    counts = {c: sum(f.category == c for f in doc.features) for c in ("divider", "ped_crossing", "boundary")}
+    counts = {c: sum(f.category == c for f in doc.features) for c in CLASSES}
     print(
         f"map: {len(doc.features)} elements ({', '.join(f'{v} {k}' for k, v in counts.items())}) from "
         f"{len(frames)} frames of {len(doc.members['map']['drives'])} drive(s), "
