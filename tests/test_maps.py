@@ -333,21 +333,24 @@ def test_diff_refuses_what_is_not_a_map(world, tmp_path):
     assert r.returncode == 2 and "different origins" in r.stderr
 
 
-def test_ray_build_equals_local(world, tmp_path):
+def test_ray_build_equals_local_even_when_a_worker_dies(world, tmp_path):
+    """One Ray worker process is killed (SIGKILL) in its first tile task; Ray runs the task again elsewhere and
+    the map is the local build's."""
     pytest.importorskip("ray")
-    r = run(
-        "map",
-        "build",
-        "--engine",
-        "ray",
-        "--labels",
-        world / "labels",
-        "--manifest",
-        world / "manifest.jsonl",
-        "--out",
-        tmp_path / "ray.geojson",
+    import os
+
+    once = tmp_path / "worker-killed"
+    env = dict(os.environ, SCALABLEMAP_MAP_FAULT="ray-tile", SCALABLEMAP_MAP_FAULT_ONCE=str(once))
+    argv = ["map", "build", "--engine", "ray", "--labels", world / "labels", "--manifest", world / "manifest.jsonl"]
+    r = subprocess.run(
+        [sys.executable, "-m", "scalablemap.cli", *map(str, argv), "--out", str(tmp_path / "ray.geojson")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
     )
     assert r.returncode == 0, r.stderr
+    assert once.exists()  # the fault fired: a worker died mid-build
     a = json.loads((world / "map.geojson").read_text())["features"]
     b = json.loads((tmp_path / "ray.geojson").read_text())["features"]
     assert len(a) == len(b)

@@ -440,6 +440,8 @@ def diff_main(args) -> int:
         )
     truth = read_changes(args.truth_changes) if args.truth_changes is not None else None
     seen = seen_from_manifest(args.manifest) if args.manifest is not None else seen_from_map(new)
+    if isinstance(prior.members.get("coverage"), dict):  # a built prior knows only what its own drives saw
+        seen.area = seen.area.intersection(seen_from_map(prior).area)
     frames = new_frames(new, args.labels, args.manifest)
     if frames is not None:
         seen.evidence = Evidence(frames)
@@ -449,7 +451,8 @@ def diff_main(args) -> int:
         "prior": str(args.prior),
         "map": str(args.map),
         "moved_threshold_m": args.moved_threshold,
-        "area_seen": "manifest windows" if args.manifest is not None else "the map's coverage",
+        "area_seen": ("manifest windows" if args.manifest is not None else "the map's coverage")
+        + (" within the prior's coverage" if isinstance(prior.members.get("coverage"), dict) else ""),
         "area_seen_m2": round(float(seen.area.area), 1),
     }
     report = score_changes(changes, truth, seen) if truth is not None else None

@@ -106,7 +106,12 @@ def _ray():
     own = not ray.is_initialized()
     if own:
         local = {} if os.environ.get("RAY_ADDRESS") else {"include_dashboard": False}
-        ray.init(logging_level=logging.WARNING, **local)
+        try:
+            ray.init(logging_level=logging.WARNING, **local)
+        except Exception as e:  # Ray raises a bare Exception when its node cannot start
+            from scalablemap.maps.frames import MapInputError
+
+            raise MapInputError("--engine ray", f"Ray did not start ({e}); the local engine needs no cluster") from None
     try:
         yield ray
     finally:
