@@ -202,6 +202,8 @@ def _print_build(args, doc, frames) -> None:
         f"{len(frames)} frames of {len(doc.members['map']['drives'])} drive(s), "
         f"{doc.members['coverage']['area_m2'] / 1e6:.3f} km2 seen"
     )
+    if doc.members["map"].get("frame_windows", {}).get("note"):
+        print(f"note: {doc.members['map']['frame_windows']['note']}")
     skipped = doc.members["map"].get("skipped") or {"count": 0, "files": []}
     if skipped["count"]:
         print(f"skipped: {skipped['count']} label file(s) or index line(s) (listed in the map's map.skipped):")
