@@ -301,7 +301,7 @@ def _pieces(line: np.ndarray, length: float = 10.0) -> list[np.ndarray]:
 def associate(elements: list[BuiltElement], frames: Sequence[Frame], opt: BuildOptions) -> None:
     """Record in each line element the frames with an observation along it (half its points within
     `associate_distance`)."""
-    for cat in ("divider", "boundary"):
+    for cat in LINE_CATEGORIES:
         els = [e for e in elements if e.category == cat]
         if not els:
             continue

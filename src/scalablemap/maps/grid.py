@@ -3,7 +3,7 @@
 Cell (i, j) covers x in [i * CELL, (i + 1) * CELL), y in [j * CELL, (j + 1) * CELL) of the map frame (x east,
 y north, metres). Cells are grouped in square tiles of TILE cells; a tile is allocated when something first
 touches it. Layers (float32 per cell):
-- `view`: how many frames had the cell inside their 120 x 30 m window ("in view");
+- `view`: how many frames had the cell inside their window ("in view"; each frame's label file records it);
 - `view_w`: the same, each frame weighted by `range_weight` of the cell's distance ahead / behind the ego;
 - `obs:<category>`: how many frames observed an element of that category through the cell;
 - `ev:<category>`: the frames' evidence, score x range weight (the largest of the frame's elements there).

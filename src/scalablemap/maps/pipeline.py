@@ -10,7 +10,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from scalablemap.formats.mapworld import ASSUMED_WINDOW, MAP_PROFILE
+from scalablemap.formats.mapworld import ASSUMED_WINDOW, MAP_PROFILE, METRE_DECIMALS
 from scalablemap.maps.align import align_drives
 from scalablemap.maps.build import BuildOptions, BuiltElement, build_elements
 from scalablemap.maps.frames import Frame, MapInputError, load_frames
@@ -96,7 +96,7 @@ def to_features(elements: Sequence[BuiltElement], frames: Sequence[Frame]) -> li
             "drives": len({frames[i].drive_id for i in e.frames}),
             **_timestamps(e, frames),
         }
-        out.append(MapFeature(e.category, np.round(e.points, 3) + 0.0, e.closed, props))
+        out.append(MapFeature(e.category, np.round(e.points, METRE_DECIMALS) + 0.0, e.closed, props))
     return out
 
 

@@ -1,8 +1,8 @@
 """Simulated labels of a known map, for the map tools' tests and benchmarks (no model, no rendering).
 
-A frame at a pose "sees" the truth clipped to its window (Frame.window_x x window_y, 120 x 30 m) in its ego frame (x forward, y left,
-metres), with the errors a per-frame model makes: lateral noise growing with range, misses, a few short false
-positives and scores in [0.4, 0.9]. The frames are written as a label folder (the ego-frame profile with the
+A frame at a pose "sees" the truth clipped to its window (Frame.window_x x window_y, by default 120 x 30 m) in
+its ego frame (x forward, y left, metres), with the errors a per-frame model makes: lateral noise growing with
+range, misses, a few short false positives and scores in [0.4, 0.9]. The frames are written as a label folder (the ego-frame profile with the
 pose in `global_frame`, as `scalablemap label` writes), so the map tools read them through their public path.
 """
 
