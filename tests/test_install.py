@@ -270,8 +270,9 @@ def client_env(tmp_path_factory):
 
 
 def test_client_env_imports_without_torch_or_fastapi(client_env, tmp_path):
-    for dep in ("torch", "fastapi", "uvicorn", "starlette", "ray", "pyproj"):
+    for dep in ("torch", "fastapi", "uvicorn", "starlette", "ray"):
         assert not client_env.has(dep), f"the base install pulled in {dep}"
+    assert client_env.has("pyproj"), "the base install lacks pyproj, which map build needs (WGS 84 output)"
     for cwd in (ROOT, tmp_path):
         import_probe(client_env, ["scalablemap.client", "scalablemap.client.label", "scalablemap.client.render"], cwd)
     res = client_env.sh("scalablemap serve", cwd=tmp_path, check=False)
@@ -444,7 +445,7 @@ def every_help(venv: Venv, cwd: Path) -> dict[str, subprocess.CompletedProcess]:
 
 def test_client_env_runs_every_help_and_the_map_tools(client_env, tiny_world, tmp_path):
     """From the README's `pip install .`: every subcommand answers --help (or, where it needs an extra, names it),
-    and the torch-free commands run: eval of a label folder, render, and `map build`, which asks for [geo]."""
+    and the torch-free commands run: eval of a label folder, render, and `map build` (a map of all three classes)."""
     from scalablemap.cli import COMMANDS
 
     for argv, res in every_help(client_env, tmp_path).items():
@@ -461,14 +462,12 @@ def test_client_env_runs_every_help_and_the_map_tools(client_env, tiny_world, tm
     label = sorted((w / "labels").rglob("*.geojson"))[0]
     client_env.sh(f"scalablemap render --prediction {label} --out {tmp_path / 'p.png'}", cwd=tmp_path)
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    m = tmp_path / "m.geojson"
     res = client_env.sh(
-        f"scalablemap map build --labels {w / 'labels'} --manifest {w / 'manifest.jsonl'} --out {tmp_path / 'm.geojson'}",
-        cwd=tmp_path,
-        check=False,
+        f"scalablemap map build --labels {w / 'labels'} --manifest {w / 'manifest.jsonl'} --out {m}", cwd=tmp_path
     )
-    if res.returncode != 0:  # the map is written in WGS 84 too: pyproj, the [geo] extra, which the base lacks
-        assert res.returncode == 2 and "scalablemap-serve[geo]" in res.stderr, res.stderr[-3000:]
-        assert "Traceback" not in res.stderr and "No module named 'scalablemap" not in res.stderr, res.stderr
+    cats = {f["properties"]["category"] for f in json.loads(m.read_text())["features"]}
+    assert cats == {"divider", "boundary", "ped_crossing"}, (cats, res.stdout[-2000:])
 
 
 def test_wheel_env_runs_every_help_and_builds_a_map(wheel_env, tiny_world, tmp_path):

@@ -4,7 +4,8 @@ The install is split by what a user runs (pyproject.toml is the source of truth;
 the extras in agreement):
 
     base      pip install scalablemap-serve             client, labeling, rendering, synth, evaluation of
-                                                         prediction files (httpx, pydantic, numpy, pillow, shapely)
+                                                         prediction files, the map tools (httpx, pydantic, numpy,
+                                                         pillow, shapely, pyproj)
     model     pip install 'scalablemap-serve[model]'    the network for training, `eval --checkpoint`, `info`,
                                                          `bench model` (torch, safetensors, scipy, matplotlib, tqdm)
     serve     pip install 'scalablemap-serve[serve]'    the HTTP service: torch and safetensors for inference, the
@@ -12,7 +13,8 @@ the extras in agreement):
     nuscenes  pip install 'scalablemap-serve[nuscenes]' the nuScenes devkit (trainval split lists)
     ray       pip install 'scalablemap-serve[ray]'      fleet labeling on Ray Data (`label --engine ray`): ray[data],
                                                          torch and safetensors for in-process predictors
-    geo       pip install 'scalablemap-serve[geo]'      WGS 84 output (`--crs wgs84`): pyproj
+    geo       pip install 'scalablemap-serve[geo]'      WGS 84 output (`--crs wgs84`): pyproj (in the base now;
+                                                         the extra is kept for existing install commands)
     onnx      pip install 'scalablemap-serve[onnx]'     `export --format onnx` and `serve --backend onnxruntime`
                                                          (onnx, onnxruntime)
     openvino  pip install 'scalablemap-serve[openvino]' `serve --backend openvino` (openvino; onnx for the export)
