@@ -67,6 +67,10 @@ class AugmentConfig:
             raise ValueError("augment.grid_mask_mode must be 0 or 1")
 
 
+BACKBONES = ("resnet18", "resnet34", "resnet50", "efficientnet-lite0")
+TF_INPUT_MEAN, TF_INPUT_STD = (127.0, 127.0, 127.0), (128.0, 128.0, 128.0)  # (x - 127) / 128
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     name: str
@@ -82,10 +86,15 @@ class ModelConfig:
     image_size: tuple[int, int] = (450, 800)  # (H, W) every camera is resized to
     crop_top: int = 0  # rows of the resized image dropped at the top (sky) before padding; 0 = none
     pad_multiple: int = 32  # bottom/right zero padding (after normalisation) to a multiple of this
+    # per-channel (x - mean) / std on the 0-255 RGB scale, applied before padding: what the backbone's weights
+    # expect (ImageNet statistics for the ResNets; (x - 127) / 128 for the TensorFlow-trained EfficientNet-Lite).
+    # Checkpoints record it with the rest of the config, so serving, export and evaluation apply the same one.
+    input_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
+    input_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
     # --- backbone / neck ---
-    backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50
-    backbone_width: int = 64  # stem width; 64 = torchvision
-    backbone_out_stage: int = 4  # 4 = C5 (stride 32), 3 = C4 (stride 16)
+    backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50 | efficientnet-lite0
+    backbone_width: int = 64  # ResNet stem width; 64 = torchvision (EfficientNet-Lite0's widths are fixed: 32)
+    backbone_out_stage: int = 4  # output stride 2 ** (out_stage + 1): 4 = C5 (stride 32), 3 = C4 (16), 2 = C3 (8)
     # Freezing applies only when ImageNet weights are loaded (`train --backbone-weights FILE`, OD-35): then
     # frozen_stages 1 freezes the stem and layer1 and freeze_bn keeps every backbone BatchNorm in eval mode with
     # fixed affine parameters. A from-scratch run trains every stage and every BatchNorm.
@@ -135,12 +144,16 @@ class ModelConfig:
             raise ValueError("sca_points must be a multiple of num_z_anchors")
         if self.embed_dims % self.num_heads:
             raise ValueError("embed_dims must be divisible by num_heads")
-        if self.backbone not in ("resnet18", "resnet34", "resnet50"):
-            raise ValueError(f"unknown backbone {self.backbone!r}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; choose from {', '.join(BACKBONES)}")
+        if self.backbone == "efficientnet-lite0" and self.backbone_width != 32:
+            raise ValueError("backbone_width: EfficientNet-Lite0 has a fixed 32-channel stem; leave it at 32")
+        if len(self.input_mean) != 3 or len(self.input_std) != 3 or min(self.input_std) <= 0:
+            raise ValueError("input_mean and input_std need 3 values each (RGB, 0-255 scale), std positive")
         if not 0 <= self.crop_top < self.image_size[0]:
             raise ValueError("crop_top must be in [0, image height)")
-        if self.backbone_out_stage not in (3, 4):
-            raise ValueError("backbone_out_stage must be 3 (C4) or 4 (C5)")
+        if self.backbone_out_stage not in (2, 3, 4):
+            raise ValueError("backbone_out_stage must be 2 (stride 8), 3 (C4, stride 16) or 4 (C5, stride 32)")
 
     # ---- derived sizes ----
     @property
@@ -184,7 +197,7 @@ class ModelConfig:
 
     @property
     def stride(self) -> int:
-        return 32 if self.backbone_out_stage == 4 else 16
+        return 2 ** (self.backbone_out_stage + 1)
 
     @property
     def feat_size(self) -> tuple[int, int]:
@@ -268,10 +281,33 @@ def nano() -> ModelConfig:
     )
 
 
+def lite() -> ModelConfig:
+    """nano with an ImageNet EfficientNet-Lite0 trunk to stride 16 (112 channels, 8 x 24 features per 128 x 384
+    crop) in place of the from-scratch half-width ResNet-18; everything after the neck as in nano.
+
+    Inputs scaled as the TensorFlow-trained weights expect, (x - 127) / 128. With `--backbone-weights imagenet`
+    the stem and the first two stages (to stride 4) stay frozen, BatchNorm there in eval mode, and the rest of
+    the trunk trains at 0.1 x the learning rate; without weights everything trains. docs/benchmarks.md has the
+    measurements behind these choices.
+    """
+    return nano().replace(
+        name="lite",
+        input_mean=TF_INPUT_MEAN,
+        input_std=TF_INPUT_STD,
+        backbone="efficientnet-lite0",
+        backbone_width=32,
+        backbone_out_stage=3,  # stride 16
+        frozen_stages=2,
+        freeze_bn=False,
+        optim=dataclasses.replace(nano().optim, backbone_lr_mult=0.1),
+    )
+
+
 PRESETS = {
     "paper-r50-long": paper_r50_long,
     "paper-r50-regular": paper_r50_regular,
     "nano": nano,
+    "lite": lite,
 }
 
 

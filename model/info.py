@@ -29,7 +29,7 @@ def summarize(cfg: ModelConfig) -> dict:
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     model.backbone.set_freeze(cfg.frozen_stages, cfg.freeze_bn)  # what --backbone-weights does (OD-35)
     trainable_pretrained = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    frozen = (["stem"] if cfg.frozen_stages >= 1 else []) + [f"layer{i}" for i in range(1, cfg.frozen_stages + 1)]
+    frozen = model.backbone.frozen_names()  # stem, layer1 / stage1, ...
     if cfg.freeze_bn:
         frozen.append("every backbone BatchNorm (eval mode)")
     components = {
@@ -58,6 +58,8 @@ def summarize(cfg: ModelConfig) -> dict:
         **cfg.input_description(),  # input_size, crop_top, padded_size: as GET /v1/model says it
         "feature_size": list(cfg.feat_size),
         "backbone": cfg.backbone,
+        "backbone_imagenet": _imagenet(cfg.backbone),
+        "input_normalisation": {"mean": list(cfg.input_mean), "std": list(cfg.input_std)},
         "embed_dims": cfg.embed_dims,
         "decoder_layers": cfg.num_decoder_layers,
         "classes": list(cfg.classes),
@@ -77,6 +79,20 @@ def summarize(cfg: ModelConfig) -> dict:
         },
         "frame": EGO_FRAME,
     }
+
+
+def _imagenet(arch: str) -> dict | None:
+    """Where `train --backbone-weights imagenet` takes this backbone's weights from (None: no package ships them)."""
+    from scalablemap.model.backbone import imagenet_source
+
+    src = imagenet_source(arch)
+    return None if src is None else {k: src[k] for k in ("package", "licence", "origin", "extra")}
+
+
+def _backbone_row(info: dict) -> str:
+    src = info.get("backbone_imagenet")
+    where = f"ImageNet weights: PyPI {src['package']} ({src['licence']})" if src else "no ImageNet weights on PyPI"
+    return f"{info['backbone']} ({where})"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -110,7 +126,8 @@ def _table(info: dict) -> str:
         ("crop_top (rows dropped at the top)", info["crop_top"]),
         ("padded_size (the network's input)", _hw(info["padded_size"])),
         ("feature_size [H, W]", info["feature_size"]),
-        ("backbone", info["backbone"]),
+        ("backbone", _backbone_row(info)),
+        ("input normalisation", f"(x - {info['input_normalisation']['mean']}) / {info['input_normalisation']['std']}"),
         ("vertex_schedule", info["vertex_schedule"]),
         (
             "ablation (Table 3)",

@@ -60,7 +60,7 @@ class ScalableMap(nn.Module):
     def forward(self, images: torch.Tensor, ego2img: torch.Tensor) -> dict:
         """
         Args:
-            images: (B, 6, 3, H_p, W_p) ImageNet-normalised, zero-padded bottom/right to `cfg.padded_size`.
+            images: (B, 6, 3, H_p, W_p) normalised by `cfg.input_mean` / `input_std`, zero-padded to `cfg.padded_size`.
             ego2img: (B, 6, 4, 4) image-from-ego matrices of the padded images.
         """
         feats = self.extract_features(images)

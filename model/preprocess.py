@@ -1,7 +1,8 @@
 """Image preprocessing shared by training, evaluation and the service.
 
 Six RGB images (CAMERA_ORDER, any size each) -> resized to `cfg.image_size` (bilinear, in float),
-ImageNet-normalised, zero-padded bottom/right to `cfg.padded_size`; plus the ego->image matrices of the
+normalised as the preset says (`cfg.input_mean` / `cfg.input_std`: ImageNet statistics for the ResNet presets,
+(x - 127) / 128 for `lite`; `input_normalisation`), zero-padded bottom/right to `cfg.padded_size`; plus the ego->image matrices of the
 resized images (ego frame: x forward, y left, z up, metres, origin at the rear axle on the ground).
 
 Resizing and the per-channel affine normalisation commute (bilinear weights sum to 1), so we resize first
@@ -31,8 +32,20 @@ from scalablemap.schema import Calibration
 IMAGENET_MEAN = (123.675, 116.28, 103.53)  # RGB, 0-255 scale
 IMAGENET_STD = (58.395, 57.12, 57.375)
 
-_MEAN = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
-_INV_STD = (1.0 / torch.tensor(IMAGENET_STD, dtype=torch.float32)).view(3, 1, 1)
+
+def input_normalisation(cfg) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(mean, std) per RGB channel on the 0-255 scale that `cfg` asks for (ImageNet's for a config without them)."""
+    mean = tuple(float(v) for v in getattr(cfg, "input_mean", IMAGENET_MEAN))
+    std = tuple(float(v) for v in getattr(cfg, "input_std", IMAGENET_STD))
+    return mean, std
+
+
+def _mean_inv_std(cfg) -> tuple[torch.Tensor, torch.Tensor]:
+    mean, std = input_normalisation(cfg)
+    return (
+        torch.tensor(mean, dtype=torch.float32).view(3, 1, 1),
+        (1.0 / torch.tensor(std, dtype=torch.float32)).view(3, 1, 1),
+    )
 
 
 def _to_chw_float(image) -> torch.Tensor:
@@ -87,13 +100,14 @@ def preprocess_sample(
     Hp, Wp = (int(v) for v in cfg.padded_size)
     crop = int(getattr(cfg, "crop_top", 0))  # rows dropped at the top of the resized image
     out = torch.zeros(len(images), 3, Hp, Wp, dtype=torch.float32)
+    mean, inv_std = _mean_inv_std(cfg)
     sizes = []
     for i, image in enumerate(images):
         x = _to_chw_float(image)  # (1, 3, H, W)
         h, w = x.shape[-2:]
         if (h, w) != (Ht, Wt):
             x = F.interpolate(x, size=(Ht, Wt), mode="bilinear", align_corners=False, antialias=False)
-        out[i, :, : Ht - crop, :Wt] = (x[0, :, crop:] - _MEAN) * _INV_STD
+        out[i, :, : Ht - crop, :Wt] = (x[0, :, crop:] - mean) * inv_std
         sizes.append((w, h))
     return out, ego2img_matrices(calibration, cfg, sizes, source_sizes)
 
@@ -136,16 +150,17 @@ class ImagePlan:
         self.ly = ly[:, None, None]
         self.lx = lx[None, :, None]
         # (x - mean) / std as x * a + b, per channel (HWC order: last axis)
-        inv = 1.0 / np.asarray(IMAGENET_STD, dtype=np.float32)
+        mean, std = input_normalisation(cfg)
+        inv = 1.0 / np.asarray(std, dtype=np.float32)
         self.a = inv
-        self.b = (-np.asarray(IMAGENET_MEAN, dtype=np.float32) * inv).astype(np.float32)
+        self.b = (-np.asarray(mean, dtype=np.float32) * inv).astype(np.float32)
 
 
 _PLANS: dict = {}
 
 
 def image_plan(src_hw: tuple[int, int], cfg) -> ImagePlan:
-    key = (tuple(src_hw), tuple(cfg.image_size), int(getattr(cfg, "crop_top", 0)))
+    key = (tuple(src_hw), tuple(cfg.image_size), int(getattr(cfg, "crop_top", 0)), input_normalisation(cfg))
     plan = _PLANS.get(key)
     if plan is None:
         if len(_PLANS) > 64:  # many distinct camera sizes: keep the cache bounded
@@ -244,6 +259,7 @@ __all__ = [
     "collate",
     "ego2img_matrices",
     "image_plan",
+    "input_normalisation",
     "prepare_image_into",
     "preprocess_sample",
     "preprocess_sample_fast",

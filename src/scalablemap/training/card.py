@@ -3,7 +3,8 @@ constructors are `scalablemap.model.card`'s).
 
 The card of a run's weights: the data (what its dataset folder's dataset.json says about itself, and the sample
 count), this run's record (steps so far, seed, warm-start source, precision, EMA decay of these weights, global
-batch, processes, learning rate, wall time across resumes, torch version, machine, date) after the runs of the
+batch, processes, learning rate, ImageNet backbone weights with their source and licence, wall time across
+resumes, torch version, machine, date) after the runs of the
 --init checkpoint's own card, so a chain of warm starts keeps its whole history. Held-out results are not carried
 over from --init: they measured other weights (`scalablemap eval --record` adds new ones).
 """
@@ -74,7 +75,27 @@ def card_base(cfg, opts, sizes: list[int], batch_per_process: int, world: int, a
         "torch": torch.__version__,
         "machine": machine_description(opts.device),
     }
+    if opts.backbone_weights:
+        settings["backbone_weights"] = backbone_weights_description(cfg.backbone, opts.backbone_weights)
     return CardBase(cfg.name, data, _init_card(opts.init), init_label(opts.init), settings)
+
+
+def backbone_weights_description(arch: str, path: str) -> dict:
+    """The run record's `backbone_weights`: the file (name, sha256) and, for the ImageNet file of an installed
+    weights package (`--backbone-weights imagenet`), where it comes from and under which licence."""
+    from scalablemap.model.backbone import imagenet_source, imagenet_weights_path
+    from scalablemap.model.checkpoint import file_sha256
+
+    out = {"file": Path(path).name, "sha256": file_sha256(path)[:16]}
+    src = imagenet_source(arch)
+    if src is not None:
+        try:
+            shipped = imagenet_weights_path(arch).resolve() == Path(path).resolve()
+        except (ValueError, ModuleNotFoundError):
+            shipped = False
+        if shipped:
+            out.update(source=f"PyPI package {src['package']}", licence=src["licence"], origin=src["origin"])
+    return out
 
 
 def run_card(base: CardBase, step: int, wall_time_s: float, ema: float | None = None) -> dict:
@@ -92,4 +113,4 @@ def run_card(base: CardBase, step: int, wall_time_s: float, ema: float | None = 
     return continued_card(base.prior, base.preset, base.data, run)
 
 
-__all__ = ["CardBase", "card_base", "run_card"]
+__all__ = ["CardBase", "backbone_weights_description", "card_base", "run_card"]

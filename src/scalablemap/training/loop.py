@@ -94,7 +94,8 @@ class TrainOptions:
     save_dtype: str = "float32"
     precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), fp32, bf16, fp64 (equivalence checks)
     ema_decay: float | None = None  # keep an exponential moving average of the weights (e.g. 0.999)
-    backbone_weights: str | None = None  # torchvision-format ImageNet ResNet weights (.pth / .safetensors)
+    backbone_weights: str | None = None  # ImageNet weights file (.pth / .safetensors): torchvision ResNet naming,
+    # or efficientnet_pytorch naming for EfficientNet-Lite0 (`train --backbone-weights imagenet` resolves the file)
 
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp64")
@@ -270,7 +271,7 @@ def _init_backbone(model, cfg: ModelConfig, opts: TrainOptions, out: Path, init_
 
     Freezing applies when ImageNet weights are in the backbone: loaded now, carried by the --init checkpoint, or
     by the run being resumed. A from-scratch run trains every parameter and every BatchNorm (OD-35)."""
-    from scalablemap.model.backbone import load_torchvision_weights, read_backbone_weights
+    from scalablemap.model.backbone import load_backbone_weights, read_backbone_weights
     from scalablemap.model.checkpoint import file_sha256
 
     tag = None
@@ -284,7 +285,7 @@ def _init_backbone(model, cfg: ModelConfig, opts: TrainOptions, out: Path, init_
             )
     elif opts.backbone_weights:
         sd = read_backbone_weights(opts.backbone_weights)
-        load_torchvision_weights(model.backbone, sd, source=str(opts.backbone_weights))
+        load_backbone_weights(model.backbone, sd, source=str(opts.backbone_weights))
         tag = f"{Path(opts.backbone_weights).name}:{file_sha256(opts.backbone_weights)[:16]}"
     elif init_meta and init_meta.get("backbone_weights"):
         tag = init_meta["backbone_weights"]
