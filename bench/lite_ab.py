@@ -62,7 +62,7 @@ def _step_of(path: Path) -> int | None:
 
     try:
         with safe_open(str(path), framework="pt") as f:
-            return int((f.metadata() or {}).get("step", -1))
+            return int(json.loads((f.metadata() or {}).get("meta", "{}")).get("step", -1))  # the checkpoint's meta
     except Exception:  # being written
         return None
 
