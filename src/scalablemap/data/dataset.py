@@ -7,6 +7,7 @@ BEV layout (row along x from x0, column along y from y0) or None, "sample_id"}.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,8 @@ from scalablemap.data.manifest import (
 from scalablemap.imaging import draft_reduced
 from scalablemap.model.preprocess import preprocess_sample
 
+log = logging.getLogger("scalablemap.data")
+
 
 def load_image(path, target_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     """Decode an image to uint8 (H, W, 3) RGB. Returns (array, source size (W, H) of the file).
@@ -37,6 +40,31 @@ def load_image(path, target_hw: tuple[int, int] | None = None) -> tuple[np.ndarr
         src = draft_reduced(im, target_hw)  # (W, H) the intrinsics refer to
         arr = np.array(im.convert("RGB"))  # writable copy
     return arr, (int(src[0]), int(src[1]))
+
+
+def check_render_fits(info: dict, cfg, path) -> None:
+    """ManifestError when a dataset's render (dataset.json: image_size [W, H], rendered_from_row) does not fit
+    the preset: rows the network sees were not rendered, or a training-view render made for another input size.
+    Full-frame renders fit every preset (the loader resizes them, decoding JPEGs at a reduced scale where it
+    can; smaller than the input, they are upscaled, with a warning). A render made for the preset's view is
+    read as it is, with no resize."""
+    size = info.get("image_size")
+    if not (isinstance(size, (list, tuple)) and len(size) == 2):
+        return
+    w, h = (int(v) for v in size)
+    ht, wt = (int(v) for v in cfg.image_size)
+    row0, crop = int(info.get("rendered_from_row", 0)), int(getattr(cfg, "crop_top", 0))
+    name = getattr(cfg, "name", "the model")
+    fix = f"render it for this preset (`scalablemap synth --preset {name}`) or at full frame (1600x900)"
+    if row0 > 0 and (w, h) != (wt, ht):
+        why = f"rendered for a {w}x{h} input from row {row0} (synth --preset), but preset {name} takes {wt}x{ht}"
+    elif row0 > crop:
+        why = f"rows above {row0} of its images are not rendered, but preset {name} sees rows from {crop} on"
+    else:
+        if w < wt or h < ht:
+            log.warning("%s: %dx%d images are smaller than preset %s's %dx%d input: upscaled", path, w, h, name, wt, ht)
+        return
+    raise ManifestError(path, None, "image_size", f"dataset {why}; {fix}")
 
 
 # ---------------------------------------------------------------- photometric augmentation
@@ -113,6 +141,7 @@ class MapDataset(Dataset):
                         key,
                         f"dataset {key} {self.info[key]} does not match the model config {getattr(cfg, key)}",
                     )
+            check_render_fits(self.info, cfg, self.root / "dataset.json")
         self.samples = [s for _, s in read_manifest(self.root)]
         if not self.samples:
             raise ManifestError(self.root / "manifest.jsonl", None, None, "manifest holds no samples")
@@ -155,4 +184,4 @@ def collate_fn(batch: list[dict]) -> dict:
     return out
 
 
-__all__ = ["MapDataset", "collate_fn", "load_image", "photometric_jitter"]
+__all__ = ["MapDataset", "check_render_fits", "collate_fn", "load_image", "photometric_jitter"]

@@ -23,7 +23,7 @@ Frame: nuScenes ego frame (x forward, y left, z up, metres).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -161,6 +161,17 @@ def draw_sensor(fx: np.random.Generator, n_cameras: int) -> list[SensorLook]:
     return out
 
 
+BLUR_WIDTH = 1600  # image width the motion-blur lengths are drawn for
+
+
+def sensor_for_width(sensor: SensorLook, width: int) -> SensorLook:
+    """The camera's sensor for an image `width` pixels wide: the blur (drawn for a 1600-wide image) scaled, so
+    a render at training resolution blurs as much of the scene as the 1600x900 render shrunk to it."""
+    if sensor.blur is None or width == BLUR_WIDTH:
+        return sensor
+    return replace(sensor, blur=tuple(int(round(d * width / BLUR_WIDTH)) for d in sensor.blur))
+
+
 @lru_cache(maxsize=4)
 def _radius2(H: int, W: int) -> np.ndarray:
     """(H, W) squared distance from the image centre in half-widths (read-only, shared by every camera)."""
@@ -222,4 +233,5 @@ __all__ = [
     "effect_streams",
     "parse_effects",
     "resolve_effects",
+    "sensor_for_width",
 ]

@@ -30,6 +30,7 @@ from scalablemap.data.rich_effects import (
     draw_lighting,
     draw_sensor,
     effect_streams,
+    sensor_for_width,
 )
 from scalablemap.data.synth_render import (
     ASPHALT,
@@ -43,9 +44,11 @@ from scalablemap.data.synth_render import (
     WHITE,
     YELLOW,
     Z_NEAR,
+    GroundColours,
     _Canvas,
     _sensor_noise,
-    colorize,
+    ground_colours,
+    merge_overlays,
     render_camera,
 )
 
@@ -73,10 +76,13 @@ class RichLayer:
     # ------------------------------------------------ ground
     def overlay(self, labels: np.ndarray, spec) -> np.ndarray:
         """The label raster with the overlays drawn on their target labels."""
-        if not self.ground:
-            return labels
-        out = labels
+        return merge_overlays(labels, self.overlay_layers(spec)).astype(np.uint8)
+
+    def overlay_layers(self, spec) -> list:
+        """[(ov, lut)] of synth_render.merge_overlays: one label raster of overlays per target, drawn only on
+        the target's labels (lut; None: on any)."""
         fine = spec is FINE
+        layers = []
         for target, classes in TARGETS.items():
             items = [(g, lab) for g, lab, tg, fo in self.ground if tg == target and (fine or not fo)]
             if not items:
@@ -84,12 +90,12 @@ class RichLayer:
             cv = _Canvas(spec)
             for g, lab in items:
                 cv.fill(g, lab)
-            ov = cv.array()
-            hit = ov > 0
+            lut = None
             if classes is not None:
-                hit &= np.isin(labels, classes)
-            out = np.where(hit, ov, out)
-        return out.astype(np.uint8)
+                lut = np.zeros(256, bool)
+                lut[list(classes)] = True
+            layers.append((cv.array(), lut))
+        return layers
 
     def look(self, look: dict) -> dict:
         """The palette under this layer's light, with the colours of the added labels."""
@@ -117,15 +123,30 @@ class RichLayer:
 
     def shade(self, rgb: np.ndarray, spec) -> np.ndarray:
         """The coloured ground raster darkened under the cast shadows."""
+        keep = self.shadow_keep(spec)
+        return rgb if keep is None else GroundColours(rgb, None)._shade(rgb, keep)
+
+    def shadow_keep(self, spec) -> np.ndarray | None:
+        """(H, W) uint16 factors 0..256 of the ground colour under the cast shadows (None: no shadows)."""
         if not self.shadows or self.light.shadow <= 0:
-            return rgb
+            return None
         cv = _Canvas(spec)
         for p in self.shadows:
             cv.fill(p, 255)
-        mask = np.asarray(cv.img.filter(ImageFilter.BoxBlur(3 if spec is FINE else 1)), dtype=np.uint16)
+        bbox = cv.img.getbbox()
+        if bbox is None:  # no shadow inside the raster: keep everything (256)
+            return None
+        # blur only around the shadows: beyond `pad` pixels of them the blurred mask is 0 (the same bytes as
+        # blurring the whole raster, whose edges PIL extends as this crop's zero border)
+        r = 3 if spec is FINE else 1
+        pad = 2 * r + 2
+        x0, y0 = max(bbox[0] - pad, 0), max(bbox[1] - pad, 0)
+        x1, y1 = min(bbox[2] + pad, cv.w), min(bbox[3] + pad, cv.h)
+        mask = np.asarray(cv.img.crop((x0, y0, x1, y1)).filter(ImageFilter.BoxBlur(r)), dtype=np.uint16)
         # keep = 256 * (1 - shadow * mask / 255), in integers (faster than in floats; within 1 of them)
-        keep = 256 - ((mask * np.uint16(round(self.light.shadow * 256))) >> 8)
-        return ((rgb.astype(np.uint16) * keep[..., None]) >> 8).astype(np.uint8)
+        keep = np.full((cv.h, cv.w), 256, np.uint16)
+        keep[y0:y1, x0:x1] -= (mask * np.uint16(round(self.light.shadow * 256))) >> 8
+        return keep
 
 
 def _face_windows(verts, f, spec):
@@ -352,10 +373,10 @@ def render_layer(layer: RichLayer, fine, coarse, look, cameras: dict, image_size
     `rng` is the frame's main stream (the clean renderer's sensor-noise offsets)."""
     from functools import partial
 
-    fine, coarse = layer.overlay(fine, FINE), layer.overlay(coarse, COARSE)
     lit = layer.look(look)
-    fine_rgb = layer.shade(colorize(fine, lit), FINE)
-    coarse_rgb = layer.shade(colorize(coarse, lit), COARSE)
+    keep = (layer.shadow_keep(FINE), layer.shadow_keep(COARSE))
+    layers = (layer.overlay_layers(FINE), layer.overlay_layers(COARSE))
+    fine_rgb, coarse_rgb = ground_colours(fine, coarse, lit, image_size, len(cameras), keep, layers)
     light = layer.light
     if light.mode == "clean":  # the clean style's sun (face shading only, no cast shadows)
         light = replace(light, sun=np.asarray(look["sun"]) / np.linalg.norm(look["sun"]))
@@ -366,7 +387,8 @@ def render_layer(layer: RichLayer, fine, coarse, look, cameras: dict, image_size
     for k, cam in enumerate(cameras.values()):
         img = render_camera(cam, image_size, fine_rgb, coarse_rgb, None, lit, rng, draw=draw)
         if layer.sensors is not None:
-            img = apply_sensor(img, layer.sensors[k], _sensor_noise(), layer.sensor_rng)
+            sensor = sensor_for_width(layer.sensors[k], img.shape[1])
+            img = apply_sensor(img, sensor, _sensor_noise(), layer.sensor_rng)
             quality.append(layer.sensors[k].jpeg_quality)
         else:
             quality.append(90)

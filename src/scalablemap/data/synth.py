@@ -575,6 +575,8 @@ def make_sample(
     `style` "rich" / "distractors" adds the effect families `effects` (rich_effects.resolve_effects) from the
     sample's separate effects stream: the ground truth and the clean parts stay the clean sample's, except that
     "distractors" removes the dividers (paint and ground truth). "jpeg_quality" is the quality to store each image at.
+    `image_size` (W, H) or a synth_render.RenderView (training resolution: only the rows from `row0`, supersampled):
+    the scene, cameras and ground truth do not depend on it, only the pixels do.
     """
     from scalablemap.data.rich_effects import resolve_effects
 
@@ -591,14 +593,14 @@ def make_sample(
 
 
 def _make_sample(seed, index, attempt, image_size, jitter, x_range, y_range, style="clean", effects=()) -> dict:
-    from scalablemap.data.synth_render import render_scene
+    from scalablemap.data.synth_render import as_view, render_scene
 
     # Attempt 0 is the sample's own stream; later attempts (rare geometry failures only) use sub-streams.
     rng = np.random.default_rng([int(seed), int(index)] + ([attempt] if attempt else []))
     scene = random_scene(rng)
     if style == "distractors":  # no dividers at all: neither painted nor in the ground truth
         scene = replace(scene, dividers=[], paint=[])
-    cameras = rig_cameras(rng, image_size, jitter)
+    cameras = rig_cameras(rng, as_view(image_size).size, jitter)
     meta = {"generator": "scalablemap.synth", "seed": int(seed), "index": int(index), **scene.meta}
     if style == "clean":
         images, quality = render_scene(scene, cameras, image_size, rng), [90] * len(cameras)

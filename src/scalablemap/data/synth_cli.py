@@ -32,6 +32,10 @@ from scalablemap.geometry import CAMERA_ORDER, EGO_FRAME
 
 log = logging.getLogger("scalablemap.synth")
 
+# sub-pixels per axis of a training-resolution render (--preset): the smallest that brings a render to the
+# 1600x900-then-shrunk one (docs/synthetic.md, "Training resolution")
+PRESET_SUPERSAMPLE = 2
+
 
 def _parse_size(text: str) -> tuple[int, int]:
     try:
@@ -52,8 +56,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--preview", action="store_true", help="also write PNG previews with the GT projected")
+    p.add_argument("--image-size", type=_parse_size, default=None, help="camera image size WxH (default 1600x900)")
     p.add_argument(
-        "--image-size", type=_parse_size, default=(1600, 900), help="camera image size WxH (default 1600x900)"
+        "--preset",
+        default=None,
+        metavar="NAME",
+        help="render at training resolution for a model preset (e.g. nano): its input size, only the rows its "
+        "crop keeps (the rows above are copied, not rendered), supersampled (docs/synthetic.md); not with "
+        "--image-size",
+    )
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"N x N sub-pixels per pixel (1..8; default {PRESET_SUPERSAMPLE} with --preset, else 1)",
     )
     p.add_argument("--jitter", action="store_true", help="small per-sample calibration perturbations")
     from scalablemap.data.rich_effects import EFFECTS, STYLES
@@ -84,6 +101,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from scalablemap.data.town_cli import add_town_arguments
 
     add_town_arguments(p)
+
+
+def view_for_preset(name: str, supersample: int | None = None):
+    """The RenderView of a model preset's input: its image size, rows from its crop_top, `supersample`
+    (default PRESET_SUPERSAMPLE). ValueError names the presets when `name` is not one."""
+    from scalablemap.data.synth_render import RenderView
+    from scalablemap.model.config import get_preset
+
+    cfg = get_preset(name)
+    h, w = (int(v) for v in cfg.image_size)
+    ss = PRESET_SUPERSAMPLE if supersample is None else int(supersample)
+    return RenderView((w, h), int(getattr(cfg, "crop_top", 0)), ss)
+
+
+def resolve_view(image_size, preset: str | None, supersample: int | None):
+    """--image-size / --preset / --supersample -> a RenderView; ValueError with a sentence naming the option."""
+    from scalablemap.data.synth_render import RenderView
+
+    if supersample is not None and not 1 <= supersample <= 8:
+        raise ValueError(f"--supersample must be in 1..8, got {supersample}")
+    if preset is not None:
+        if image_size is not None:
+            raise ValueError("--preset sets the image size (the preset's input); leave out --image-size")
+        try:
+            return view_for_preset(preset, supersample)
+        except ValueError as e:
+            raise ValueError(f"--preset: {e}") from None
+    return RenderView(image_size or (1600, 900), 0, supersample or 1)
 
 
 def preview_image(images, cameras, vectors, x_range, y_range, drivable=None, tile_w: int = 480) -> Image.Image:
@@ -135,10 +180,10 @@ def _work(job) -> str:
 def _write_sample(job) -> str:
     from scalablemap.data.synth import make_sample
 
-    out, seed, index, size, jitter, range_name, preview, style, effects = job
+    out, seed, index, view, jitter, range_name, preview, style, effects = job
     out = Path(out)
     xr, yr = RANGES[range_name]["x_range"], RANGES[range_name]["y_range"]
-    s = make_sample(seed, index, size, jitter, xr, yr, style, effects)
+    s = make_sample(seed, index, view, jitter, xr, yr, style, effects)
     sid = s["sample_id"]
     images = {}
     for cam, arr, quality in zip(CAMERA_ORDER, s["images"], s["jpeg_quality"]):
@@ -156,7 +201,7 @@ def _write_sample(job) -> str:
         "ego_pose": {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]},
         "vectors": s["vectors"],
         "drivable_mask": mask_rel,
-        "meta": {**s["meta"], "frame": "ego", "image_size": list(size)},
+        "meta": {**s["meta"], "frame": "ego", "image_size": list(view.size)},
     }
     return sample_to_json(record)
 
@@ -172,7 +217,7 @@ def _commit_manifest(out: Path, tmp: Path, start: int) -> None:
         tmp.replace(manifest)
 
 
-def _prepare(out: Path, seed, start, range_name, image_size, jitter, overwrite, preview, style, effects) -> None:
+def _prepare(out: Path, seed, start, range_name, view, jitter, overwrite, preview, style, effects) -> None:
     """Check what the run may do to `out` (TargetError), clear a replaced dataset, make the folders and write
     dataset.json (an extended dataset keeps its own: the same settings, checked)."""
     from scalablemap.data.synth_target import check_target, clear_dataset
@@ -182,11 +227,13 @@ def _prepare(out: Path, seed, start, range_name, image_size, jitter, overwrite, 
         seed=seed,
         start=start,
         range_name=range_name,
-        image_size=image_size,
+        image_size=view.size,
         jitter=jitter,
         overwrite=overwrite,
         scene_style=style,
         effects=effects,
+        rendered_from_row=view.row0,
+        supersample=view.supersample,
     )
     if mode == "replace":
         clear_dataset(out)
@@ -206,7 +253,7 @@ def _prepare(out: Path, seed, start, range_name, image_size, jitter, overwrite, 
             range_name,
             "scalablemap.synth",
             seed=seed,
-            image_size=list(image_size),
+            **view.info(),
             jitter=jitter,
             **styled,
         )
@@ -230,15 +277,18 @@ def generate(
 
     An existing dataset in `out` is only extended (same seed and settings, `start` at or after its next index)
     or, with `overwrite`, replaced; anything else raises `synth_target.TargetError` before a file is written.
+    `image_size`: (W, H) or a synth_render.RenderView (training resolution, `view_for_preset`).
     `scene_style` / `effects` (names, or None for the style's default): rich_effects; EffectsError when invalid."""
     from scalablemap.data.rich_effects import resolve_effects
 
     out = Path(out)
+    from scalablemap.data.synth_render import as_view
+
     fx = resolve_effects(scene_style, None if effects is None else tuple(effects))
-    _prepare(out, seed, start, range_name, image_size, jitter, overwrite, preview, scene_style, fx)
+    view = as_view(image_size)
+    _prepare(out, seed, start, range_name, view, jitter, overwrite, preview, scene_style, fx)
     jobs = [
-        (str(out), seed, i, tuple(image_size), jitter, range_name, preview, scene_style, fx)
-        for i in range(start, start + samples)
+        (str(out), seed, i, view, jitter, range_name, preview, scene_style, fx) for i in range(start, start + samples)
     ]
     t0 = time.perf_counter()
     tmp = out / (MANIFEST_NAME + ".tmp")
@@ -270,11 +320,18 @@ def generate(
 
 
 def main(args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        args.image_size = resolve_view(
+            args.image_size, getattr(args, "preset", None), getattr(args, "supersample", None)
+        )
+    except ValueError as e:
+        log.error("synth: %s", e)
+        return 2
     if getattr(args, "town", None) is not None:
         from scalablemap.data.town_cli import main_town
 
         return main_town(args)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
     from scalablemap.data.rich_effects import EffectsError, parse_effects, resolve_effects
     from scalablemap.data.synth_target import TargetError
 
@@ -326,4 +383,13 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["SynthError", "add_arguments", "generate", "main", "preview_image"]
+__all__ = [
+    "PRESET_SUPERSAMPLE",
+    "SynthError",
+    "add_arguments",
+    "generate",
+    "main",
+    "preview_image",
+    "resolve_view",
+    "view_for_preset",
+]

@@ -15,6 +15,7 @@ Pixel centres are at integer (u, v), as in PIL drawing and the GT overlays.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -58,6 +59,10 @@ def _sensor_noise() -> np.ndarray:
 # ---------------------------------------------------------------- label rasters
 
 
+def _inside(b, outer) -> bool:
+    return b[0] >= outer[0] and b[1] >= outer[1] and b[2] <= outer[2] and b[3] <= outer[3]
+
+
 class _Canvas:
     """A PIL label raster covering x_range x y_range at `res` m/px (row 0 at x1, column 0 at y1)."""
 
@@ -66,7 +71,8 @@ class _Canvas:
         self.x1, self.y1 = spec["x"][1], spec["y"][1]
         self.h = int(round((spec["x"][1] - spec["x"][0]) / self.res))
         self.w = int(round((spec["y"][1] - spec["y"][0]) / self.res))
-        self.bounds = box(spec["x"][0] - 2, spec["y"][0] - 2, spec["x"][1] + 2, spec["y"][1] + 2)
+        self.box = (spec["x"][0] - 2, spec["y"][0] - 2, spec["x"][1] + 2, spec["y"][1] + 2)
+        self.bounds = box(*self.box)
         self.img = Image.new("L", (self.w, self.h), BG)
         self.draw = ImageDraw.Draw(self.img)
 
@@ -79,7 +85,7 @@ class _Canvas:
     def fill(self, geom, label: int, hole_label: int | None = None, clip: bool = True):
         if geom is None or geom.is_empty:
             return
-        if clip:
+        if clip and not _inside(geom.bounds, self.box):  # (inside the canvas: drawn as it is)
             try:
                 geom = geom.intersection(self.bounds)
             except shapely.errors.GEOSException:
@@ -260,14 +266,73 @@ def colorize(labels: np.ndarray, look) -> np.ndarray:
     return col.astype(np.uint8)
 
 
-def _lookup(raster_rgb: np.ndarray, spec, x, y):
-    """Colours (h, W, 3) uint8 of a colour raster at ego (x, y), and the inside mask."""
+def merge_overlays(labels: np.ndarray, layers) -> np.ndarray:
+    """Label values with overlay layers drawn on them, in order: each layer (ov, lut) puts its non-zero labels
+    where `lut[labels]` is true (every label when lut is None); arrays of any shape, the same points in each."""
+    out = labels
+    for ov, lut in layers:
+        hit = ov > 0
+        if lut is not None:
+            hit &= lut[labels]
+        out = np.where(hit, ov, out)
+    return out
+
+
+class GroundColours:
+    """The colours of a label raster, as `colorize` gives them (after overlay layers, merge_overlays, and an
+    optional shadow `keep` factor), pixel for pixel, for the pixels the cameras look up only.
+
+    A camera at training resolution looks up far fewer ground points than the rasters hold (six 768x256 views:
+    1.2 M against 3.7 M fine and 2.6 M coarse pixels), so colouring only those saves much of a scene's fixed
+    cost. With `full` (or when given a colour raster) the whole raster is coloured once, the original way. Both
+    give the same bytes: the same float32 and integer operations on the same values.
+
+    layers: [(ov (H, W) uint8, lut (256,) bool or None)]; keep: (H, W) uint16 in [0, 256], the factor of
+    `RichLayer.shade` (rgb * keep >> 8), or None.
+    """
+
+    def __init__(self, labels: np.ndarray, look, keep: np.ndarray | None = None, full: bool = False, layers=()):
+        self.shape = labels.shape[:2]
+        self.labels, self.look, self.keep, self.layers = labels, look, keep, list(layers)
+        self.rgb = None
+        if labels.ndim == 3:  # already a colour raster
+            self.rgb = labels
+        elif full:
+            self.rgb = self._shade(colorize(merge_overlays(labels, self.layers), look), keep)
+
+    @staticmethod
+    def _shade(rgb: np.ndarray, keep) -> np.ndarray:
+        if keep is None:
+            return rgb
+        k = keep[..., None] if keep.ndim == rgb.ndim - 1 else keep
+        return ((rgb.astype(np.uint16) * k) >> 8).astype(np.uint8)
+
+    def take(self, flat: np.ndarray) -> np.ndarray:
+        """uint8 (..., 3) colours at flat raster indices (row * W + column)."""
+        if self.rgb is not None:
+            return self.rgb.reshape(-1, 3).take(flat, axis=0)
+        W = self.shape[1]
+        lab = self.labels.reshape(-1).take(flat)
+        if self.layers:
+            lab = merge_overlays(lab, [(ov.reshape(-1).take(flat), lut) for ov, lut in self.layers])
+        tex = _texture_tile()[(flat // W) % TEX, (flat % W) % TEX]
+        col = self.look["pal"].take(lab, axis=0)
+        col += (self.look["amp"].take(lab) * tex)[..., None]
+        np.clip(col, 0, 255, out=col)
+        rgb = col.astype(np.uint8)
+        return rgb if self.keep is None else self._shade(rgb, self.keep.reshape(-1).take(flat))
+
+
+def _lookup(raster, spec, x, y):
+    """Colours (h, W, 3) uint8 of a colour raster (or GroundColours) at ego (x, y), and the inside mask."""
     inv = 1.0 / spec["res"]
     i = np.floor((spec["x"][1] - x) * inv).astype(np.int32)
     j = np.floor((spec["y"][1] - y) * inv).astype(np.int32)
-    H, W = raster_rgb.shape[:2]
+    if not isinstance(raster, GroundColours):
+        raster = GroundColours(raster, None)
+    H, W = raster.shape
     inside = (i.view(np.uint32) < H) & (j.view(np.uint32) < W)  # negative indices wrap to huge values
-    rgb = raster_rgb.reshape(-1, 3).take(np.where(inside, i * W + j, 0), axis=0)
+    rgb = raster.take(np.where(inside, i * W + j, 0))
     return rgb, inside
 
 
@@ -309,10 +374,11 @@ def _render_ground(K, R, t, W, H, fine_rgb, coarse_rgb, look) -> np.ndarray:
     dist = np.sqrt(dx * dx + dy * dy)
     ground = (lam >= Z_NEAR) & (dist < far)
     rgb, inf = _lookup(fine_rgb, FINE, x, y)
-    if not inf.all():
-        rgb_c, inc = _lookup(coarse_rgb, COARSE, x, y)
+    if not inf.all():  # the coarse raster where the fine one ends, the background beyond both
+        out = ~inf
+        rgb_c, inc = _lookup(coarse_rgb, COARSE, x[out], y[out])
         bg = np.clip(look["pal"][BG], 0, 255).astype(np.uint8)
-        rgb = np.where(inf[..., None], rgb, np.where(inc[..., None], rgb_c, bg))
+        rgb[out] = np.where(inc[..., None], rgb_c, bg)
     col = rgb.astype(np.float32)  # (h, W, 3)
     haze = (1.0 - np.exp(dist * (-1.0 / look["haze_dist"])))[..., None]
     col += (look["sky_low"] - col) * haze
@@ -385,15 +451,62 @@ def _draw_boxes(image: Image.Image, boxes, K, R, t, look):
             draw.polygon([tuple(p) for p in uv.tolist()], fill=colr)
 
 
-def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng, draw=None) -> np.ndarray:
-    """One camera image (H, W, 3) uint8 RGB for a calibration dict {"intrinsics", "sensor2ego"}.
+@dataclass(frozen=True)
+class RenderView:
+    """What `synth` renders of each camera image.
 
-    `draw(image, K, R, t)`, when given, draws the objects instead of the painter's boxes (the rich style)."""
-    W, H = int(image_size[0]), int(image_size[1])
-    K = np.asarray(cam["intrinsics"], dtype=np.float64)
-    R = quat_to_rot(cam["sensor2ego"]["rotation"])
-    t = np.asarray(cam["sensor2ego"]["translation"], dtype=np.float64)
-    img = _render_ground(K, R, t, W, H, fine, coarse, look)
+    size: the image (W, H) the intrinsics refer to and the file has;
+    row0: the first rendered row: rows above it (the sky the network crops away, `crop_top`) are not rendered
+        but copied from row `row0`, so the file keeps its full size and intrinsics with no edge in it;
+    supersample: each pixel is the mean of supersample x supersample rendered sub-pixels (ground, sky and
+        objects; the sensor effects act on the final pixels).
+    (1600, 900), 0, 1 is the original renderer, byte for byte.
+    """
+
+    size: tuple[int, int]
+    row0: int = 0
+    supersample: int = 1
+
+    def __post_init__(self):
+        w, h = (int(v) for v in self.size)
+        object.__setattr__(self, "size", (w, h))
+        if not 0 <= int(self.row0) < h:
+            raise ValueError(f"row0 {self.row0} must lie in [0, {h}) for a {w}x{h} image")
+        if not 1 <= int(self.supersample) <= 8:
+            raise ValueError(f"supersample must be 1..8, got {self.supersample}")
+
+    @property
+    def plain(self) -> bool:
+        return self.row0 == 0 and self.supersample == 1
+
+    @property
+    def lookups(self) -> int:
+        """Ground points one camera renders (to choose whole-raster or per-pixel colouring)."""
+        w, h = self.size
+        return w * (h - self.row0) * self.supersample**2
+
+    def info(self) -> dict:
+        """dataset.json's record of the render: image_size (W, H) always; the first rendered row and the
+        supersampling only when not the original full-frame render (older datasets read as 0 and 1)."""
+        out = {"image_size": list(self.size)}
+        if not self.plain:
+            out.update(rendered_from_row=int(self.row0), supersample=int(self.supersample))
+        return out
+
+    def render_intrinsics(self, K: np.ndarray) -> np.ndarray:
+        """K of the rendered block: rows row0.. of the image, `supersample` sub-pixels per pixel (pixel centres
+        at integers: sub-pixel centres of pixel u at u + (k + 0.5) / s - 0.5)."""
+        s = float(self.supersample)
+        S = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5 - s * self.row0], [0.0, 0.0, 1.0]])
+        return S @ K
+
+
+def as_view(image_size) -> RenderView:
+    return image_size if isinstance(image_size, RenderView) else RenderView(tuple(image_size))
+
+
+def _add_noise(img: np.ndarray, rng) -> None:
+    H, W = img.shape[:2]
     noise = _sensor_noise()
     if H <= noise.shape[0] and W <= noise.shape[1]:
         oy, ox = int(rng.integers(0, noise.shape[0] - H + 1)), int(rng.integers(0, noise.shape[1] - W + 1))
@@ -401,20 +514,79 @@ def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng, draw=No
     else:  # larger than the tile: repeat it
         img += np.resize(noise, (H, W, 3))
     np.clip(img, 0, 255, out=img)
+
+
+def _finish_view(block: np.ndarray, view: RenderView) -> np.ndarray:
+    """The rendered block (sub-pixels, rows row0..) -> the (H, W, 3) uint8 image of `view`."""
+    W, H = view.size
+    s = view.supersample
+    if s > 1:  # box filter: the mean of each s x s block of sub-pixels, rounded
+        acc = np.full((H - view.row0, W, 3), (s * s) // 2, np.uint16)
+        for dy in range(s):
+            for dx in range(s):
+                acc += block[dy::s, dx::s]
+        block = (acc // (s * s)).astype(np.uint8)
+    out = np.empty((H, W, 3), np.uint8)
+    out[view.row0 :] = block
+    out[: view.row0] = block[:1]  # not rendered (cropped away by the network): the first rendered row
+    return out
+
+
+def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng, draw=None) -> np.ndarray:
+    """One camera image (H, W, 3) uint8 RGB for a calibration dict {"intrinsics", "sensor2ego"}.
+
+    image_size: (W, H) or a RenderView (rows from row0 only, supersampled). fine / coarse: colour rasters or
+    GroundColours. `draw(image, K, R, t)`, when given, draws the objects instead of the painter's boxes (the
+    rich style)."""
+    view = as_view(image_size)
+    W, H = view.size
+    K = np.asarray(cam["intrinsics"], dtype=np.float64)
+    if not view.plain:
+        K = view.render_intrinsics(K)
+        W, H = W * view.supersample, (H - view.row0) * view.supersample
+    R = quat_to_rot(cam["sensor2ego"]["rotation"])
+    t = np.asarray(cam["sensor2ego"]["translation"], dtype=np.float64)
+    img = _render_ground(K, R, t, W, H, fine, coarse, look)
+    _add_noise(img, rng)
     pil = Image.fromarray(img.astype(np.uint8))
     if draw is None:
         _draw_boxes(pil, boxes, K, R, t, look)
     else:
         draw(pil, K, R, t)
-    return np.asarray(pil)
+    arr = np.asarray(pil)
+    return arr if view.plain else _finish_view(arr, view)
+
+
+def ground_colours(fine, coarse, look, view, n_cameras: int, keep=(None, None), layers=((), ())) -> tuple:
+    """GroundColours of the fine and coarse label rasters, per pixel looked up when the cameras of `view` look
+    up fewer points than a raster holds, else coloured whole (the original way; the same bytes either way)."""
+    n = as_view(view).lookups * n_cameras
+    return tuple(
+        GroundColours(lab, look, k, full=n >= lab.shape[0] * lab.shape[1], layers=ly)
+        for lab, k, ly in zip((fine, coarse), keep, layers)
+    )
 
 
 def render_scene(scene, cameras: dict, image_size, rng) -> list[np.ndarray]:
     """Render the scene into every camera of `cameras` (dict in CAMERA_ORDER); returns uint8 RGB arrays."""
     fine, coarse = scene_rasters(scene, rng)
     look = random_palette(rng, scene)
-    fine, coarse = colorize(fine, look), colorize(coarse, look)
+    fine, coarse = ground_colours(fine, coarse, look, image_size, len(cameras))
     return [render_camera(cam, image_size, fine, coarse, scene.boxes, look, rng) for cam in cameras.values()]
 
 
-__all__ = ["FINE", "COARSE", "Z_NEAR", "colorize", "random_palette", "render_camera", "render_scene", "scene_rasters"]
+__all__ = [
+    "FINE",
+    "COARSE",
+    "Z_NEAR",
+    "GroundColours",
+    "RenderView",
+    "as_view",
+    "colorize",
+    "ground_colours",
+    "merge_overlays",
+    "random_palette",
+    "render_camera",
+    "render_scene",
+    "scene_rasters",
+]

@@ -109,6 +109,9 @@ def _mismatches(info: dict, wanted: dict) -> list[str]:
     elif have_fx != list(wanted["effects"]):
         want = ",".join(wanted["effects"]) or "none"
         out.append(f"--effects {want} (the dataset has {','.join(have_fx) or 'none'})")
+    for key, flag, default in (("rendered_from_row", "--preset", 0), ("supersample", "--supersample", 1)):
+        if key in wanted and info.get(key, default) != wanted[key]:
+            out.append(f"{flag}: {key} {wanted[key]} (the dataset has {info.get(key, default)})")
     for key, flag in names.items():
         if key in info and info[key] != wanted[key]:
             have = "x".join(map(str, info[key])) if key == "image_size" else info[key]
@@ -146,9 +149,12 @@ def check_target(
     overwrite: bool,
     scene_style: str = "clean",
     effects=(),
+    rendered_from_row: int = 0,
+    supersample: int = 1,
 ) -> str:
     """What this run does to `folder`: "new", "extend" or "replace" (only with overwrite); TargetError otherwise.
-    `scene_style` and `effects` (the resolved families) must match the dataset's too."""
+    `scene_style` and `effects` (the resolved families) must match the dataset's too, and so must the render
+    (`rendered_from_row`, `supersample`: synth_render.RenderView)."""
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise TargetError(f"--out {folder} is a file, not a folder; choose a folder for the dataset")
@@ -165,7 +171,8 @@ def check_target(
     seed_flag = f"--seed {ds.info.get('seed')} " if "seed" in ds.info else ""
     extend = f"to extend it use {seed_flag}--start {ds.next_index}"
     wanted = {"seed": seed, "range": range_name, "image_size": list(image_size), "jitter": bool(jitter),
-              "scene_style": scene_style, "effects": list(effects)}  # fmt: skip
+              "scene_style": scene_style, "effects": list(effects), "rendered_from_row": int(rendered_from_row),
+              "supersample": int(supersample)}  # fmt: skip
     bad = _mismatches(ds.info, wanted)
     if bad:
         raise TargetError(

@@ -134,7 +134,7 @@ def _frame_job(job) -> tuple[str, str]:
     record = {
         "sample_id": sid,
         "images": rels,
-        "cameras": cameras(tuple(st["image_size"])),
+        "cameras": cameras(st["image_size"].size),
         "ego_pose": {"translation": rec_t, "rotation": rec_q},
         "vectors": frame_vectors(town, pose, st["x_range"], st["y_range"]),
         "drivable_mask": mask_rel,
@@ -146,7 +146,7 @@ def _frame_job(job) -> tuple[str, str]:
             "drive": d,
             "frame_index": k,
             "frame": "ego",
-            "image_size": list(st["image_size"]),
+            "image_size": list(st["image_size"].size),
         },  # fmt: skip
     }
     if st["style"] != "clean":
@@ -225,6 +225,7 @@ def generate_town(
 ) -> dict:
     """Write a town dataset (see the module docstring); returns {"frames", "seconds", "rate"}. `scene_style`
     clean or rich (with `effects`, rich_effects) renders the frames; the ground truth does not depend on it."""
+    from scalablemap.data.synth_render import as_view
     from scalablemap.data.town import draw_plan
     from scalablemap.data.town_drives import plan_drives
     from scalablemap.data.town_drives import pose_noise as noise_of
@@ -243,10 +244,11 @@ def generate_town(
     r = RANGES[range_name]
     obj = town_member(town, geo_origin, drives, frames, pose_noise, edits_seed)
     styled = {} if scene_style == "clean" else {"scene_style": scene_style, "effects": list(fx)}
-    write_dataset_info(out, r["x_range"], r["y_range"], range_name, GENERATOR, town=obj,
-                       image_size=list(image_size), **styled)  # fmt: skip
+    view = as_view(image_size)
+    write_dataset_info(out, r["x_range"], r["y_range"], range_name, GENERATOR, town=obj, **view.info(),
+                       **styled)  # fmt: skip
     _write_documents(out, prior, town, changes, geo_origin, obj)
-    _STATE.update(town=town, drives=runs, out=out, image_size=tuple(image_size), noise=noise,
+    _STATE.update(town=town, drives=runs, out=out, image_size=view, noise=noise,
                   x_range=r["x_range"], y_range=r["y_range"], style=scene_style, effects=fx)  # fmt: skip
     prepare(town)
     jobs = [(d, k) for d in range(drives) for k in range(frames)]

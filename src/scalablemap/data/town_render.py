@@ -33,7 +33,8 @@ from scalablemap.data.synth_render import (
     SIDEWALK,
     WHITE,
     YELLOW,
-    colorize,
+    as_view,
+    ground_colours,
     random_palette,
     render_camera,
 )
@@ -222,8 +223,8 @@ def render_frame(town, pose, image_size, rng, look=None) -> list[np.ndarray]:
     look = frame_look(town, rng) if look is None else look
     parts = frame_parts(town, pose)
     fine, coarse = _label_rasters(parts)
-    fine, coarse = colorize(fine, look), colorize(coarse, look)
-    cams = cameras(tuple(image_size))
+    cams = cameras(as_view(image_size).size)
+    fine, coarse = ground_colours(fine, coarse, look, image_size, len(cams))
     return [render_camera(cam, image_size, fine, coarse, parts["boxes"], look, rng) for cam in cams.values()]
 
 
@@ -260,7 +261,7 @@ def render_frame_styled(town, pose, image_size, rng, style: str, effects, words)
     fine, coarse = _label_rasters(parts)
     roads, crossings = frame_roads(town, pose)
     area = parts["area"] if parts["area"] is not None else Polygon()
-    cams = cameras(tuple(image_size))
+    cams = cameras(as_view(image_size).size)
     layer = build_layer(
         effect_streams(words), effects, roads, area, crossings, parts["boxes"], town.plan.style, len(cams)
     )
