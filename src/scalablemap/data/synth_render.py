@@ -105,20 +105,34 @@ class _Canvas:
 
 
 def _dashes(line, dash, phase):
-    """Sub-lines of `line` painted by a (paint, gap) dash pattern."""
-    from shapely.ops import substring
+    """Sub-lines of `line` painted by a (paint, gap) dash pattern.
+
+    Each piece is what shapely.ops.substring(line, a, b) gives (the points at a and b, GEOS-interpolated, and
+    the vertices strictly between, by the same running sum of segment lengths), for all pieces of the line in
+    one pass instead of one walk along the line per dash."""
+    from shapely.geometry import LineString
 
     if dash is None:
         return [line]
     paint, gap = dash
     period = paint + gap
-    out, s = [], -(phase % period)
+    spans, s = [], -(phase % period)
     L = line.length
     while s < L:
         a, b = max(s, 0.0), min(s + paint, L)
         if b - a > 0.05:
-            out.append(substring(line, a, b))
+            spans.append((a, b))
         s += period
+    if not spans:
+        return []
+    xy = shapely.get_coordinates(line)
+    seg = np.sqrt(np.diff(xy[:, 0]) ** 2 + np.diff(xy[:, 1]) ** 2)
+    at = np.concatenate([[0.0], np.cumsum(seg[:-1])])  # distance along the line of vertices 0..n-2
+    ends = shapely.get_coordinates(shapely.line_interpolate_point(line, np.asarray(spans).ravel())).reshape(-1, 2, 2)
+    out = []
+    for (a, b), (p, q) in zip(spans, ends):
+        lo, hi = np.searchsorted(at, a, side="right"), np.searchsorted(at, b, side="left")
+        out.append(LineString(np.vstack([p[None], xy[lo:hi], q[None]])))
     return out
 
 
