@@ -177,7 +177,7 @@ def _face_windows(verts, f, spec):
     return pts
 
 
-def _draw_windows(draw, pts_ego, K, R, t, color, shade):
+def _draw_windows(draw, pts_ego, K, R, t, color, shade, W, H):
     cam = (pts_ego.reshape(-1, 3) - t) @ R
     cam = cam.reshape(-1, 4, 3)
     ok = (cam[..., 2] >= Z_NEAR).all(axis=1)
@@ -187,6 +187,8 @@ def _draw_windows(draw, pts_ego, K, R, t, color, shade):
     uvw = cam @ K.T
     uv = uvw[..., :2] / uvw[..., 2:3]
     big = np.abs(uv[:, 1, 0] - uv[:, 0, 0]) + np.abs(uv[:, 2, 1] - uv[:, 1, 1]) > 3.0
+    lo, hi = uv.min(axis=1), uv.max(axis=1)  # windows wholly off the image draw nothing
+    big &= (hi[:, 0] >= -2) & (lo[:, 0] <= W + 2) & (hi[:, 1] >= -2) & (lo[:, 1] <= H + 2)
     col = tuple(int(v) for v in np.clip(np.asarray(color) * shade, 0, 255))
     for q in uv[big]:
         draw.polygon([tuple(p) for p in q.tolist()], fill=col)
@@ -210,7 +212,7 @@ def _visible_faces(cam: np.ndarray):
     return seen, n
 
 
-def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W):
+def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W, H):
     cam = (verts - t) @ R
     front = cam[:, 2] >= Z_NEAR
     if not front.any():
@@ -218,6 +220,9 @@ def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W):
     if front.all():
         u = cam[:, 0] * K[0, 0] / cam[:, 2] + K[0, 2]
         if u.max() < 0 or u.min() > W:
+            return
+        v = cam[:, 1] * K[1, 1] / cam[:, 2] + K[1, 2]
+        if v.max() < -2 or v.min() > H + 2:  # wholly above or below the image (a training view's sky rows)
             return
     base = np.array(b.color, np.float32)
     seen, normals = _visible_faces(cam)
@@ -234,7 +239,7 @@ def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W):
             quads = _face_windows(verts, _FACES[k], windows)
             if quads is not None:
                 glow = max(shade, 0.95) if windows.get("lit") else shade
-                _draw_windows(draw, quads, K, R, t, windows["color"], glow)
+                _draw_windows(draw, quads, K, R, t, windows["color"], glow, W, H)
 
 
 def _draw_kerbs(draw, quads, K, R, t, color) -> None:
@@ -283,13 +288,13 @@ def draw_objects(image: Image.Image, K, R, t, objects, light: Lighting, gain: fl
         _draw_kerbs(draw, kerbs, K, R, t, kerb_color)
     cam_pt = Point(float(t[0]), float(t[1]))
     order = sorted(((o.footprint.distance(cam_pt), k) for k, o in enumerate(objects)), reverse=True)
-    W = image.size[0]
+    W, H = image.size
     for d, k in order:
         if d > 250:
             continue
         o = objects[k]
         for b, verts in zip(o.parts, o.verts):
-            _part_faces(draw, b, verts, K, R, t, light, gain, o.windows, W)
+            _part_faces(draw, b, verts, K, R, t, light, gain, o.windows, W, H)
         if o.lights is not None and d < 80:
             _draw_lamps(draw, o.lights, K, R, t, light)
 

@@ -158,6 +158,8 @@ def summary(result: dict) -> list[str]:
         f"{n}: {sum(s) / len(s):.3f} s/sample (median {statistics.median(s):.3f})" for n, s in zip(names, (full, fast))
     ]
     lines.append(f"ratio (1600x900 time / training-view time): {sum(full) / sum(fast):.2f}x")
+    pairs = statistics.median(a / b for a, b in zip(full, fast))
+    lines.append(f"median ratio of the interleaved pairs (robust to load spikes): {pairs:.2f}x")
     return lines
 
 
