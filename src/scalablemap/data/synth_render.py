@@ -187,16 +187,21 @@ def scene_rasters(scene, rng) -> tuple[np.ndarray, np.ndarray]:
     style = scene.style
     zebras = [_zebra(p, d, style["crossing_style"], bar, gap) for p, d in zip(scene.crossings, scene.crossing_dirs)]
     marks = _marking_lines(scene.paint)
+    # the same shapes on both rasters: made once
+    full = scene.area if islands is None else scene.area.union(islands)
+    sidewalk = full.buffer(style["sidewalk_width"], quad_segs=4) if style["surround"] == "sidewalk" else None
+    curb = scene.area.buffer(0.25, quad_segs=4) if style["curb"] else None
+    island = islands.buffer(-0.25) if islands is not None and style["curb"] else None
+    shadows = [Polygon(b.footprint()).buffer(0.25) for b in scene.boxes if b.height < 4.0]
     for spec in (FINE, COARSE):
         cv = _Canvas(spec)
-        full = scene.area if islands is None else scene.area.union(islands)
-        if style["surround"] == "sidewalk":
-            cv.fill(full.buffer(style["sidewalk_width"], quad_segs=4), SIDEWALK)
-        if style["curb"]:
-            cv.fill(scene.area.buffer(0.25, quad_segs=4), CURB)
+        if sidewalk is not None:
+            cv.fill(sidewalk, SIDEWALK)
+        if curb is not None:
+            cv.fill(curb, CURB)
         cv.fill(scene.area, ASPHALT, hole_label=CURB if style["curb"] else ISLAND)
-        if islands is not None and style["curb"]:
-            cv.fill(islands.buffer(-0.25), ISLAND)
+        if island is not None:
+            cv.fill(island, ISLAND)
         for p in patches:
             cv.fill(p, PATCH)
         minw = spec["res"] * 1.01  # keep thin lines visible on the coarse raster
@@ -205,9 +210,8 @@ def scene_rasters(scene, rng) -> tuple[np.ndarray, np.ndarray]:
                 cv.fill(line.buffer(max(width, minw) / 2, cap_style="flat"), label)
         for z in zebras:
             cv.fill(z, WHITE)
-        for b in scene.boxes:
-            if b.height < 4.0:  # vehicles cast a soft contact shadow
-                cv.fill(Polygon(b.footprint()).buffer(0.25), SHADOW)
+        for shadow in shadows:  # vehicles cast a soft contact shadow
+            cv.fill(shadow, SHADOW)
         rasters.append(cv.array())
     return rasters[0], rasters[1]
 
