@@ -10,7 +10,7 @@ import pytest
 
 from scalablemap.data.synth import make_sample
 from scalablemap.data.synth_cli import generate, resolve_view, view_for_preset
-from scalablemap.data.synth_render import GroundColours, RenderView, _finish_view
+from scalablemap.data.synth_render import GroundColours, RenderView, finish_view
 from scalablemap.formats.manifest import ManifestError
 from scalablemap.model.config import get_preset
 
@@ -39,7 +39,7 @@ def test_the_preset_view_is_the_networks_input():
 
 @pytest.mark.parametrize("style", ["clean", "rich"])
 def test_training_view_has_the_1600x900_ground_truth_and_looks_like_it_shrunk(style):
-    from scalablemap.data.synth_speed import _network_view, _record
+    from scalablemap.data.synth_speed import network_view, sample_record
     from scalablemap.schema import ManifestSample
 
     full = make_sample(SEED, INDEX, (1600, 900), style=style)
@@ -51,7 +51,9 @@ def test_training_view_has_the_1600x900_ground_truth_and_looks_like_it_shrunk(st
     assert all(im.shape == (h, w, 3) for im in view["images"])
     # the pixels: against what the loader feeds the network from the 1600x900 render (by tolerance, any CPU)
     views = [
-        _network_view(s["images"], s["jpeg_quality"], ManifestSample.model_validate(_record(s)).calibration(), NANO)
+        network_view(
+            s["images"], s["jpeg_quality"], ManifestSample.model_validate(sample_record(s)).calibration(), NANO
+        )
         for s in (full, view)
     ]
     diff = np.abs(views[0] - views[1])
@@ -78,7 +80,7 @@ def test_rows_above_the_crop_are_copied_not_rendered():
 def test_supersampling_is_the_rounded_mean_of_each_block():
     rng = np.random.default_rng(0)
     block = rng.integers(0, 256, (2 * 6, 2 * 8, 3), dtype=np.uint8)
-    out = _finish_view(block, RenderView((8, 10), 4, 2))
+    out = finish_view(block, RenderView((8, 10), 4, 2))
     want = np.floor(block.reshape(6, 2, 8, 2, 3).astype(np.float64).mean(axis=(1, 3)) + 0.5).astype(np.uint8)
     assert np.array_equal(out[4:], want) and (out[:4] == want[0]).all()
 

@@ -44,12 +44,12 @@ from scalablemap.data.synth_render import (
     WHITE,
     YELLOW,
     Z_NEAR,
-    GroundColours,
     _Canvas,
     _sensor_noise,
     ground_colours,
     merge_overlays,
     render_camera,
+    shade_rgb,
 )
 
 # labels the rich style adds to synth_render's (palette rows appended by RichLayer.look)
@@ -124,7 +124,7 @@ class RichLayer:
     def shade(self, rgb: np.ndarray, spec) -> np.ndarray:
         """The coloured ground raster darkened under the cast shadows."""
         keep = self.shadow_keep(spec)
-        return rgb if keep is None else GroundColours(rgb, None)._shade(rgb, keep)
+        return rgb if keep is None else shade_rgb(rgb, keep)
 
     def shadow_keep(self, spec) -> np.ndarray | None:
         """(H, W) uint16 factors 0..256 of the ground colour under the cast shadows (None: no shadows)."""

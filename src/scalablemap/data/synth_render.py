@@ -296,6 +296,14 @@ def merge_overlays(labels: np.ndarray, layers) -> np.ndarray:
     return out
 
 
+def shade_rgb(rgb: np.ndarray, keep) -> np.ndarray:
+    """uint8 colours (..., 3) times shadow factors keep (...) uint16 in [0, 256], / 256 (None: unchanged)."""
+    if keep is None:
+        return rgb
+    k = keep[..., None] if keep.ndim == rgb.ndim - 1 else keep
+    return ((rgb.astype(np.uint16) * k) >> 8).astype(np.uint8)
+
+
 class GroundColours:
     """The colours of a label raster, as `colorize` gives them (after overlay layers, merge_overlays, and an
     optional shadow `keep` factor), pixel for pixel, for the pixels the cameras look up only.
@@ -316,14 +324,7 @@ class GroundColours:
         if labels.ndim == 3:  # already a colour raster
             self.rgb = labels
         elif full:
-            self.rgb = self._shade(colorize(merge_overlays(labels, self.layers), look), keep)
-
-    @staticmethod
-    def _shade(rgb: np.ndarray, keep) -> np.ndarray:
-        if keep is None:
-            return rgb
-        k = keep[..., None] if keep.ndim == rgb.ndim - 1 else keep
-        return ((rgb.astype(np.uint16) * k) >> 8).astype(np.uint8)
+            self.rgb = shade_rgb(colorize(merge_overlays(labels, self.layers), look), keep)
 
     def take(self, flat: np.ndarray) -> np.ndarray:
         """uint8 (..., 3) colours at flat raster indices (row * W + column)."""
@@ -338,7 +339,7 @@ class GroundColours:
         col += (self.look["amp"].take(lab) * tex)[..., None]
         np.clip(col, 0, 255, out=col)
         rgb = col.astype(np.uint8)
-        return rgb if self.keep is None else self._shade(rgb, self.keep.reshape(-1).take(flat))
+        return rgb if self.keep is None else shade_rgb(rgb, self.keep.reshape(-1).take(flat))
 
 
 def _lookup(raster, spec, x, y):
@@ -534,7 +535,7 @@ def _add_noise(img: np.ndarray, rng) -> None:
     np.clip(img, 0, 255, out=img)
 
 
-def _finish_view(block: np.ndarray, view: RenderView) -> np.ndarray:
+def finish_view(block: np.ndarray, view: RenderView) -> np.ndarray:
     """The rendered block (sub-pixels, rows row0..) -> the (H, W, 3) uint8 image of `view`."""
     W, H = view.size
     s = view.supersample
@@ -572,7 +573,7 @@ def render_camera(cam: dict, image_size, fine, coarse, boxes, look, rng, draw=No
     else:
         draw(pil, K, R, t)
     arr = np.asarray(pil)
-    return arr if view.plain else _finish_view(arr, view)
+    return arr if view.plain else finish_view(arr, view)
 
 
 def ground_colours(fine, coarse, look, view, n_cameras: int, keep=(None, None), layers=((), ())) -> tuple:
@@ -606,5 +607,7 @@ __all__ = [
     "random_palette",
     "render_camera",
     "render_scene",
+    "finish_view",
     "scene_rasters",
+    "shade_rgb",
 ]

@@ -100,7 +100,7 @@ def measure(samples: int, seed: int, preset: str, style: str, out: Path, supersa
     }
 
 
-def _network_view(images, quality, calibration, cfg) -> np.ndarray:
+def network_view(images, quality, calibration, cfg) -> np.ndarray:
     """What the loader feeds the network from these images (stored as JPEGs): (6, 3, h, w) on 0-255."""
     from scalablemap.data.dataset import load_image
     from scalablemap.model.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_sample
@@ -130,12 +130,12 @@ def compare_images(samples: int, seed: int, preset: str, style: str, factors) ->
     diffs: dict[int, list[float]] = {int(f): [] for f in factors}
     for i in range(samples):
         ref = make_sample(seed, i, (1600, 900), style=style)
-        calib = ManifestSample.model_validate(_record(ref)).calibration()
-        want = _network_view(ref["images"], ref["jpeg_quality"], calib, cfg)
+        calib = ManifestSample.model_validate(sample_record(ref)).calibration()
+        want = network_view(ref["images"], ref["jpeg_quality"], calib, cfg)
         for f in diffs:
             s = make_sample(seed, i, view_for_preset(preset, f), style=style)
-            got = _network_view(
-                s["images"], s["jpeg_quality"], ManifestSample.model_validate(_record(s)).calibration(), cfg
+            got = network_view(
+                s["images"], s["jpeg_quality"], ManifestSample.model_validate(sample_record(s)).calibration(), cfg
             )
             diffs[f].append(float(np.abs(got - want).mean()))
     return {
@@ -146,7 +146,7 @@ def compare_images(samples: int, seed: int, preset: str, style: str, factors) ->
     }
 
 
-def _record(s: dict) -> dict:
+def sample_record(s: dict) -> dict:
     images = {cam: f"{cam}.jpg" for cam in s["cameras"]}
     return {"sample_id": s["sample_id"], "images": images, "cameras": s["cameras"], "vectors": s["vectors"]}
 
@@ -202,6 +202,9 @@ def main(argv=None) -> int:
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     return 0
+
+
+__all__ = ["compare_images", "main", "measure", "network_view", "sample_record", "summary"]
 
 
 if __name__ == "__main__":
