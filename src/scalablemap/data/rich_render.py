@@ -30,6 +30,7 @@ from scalablemap.data.rich_effects import (
     draw_lighting,
     draw_sensor,
     effect_streams,
+    sensor_for_width,
 )
 from scalablemap.data.synth_render import (
     ASPHALT,
@@ -45,8 +46,10 @@ from scalablemap.data.synth_render import (
     Z_NEAR,
     _Canvas,
     _sensor_noise,
-    colorize,
+    ground_colours,
+    merge_overlays,
     render_camera,
+    shade_rgb,
 )
 
 # labels the rich style adds to synth_render's (palette rows appended by RichLayer.look)
@@ -73,10 +76,13 @@ class RichLayer:
     # ------------------------------------------------ ground
     def overlay(self, labels: np.ndarray, spec) -> np.ndarray:
         """The label raster with the overlays drawn on their target labels."""
-        if not self.ground:
-            return labels
-        out = labels
+        return merge_overlays(labels, self.overlay_layers(spec)).astype(np.uint8)
+
+    def overlay_layers(self, spec) -> list:
+        """[(ov, lut)] of synth_render.merge_overlays: one label raster of overlays per target, drawn only on
+        the target's labels (lut; None: on any)."""
         fine = spec is FINE
+        layers = []
         for target, classes in TARGETS.items():
             items = [(g, lab) for g, lab, tg, fo in self.ground if tg == target and (fine or not fo)]
             if not items:
@@ -84,12 +90,12 @@ class RichLayer:
             cv = _Canvas(spec)
             for g, lab in items:
                 cv.fill(g, lab)
-            ov = cv.array()
-            hit = ov > 0
+            lut = None
             if classes is not None:
-                hit &= np.isin(labels, classes)
-            out = np.where(hit, ov, out)
-        return out.astype(np.uint8)
+                lut = np.zeros(256, bool)
+                lut[list(classes)] = True
+            layers.append((cv.array(), lut))
+        return layers
 
     def look(self, look: dict) -> dict:
         """The palette under this layer's light, with the colours of the added labels."""
@@ -117,15 +123,30 @@ class RichLayer:
 
     def shade(self, rgb: np.ndarray, spec) -> np.ndarray:
         """The coloured ground raster darkened under the cast shadows."""
+        keep = self.shadow_keep(spec)
+        return rgb if keep is None else shade_rgb(rgb, keep)
+
+    def shadow_keep(self, spec) -> np.ndarray | None:
+        """(H, W) uint16 factors 0..256 of the ground colour under the cast shadows (None: no shadows)."""
         if not self.shadows or self.light.shadow <= 0:
-            return rgb
+            return None
         cv = _Canvas(spec)
         for p in self.shadows:
             cv.fill(p, 255)
-        mask = np.asarray(cv.img.filter(ImageFilter.BoxBlur(3 if spec is FINE else 1)), dtype=np.uint16)
+        bbox = cv.img.getbbox()
+        if bbox is None:  # no shadow inside the raster: keep everything (256)
+            return None
+        # blur only around the shadows: beyond `pad` pixels of them the blurred mask is 0 (the same bytes as
+        # blurring the whole raster, whose edges PIL extends as this crop's zero border)
+        r = 3 if spec is FINE else 1
+        pad = 2 * r + 2
+        x0, y0 = max(bbox[0] - pad, 0), max(bbox[1] - pad, 0)
+        x1, y1 = min(bbox[2] + pad, cv.w), min(bbox[3] + pad, cv.h)
+        mask = np.asarray(cv.img.crop((x0, y0, x1, y1)).filter(ImageFilter.BoxBlur(r)), dtype=np.uint16)
         # keep = 256 * (1 - shadow * mask / 255), in integers (faster than in floats; within 1 of them)
-        keep = 256 - ((mask * np.uint16(round(self.light.shadow * 256))) >> 8)
-        return ((rgb.astype(np.uint16) * keep[..., None]) >> 8).astype(np.uint8)
+        keep = np.full((cv.h, cv.w), 256, np.uint16)
+        keep[y0:y1, x0:x1] -= (mask * np.uint16(round(self.light.shadow * 256))) >> 8
+        return keep
 
 
 def _face_windows(verts, f, spec):
@@ -156,7 +177,7 @@ def _face_windows(verts, f, spec):
     return pts
 
 
-def _draw_windows(draw, pts_ego, K, R, t, color, shade):
+def _draw_windows(draw, pts_ego, K, R, t, color, shade, W, H):
     cam = (pts_ego.reshape(-1, 3) - t) @ R
     cam = cam.reshape(-1, 4, 3)
     ok = (cam[..., 2] >= Z_NEAR).all(axis=1)
@@ -166,6 +187,8 @@ def _draw_windows(draw, pts_ego, K, R, t, color, shade):
     uvw = cam @ K.T
     uv = uvw[..., :2] / uvw[..., 2:3]
     big = np.abs(uv[:, 1, 0] - uv[:, 0, 0]) + np.abs(uv[:, 2, 1] - uv[:, 1, 1]) > 3.0
+    lo, hi = uv.min(axis=1), uv.max(axis=1)  # windows wholly off the image draw nothing
+    big &= (hi[:, 0] >= -2) & (lo[:, 0] <= W + 2) & (hi[:, 1] >= -2) & (lo[:, 1] <= H + 2)
     col = tuple(int(v) for v in np.clip(np.asarray(color) * shade, 0, 255))
     for q in uv[big]:
         draw.polygon([tuple(p) for p in q.tolist()], fill=col)
@@ -189,7 +212,7 @@ def _visible_faces(cam: np.ndarray):
     return seen, n
 
 
-def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W):
+def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W, H):
     cam = (verts - t) @ R
     front = cam[:, 2] >= Z_NEAR
     if not front.any():
@@ -197,6 +220,9 @@ def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W):
     if front.all():
         u = cam[:, 0] * K[0, 0] / cam[:, 2] + K[0, 2]
         if u.max() < 0 or u.min() > W:
+            return
+        v = cam[:, 1] * K[1, 1] / cam[:, 2] + K[1, 2]
+        if v.max() < -2 or v.min() > H + 2:  # wholly above or below the image (a training view's sky rows)
             return
     base = np.array(b.color, np.float32)
     seen, normals = _visible_faces(cam)
@@ -213,7 +239,7 @@ def _part_faces(draw, b, verts, K, R, t, light, gain, windows, W):
             quads = _face_windows(verts, _FACES[k], windows)
             if quads is not None:
                 glow = max(shade, 0.95) if windows.get("lit") else shade
-                _draw_windows(draw, quads, K, R, t, windows["color"], glow)
+                _draw_windows(draw, quads, K, R, t, windows["color"], glow, W, H)
 
 
 def _draw_kerbs(draw, quads, K, R, t, color) -> None:
@@ -262,13 +288,13 @@ def draw_objects(image: Image.Image, K, R, t, objects, light: Lighting, gain: fl
         _draw_kerbs(draw, kerbs, K, R, t, kerb_color)
     cam_pt = Point(float(t[0]), float(t[1]))
     order = sorted(((o.footprint.distance(cam_pt), k) for k, o in enumerate(objects)), reverse=True)
-    W = image.size[0]
+    W, H = image.size
     for d, k in order:
         if d > 250:
             continue
         o = objects[k]
         for b, verts in zip(o.parts, o.verts):
-            _part_faces(draw, b, verts, K, R, t, light, gain, o.windows, W)
+            _part_faces(draw, b, verts, K, R, t, light, gain, o.windows, W, H)
         if o.lights is not None and d < 80:
             _draw_lamps(draw, o.lights, K, R, t, light)
 
@@ -352,10 +378,10 @@ def render_layer(layer: RichLayer, fine, coarse, look, cameras: dict, image_size
     `rng` is the frame's main stream (the clean renderer's sensor-noise offsets)."""
     from functools import partial
 
-    fine, coarse = layer.overlay(fine, FINE), layer.overlay(coarse, COARSE)
     lit = layer.look(look)
-    fine_rgb = layer.shade(colorize(fine, lit), FINE)
-    coarse_rgb = layer.shade(colorize(coarse, lit), COARSE)
+    keep = (layer.shadow_keep(FINE), layer.shadow_keep(COARSE))
+    layers = (layer.overlay_layers(FINE), layer.overlay_layers(COARSE))
+    fine_rgb, coarse_rgb = ground_colours(fine, coarse, lit, image_size, len(cameras), keep, layers)
     light = layer.light
     if light.mode == "clean":  # the clean style's sun (face shading only, no cast shadows)
         light = replace(light, sun=np.asarray(look["sun"]) / np.linalg.norm(look["sun"]))
@@ -366,7 +392,8 @@ def render_layer(layer: RichLayer, fine, coarse, look, cameras: dict, image_size
     for k, cam in enumerate(cameras.values()):
         img = render_camera(cam, image_size, fine_rgb, coarse_rgb, None, lit, rng, draw=draw)
         if layer.sensors is not None:
-            img = apply_sensor(img, layer.sensors[k], _sensor_noise(), layer.sensor_rng)
+            sensor = sensor_for_width(layer.sensors[k], img.shape[1])
+            img = apply_sensor(img, sensor, _sensor_noise(), layer.sensor_rng)
             quality.append(layer.sensors[k].jpeg_quality)
         else:
             quality.append(90)
