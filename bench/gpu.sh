@@ -3,7 +3,8 @@
 #   bash bench/gpu.sh [OUT_DIR]
 # Measures: model-only fp32, bf16 and fp16, batch 1 and batch 8, eager and torch.compile (fp32 and bf16); the
 # exported graph (scalablemap export, ONNX opset 18) on ONNX Runtime's CUDA provider and on TensorRT (ONNX
-# Runtime's TensorRT provider, fp32 and fp16, else trtexec where it is on PATH), each skipped with its reason
+# Runtime's TensorRT provider, fp32 and fp16, else trtexec where it is on PATH; and nano's fp32, fp16 and int8
+# (a QDQ export calibrated on 64 synthetic scenes) side by side), each skipped with its reason
 # when this machine lacks it (no network here: nothing is installed); then through HTTP (real server, six
 # 1600x900 JPEGs per request) at concurrency 1 and 16 with max_batch_size 1 and 8.
 # Prints a short table and writes JSON files into OUT_DIR (default bench-out/).
@@ -39,6 +40,19 @@ if timeout 300 scalablemap export --checkpoint random --preset $P --format onnx 
     || echo "exported-graph run failed or timed out"
 else
   echo "scalablemap export failed or timed out (needs the [onnx] extra): exported paths skipped"
+fi
+# TensorRT int8 beside fp32 and fp16 on the trained nano (an int8 graph needs trained weights and calibration
+# scenes: paper-r50-long has neither). Symmetric int8 activations (zero point 0) are the QDQ form TensorRT's
+# explicit quantization takes; the sampling path stays float (fp16 here), as on the CPU.
+if timeout 300 scalablemap synth --out "$OUT/calib" --samples 64 --seed 777000 --image-size 384x216 --workers 4 \
+    >/dev/null \
+  && timeout 120 scalablemap export --checkpoint embedded --format onnx --out "$OUT/nano.onnx" >/dev/null \
+  && timeout 600 scalablemap export --checkpoint embedded --format onnx --quantize int8 --symmetric-activations \
+    --calibration "$OUT/calib" --out "$OUT/nano-int8.onnx" >/dev/null; then
+  timeout 900 python bench/gpu_exported.py "$OUT/nano.onnx" "$OUT/exported_nano_int8.json" --repeats 30 \
+    --int8 "$OUT/nano-int8.onnx" || echo "nano fp32/fp16/int8 TensorRT run failed or timed out"
+else
+  echo "nano int8 export failed or timed out (needs the [quantize] extra): TensorRT int8 skipped"
 fi
 timeout 300 scalablemap bench serve --preset $P --device cuda --concurrency 1 16 --max-batch-size 8 \
   --max-wait-ms 5 --requests-per-worker 8 --server-arg=--dtype=bfloat16 --workdir "$OUT/serve" \

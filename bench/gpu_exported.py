@@ -1,6 +1,6 @@
 """The exported graph on a GPU (bench/gpu.sh): ONNX Runtime's CUDA and TensorRT providers, or trtexec.
 
-    python bench/gpu_exported.py ONNX_FILE JSON_OUT [--repeats N]
+    python bench/gpu_exported.py ONNX_FILE JSON_OUT [--repeats N] [--int8 QDQ_FILE]
 
 Each path that this machine lacks is skipped with the reason in the JSON and on stderr (no network on the GPU
 machine: nothing is installed here). Timings are medians of `repeats` runs after warm-up, batch as exported,
@@ -54,12 +54,13 @@ def ort_provider(path: str, provider, repeats: int) -> dict:
     return {"p50_ms": float(np.median(times) * 1e3), "setup_s": setup_s, "onnxruntime": ort.__version__}
 
 
-def trtexec(path: str, fp16: bool) -> dict:
-    """trtexec's median GPU compute time, when trtexec is on PATH."""
+def trtexec(path: str, fp16: bool, int8: bool = False) -> dict:
+    """trtexec's median GPU compute time, when trtexec is on PATH (`int8`: a QDQ graph, explicit quantization)."""
     exe = shutil.which("trtexec")
     if exe is None:
         return {"skipped": "trtexec is not on PATH"}
     cmd = [exe, f"--onnx={path}", "--iterations=50", "--warmUp=500"] + (["--fp16"] if fp16 else [])
+    cmd += ["--int8"] if int8 else []
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     m = re.search(r"GPU Compute Time:.*?median = ([0-9.]+) ms", proc.stdout)
     if proc.returncode != 0 or m is None:
@@ -72,6 +73,7 @@ def main() -> int:
     p.add_argument("onnx")
     p.add_argument("out")
     p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--int8", help="a QDQ int8 export (scalablemap export --quantize int8 --symmetric-activations)")
     a = p.parse_args()
     try:
         import onnxruntime  # noqa: F401
@@ -84,8 +86,13 @@ def main() -> int:
             "ort_tensorrt_fp32": ort_provider(a.onnx, (trt, {"trt_fp16_enable": False}), a.repeats),
             "ort_tensorrt_fp16": ort_provider(a.onnx, (trt, {"trt_fp16_enable": True}), a.repeats),
         }
+        if a.int8:  # explicit quantization: TensorRT takes the graph's QDQ scales; the float parts in fp16
+            int8 = {"trt_int8_enable": True, "trt_fp16_enable": True}
+            runs["ort_tensorrt_int8"] = ort_provider(a.int8, (trt, int8), a.repeats)
     if "p50_ms" not in runs.get("ort_tensorrt_fp16", {}):
         runs["trtexec_fp32"], runs["trtexec_fp16"] = trtexec(a.onnx, False), trtexec(a.onnx, True)
+    if a.int8 and "p50_ms" not in runs.get("ort_tensorrt_int8", {}):
+        runs["trtexec_int8"] = trtexec(a.int8, True, int8=True)
     for k, v in runs.items():
         sys.stderr.write(
             f"{k:20s} " + (f"{v['p50_ms']:8.2f} ms" if "p50_ms" in v else f"skipped: {v['skipped']}") + "\n"

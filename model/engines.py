@@ -28,12 +28,20 @@ import numpy as np
 import torch
 
 from scalablemap._extras import require
-from scalablemap.model.export import DEFAULT_OPSET, INPUT_NAMES, as_output_dict, export_onnx
+from scalablemap.model.export import (
+    DEFAULT_OPSET,
+    INPUT_NAMES,
+    as_output_dict,
+    export_onnx,
+    graph_precision,
+    read_metadata,
+)
 from scalablemap.model.precision import as_float32
 
 log = logging.getLogger("scalablemap.model.engines")
 
 BACKENDS = ("torch", "onnxruntime", "openvino", "auto")
+OPENVINO_PRECISIONS = ("f32", "bf16")  # INFERENCE_PRECISION_HINT values the openvino engine accepts
 EXTRA_OF = {"onnxruntime": ("onnx", ("onnxruntime", "onnx")), "openvino": ("openvino", ("openvino", "onnx"))}
 
 
@@ -45,6 +53,7 @@ class TorchEngine:
     def __init__(self, model: torch.nn.Module, device: torch.device, autocast: torch.dtype | None = None):
         self.model, self.device, self.autocast = model, device, autocast
         self.version = torch.__version__
+        self.precision = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}.get(autocast, str(autocast))
 
     def forward(self, imgs: torch.Tensor, ego2img: torch.Tensor) -> dict:
         if self.autocast is None:
@@ -95,6 +104,7 @@ class OnnxRuntimeEngine:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.version = ort.__version__
+        self.precision = graph_precision(self.session.get_modelmeta().custom_metadata_map)
         self.output_names = tuple(o.name for o in self.session.get_outputs())
         self.static_batch = _static_batch(self.session.get_inputs()[0].shape[0])
 
@@ -106,24 +116,27 @@ class OnnxRuntimeEngine:
 
 
 class OpenVinoEngine:
-    """An ONNX file compiled by OpenVINO for the CPU (float32; `threads` inference threads per stream). One stream:
-    the latency hint; `streams` > 1: that many OpenVINO streams and an infer request each, so as many calls run at
-    once."""
+    """An ONNX file compiled by OpenVINO for the CPU (`threads` inference threads per stream). One stream: the
+    latency hint; `streams` > 1: that many OpenVINO streams and an infer request each, so as many calls run at
+    once. `inference_precision` is OpenVINO's INFERENCE_PRECISION_HINT for the float parts: f32 (the default,
+    stated: on a CPU with BF16 support OpenVINO's own default is bf16) or bf16 (asked for; judged by mAP, see
+    docs/export.md). An int8 (QDQ) file runs its quantized convolutions in int8 either way."""
 
     name = "openvino"
 
-    def __init__(self, path: str | Path, threads: int | None = None, streams: int = 1):
+    def __init__(self, path: str | Path, threads: int | None = None, streams: int = 1, inference_precision="f32"):
         require("openvino", extra="openvino", what="--backend openvino")
         import openvino as ov
 
+        if inference_precision not in OPENVINO_PRECISIONS:
+            raise ValueError(f"inference_precision must be one of {OPENVINO_PRECISIONS}, got {inference_precision!r}")
         core = ov.Core()
         model = core.read_model(str(path))
-        # f32 stated: on a CPU with BF16 support OpenVINO's default precision is bf16 (logits off by up to 0.1)
         per_stream = int(threads or torch.get_num_threads())
         config = {
             "PERFORMANCE_HINT": "LATENCY" if streams == 1 else "THROUGHPUT",
             "INFERENCE_NUM_THREADS": per_stream * streams,
-            "INFERENCE_PRECISION_HINT": "f32",
+            "INFERENCE_PRECISION_HINT": inference_precision,
         }
         if streams > 1:
             config["NUM_STREAMS"] = int(streams)
@@ -132,6 +145,14 @@ class OpenVinoEngine:
         for _ in range(streams):
             self.requests.put(self.compiled.create_infer_request())
         self.version = ov.get_version()
+        self.precision = graph_precision(read_metadata(path))
+        self.inference_precision = _compiled_precision(self.compiled)  # what OpenVINO runs, not what was asked
+        if self.inference_precision != inference_precision:
+            log.warning(
+                "openvino: inference precision %s asked, %s runs (bf16 needs AVX512_BF16 or AMX)",
+                inference_precision,
+                self.inference_precision,
+            )
         # an output tensor can carry several names (the ONNX graph's and an inner node's): take the exported one
         self.output_names = tuple(_graph_name(o.get_names(), o.get_any_name()) for o in model.outputs)
         batch_dim = model.inputs[0].get_partial_shape()[0]
@@ -148,6 +169,13 @@ class OpenVinoEngine:
 
     def forward(self, imgs: torch.Tensor, ego2img: torch.Tensor) -> dict:
         return graph_forward(self, imgs, ego2img)
+
+
+def _compiled_precision(compiled) -> str:
+    """The INFERENCE_PRECISION_HINT a compiled OpenVINO model runs at, as f32 / bf16 / f16."""
+    hint = compiled.get_property("INFERENCE_PRECISION_HINT")
+    name = hint.get_type_name() if hasattr(hint, "get_type_name") else str(hint)
+    return {"float32": "f32", "bfloat16": "bf16", "float16": "f16"}.get(name, name)
 
 
 def _graph_name(names: set[str], fallback: str) -> str:
@@ -200,21 +228,41 @@ def default_cache_dir() -> Path:
     return Path(base) / "scalablemap" / "exports"
 
 
-def cached_onnx(model, cfg, checkpoint_sha256, batch: str, cache_dir=None, opset: int = DEFAULT_OPSET) -> Path:
+def export_cache_key(ident: str, cfg, opset: int, batch: str, precision="fp32", calibration_sha256=None) -> str:
+    """The export cache's key: the checkpoint's identity, the config, the opset, the batch mode, the torch version,
+    and the precision with the calibration set's digest (an int8 file of other calibration scenes is another)."""
+    text = f"{ident}\n{cfg.to_json()}\n{opset}\n{batch}\n{torch.__version__}"
+    if precision != "fp32":
+        text += f"\n{precision}\n{calibration_sha256}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def cached_onnx(
+    model, cfg, checkpoint_sha256, batch: str, cache_dir=None, opset: int = DEFAULT_OPSET, calibration=None
+) -> Path:
     """The ONNX export of `model` in the cache (exported now when absent; written to a temporary name and renamed,
-    so two servers starting at once never read a partial file)."""
+    so two servers starting at once never read a partial file). With `calibration` (a
+    `scalablemap.model.quantize.CalibrationSet`), the int8 graph quantized from the cached fp32 one."""
     ident = checkpoint_sha256 or f"untrained-{weights_digest(model)}"
-    key = hashlib.sha256(f"{ident}\n{cfg.to_json()}\n{opset}\n{batch}\n{torch.__version__}".encode()).hexdigest()
+    precision = "fp32" if calibration is None else "int8"
+    digest = None if calibration is None else calibration.digest
+    key = export_cache_key(ident, cfg, opset, batch, precision, digest)
     folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = folder / f"{cfg.name}-{key[:20]}-opset{opset}-batch{batch}.onnx"
+    path = folder / f"{cfg.name}-{key[:20]}-opset{opset}-batch{batch}{'' if precision == 'fp32' else '-int8'}.onnx"
     if path.is_file():
         log.info("ONNX export from the cache", extra={"path": str(path)})
         return path
+    fp32 = None if calibration is None else cached_onnx(model, cfg, checkpoint_sha256, batch, cache_dir, opset)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     t0 = time.perf_counter()
     try:
-        export_onnx(model, cfg, tmp, checkpoint_sha256, batch=batch, opset=opset)
+        if fp32 is None:
+            export_onnx(model, cfg, tmp, checkpoint_sha256, batch=batch, opset=opset)
+        else:
+            from scalablemap.model.quantize import quantize_onnx
+
+            quantize_onnx(fp32, tmp, calibration)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -239,6 +287,7 @@ def measure(engines: dict, imgs: torch.Tensor, ego2img: torch.Tensor, rounds: in
 __all__ = [
     "BACKENDS",
     "GRAPH_ENGINES",
+    "OPENVINO_PRECISIONS",
     "OnnxRuntimeEngine",
     "OpenVinoEngine",
     "TorchEngine",
@@ -246,6 +295,7 @@ __all__ = [
     "cached_onnx",
     "set_threads_here",
     "default_cache_dir",
+    "export_cache_key",
     "graph_forward",
     "installed_backends",
     "measure",

@@ -99,6 +99,7 @@ def export_metadata(cfg: ModelConfig, checkpoint_sha256: str | None, batch: str,
         "scalablemap.frame_note": "inputs: preprocess_sample's images and ego->image matrices (nuScenes ego "
         "frame: x forward, y left, z up, metres); pred_points are (u, v) in [0, 1] of the config's x_range, "
         "y_range; decode with scalablemap.model.postprocess.PostProcess",
+        "scalablemap.precision": "fp32",  # an int8 file (scalablemap.model.quantize) says int8 and its calibration
         "scalablemap.version": __version__,
         "scalablemap.torch": torch.__version__,
     }
@@ -221,6 +222,49 @@ def read_metadata(path: str | Path) -> dict:
     return json.loads(extra[METADATA_FILE]) if extra[METADATA_FILE] else {}
 
 
+def graph_precision(meta: dict) -> str:
+    """The precision an exported file's metadata says ("fp32" or "int8"); a file from before precisions were
+    recorded is fp32."""
+    return meta.get("scalablemap.precision", "fp32")
+
+
+def graph_identity(meta: dict) -> dict:
+    """What identifies an exported graph: the checkpoint's sha256, the precision and the calibration set's digest
+    (None for fp32). The export cache keys on all three; `graph_identity_problem` checks the first."""
+    return {
+        "checkpoint_sha256": meta.get("scalablemap.checkpoint_sha256"),
+        "precision": graph_precision(meta),
+        "calibration_sha256": meta.get("scalablemap.calibration_sha256"),
+    }
+
+
+def graph_identity_problem(path: str | Path, checkpoint_sha256: str | None, meta: dict | None = None) -> str | None:
+    """Why the exported file `path` cannot run for the checkpoint `checkpoint_sha256` (a sentence naming the file,
+    both checkpoints and the file's precision), or None. The one rule for `serve --onnx`, `eval --onnx` and the
+    server's pre-bind check: the file's metadata must name the loaded checkpoint; an untrained init (None)
+    accepts an fp32 file of its preset but never an int8 one (its calibration measured other weights)."""
+    path = Path(path)
+    if not path.is_file():
+        return f"--onnx {path} does not exist" if not path.exists() else f"--onnx {path} is not a file"
+    try:
+        meta = read_metadata(path) if meta is None else meta
+    except Exception as e:  # a truncated or foreign file
+        return f"--onnx {path}: not a readable ONNX file ({type(e).__name__}: {e})"
+    ident = graph_identity(meta)
+    made_from, precision = ident["checkpoint_sha256"], ident["precision"]
+    if made_from is None:
+        return f"--onnx {path} carries no scalablemap metadata: export it with `scalablemap export`"
+    if checkpoint_sha256 is None:
+        if precision != "fp32":
+            return f"--onnx {path} is an {precision} graph of checkpoint {made_from}; the loaded model is untrained"
+        return None
+    if made_from != checkpoint_sha256:
+        return (
+            f"--onnx {path} ({precision}) was exported from checkpoint {made_from}, not the loaded {checkpoint_sha256}"
+        )
+    return None
+
+
 def load_program(path: str | Path) -> torch.nn.Module:
     """An exported .pt2 as a callable module: (imgs, ego2img) -> tuple of raw outputs."""
     return torch.export.load(str(path)).module()
@@ -245,6 +289,9 @@ __all__ = [
     "as_output_dict",
     "example_inputs",
     "export_metadata",
+    "graph_identity",
+    "graph_identity_problem",
+    "graph_precision",
     "export_onnx",
     "export_program",
     "io_shapes",

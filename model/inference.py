@@ -70,6 +70,12 @@ def resolve_batch_mode(batch_mode: str, device: torch.device) -> str:
     return batch_mode
 
 
+def _file_precision(path) -> str:
+    from scalablemap.model.export import graph_precision, read_metadata
+
+    return graph_precision(read_metadata(path))
+
+
 def _filter(elements: list[dict], score_threshold: float, max_elements: int) -> list[dict]:
     """Per-request threshold (strict, as PostProcess) and cap on an already score-sorted list."""
     out = [e for e in elements if e["score"] > score_threshold]
@@ -127,6 +133,7 @@ class Predictor:
         autocast = None if dtype == "float32" else DTYPES[dtype]
         self.engine = TorchEngine(self.model, self.device, autocast)  # `use_backend` swaps it for an exported graph
         self.backend_forward_ms: dict[str, float] | None = None  # what `auto` measured
+        self.openvino_precision = "f32"  # the openvino engine's INFERENCE_PRECISION_HINT (f32, or bf16 asked for)
         self.streams = 1  # forwards allowed at once (`set_streams`; the service's inference streams)
         self.shared_threads: int | None = None  # elastic streams: the threads the running forwards share
         self._lock = threading.BoundedSemaphore(1)
@@ -288,9 +295,12 @@ class Predictor:
             )
         names = engines.installed_backends() if backend == "auto" else (backend,)
         graph = self._graph_file(onnx, cache_dir) if any(n != "torch" for n in names) else None
-        built = {
-            n: self.engine if n == "torch" else engines.GRAPH_ENGINES[n](graph, threads, self.streams) for n in names
-        }
+        if backend == "auto" and graph is not None and _file_precision(graph) != "fp32":
+            raise ValueError(
+                f"--backend auto never serves an {_file_precision(graph)} graph by itself: --onnx {graph} is one; "
+                "give --backend onnxruntime or openvino to serve it"
+            )
+        built = {n: self.engine if n == "torch" else self._graph_engine(n, graph, threads) for n in names}
         if backend == "auto":
             imgs, ego2img = self.warmup_sample()
             self.backend_forward_ms = engines.measure(built, imgs.unsqueeze(0), ego2img.unsqueeze(0))
@@ -298,9 +308,16 @@ class Predictor:
             log.info("backend auto: %s is the fastest (forward ms %s)", backend, self.backend_forward_ms)
         self.engine = built[backend]
 
+    def _graph_engine(self, name: str, graph: Path, threads):
+        from scalablemap.model.engines import GRAPH_ENGINES
+
+        if name == "openvino":
+            return GRAPH_ENGINES[name](graph, threads, self.streams, self.openvino_precision)
+        return GRAPH_ENGINES[name](graph, threads, self.streams)
+
     def _graph_file(self, onnx, cache_dir) -> Path:
         from scalablemap.model.engines import cached_onnx
-        from scalablemap.model.export import read_metadata
+        from scalablemap.model.export import graph_identity_problem
 
         if onnx is None:
             batch = "1" if self.batch_mode == "sequential" else "dynamic"
@@ -308,12 +325,9 @@ class Predictor:
         path = Path(onnx)
         if not path.is_file():
             raise FileNotFoundError(f"--onnx {path} does not exist")
-        meta = read_metadata(path)
-        made_from = meta.get("scalablemap.checkpoint_sha256")
-        if self.checkpoint_sha256 is not None and made_from != self.checkpoint_sha256:
-            raise ValueError(
-                f"--onnx {path} was exported from checkpoint {made_from}, not the loaded {self.checkpoint_sha256}"
-            )
+        problem = graph_identity_problem(path, self.checkpoint_sha256)
+        if problem:
+            raise ValueError(problem)
         return path
 
     def predict(self, batch: Sequence, score_threshold=None, max_elements=None) -> list[list[dict]]:
@@ -375,6 +389,8 @@ class Predictor:
             "dtype": self.dtype,
             "backend": self.engine.name,
             "backend_version": self.engine.version,
+            "precision": getattr(self.engine, "precision", "fp32"),  # fp32 | int8 (an int8 graph) | bf16 | fp16
+            **({"inference_precision": self.engine.inference_precision} if self.engine.name == "openvino" else {}),
             "inference_streams": self.streams,
             **({"inference_threads": f"elastic, {self.shared_threads} shared"} if self.shared_threads else {}),
             **({"backend_forward_ms": dict(self.backend_forward_ms)} if self.backend_forward_ms else {}),

@@ -29,6 +29,11 @@ _FLAGS = {
     ),
     "onnx": ("--onnx", str, "an ONNX export of the checkpoint for --backend onnxruntime/openvino (default: export)"),
     "export_cache_dir": ("--export-cache-dir", str, "cache of start-up exports (default $XDG_CACHE_HOME/scalablemap)"),
+    "openvino_precision": (
+        "--openvino-precision",
+        str,
+        "f32 | bf16: --backend openvino's float precision (default f32; bf16 needs AVX512_BF16 or AMX)",
+    ),
     "dtype": ("--dtype", str, "float32 | bfloat16 | float16: autocast compute dtype on CUDA (default float32)"),
     "drain_timeout_s": ("--drain-timeout", float, "seconds to finish admitted requests after SIGTERM (default 30)"),
     "inference_streams": (

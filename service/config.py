@@ -77,6 +77,9 @@ class Settings(BaseSettings):
     backend: Literal["torch", "onnxruntime", "openvino", "auto"] = "torch"
     onnx: Path | None = None  # an ONNX export of the checkpoint to run; None = export it at start-up (cached)
     export_cache_dir: Path | None = None  # where start-up exports are cached; None = $XDG_CACHE_HOME/scalablemap
+    # --backend openvino's INFERENCE_PRECISION_HINT for the float parts: f32 (stated; OpenVINO's own default is
+    # bf16 on AVX512_BF16 / AMX CPUs) or bf16 when asked for (docs/export.md: judged by mAP)
+    openvino_precision: Literal["f32", "bf16"] = "f32"
 
     # --- HTTP ---
     host: str = "127.0.0.1"

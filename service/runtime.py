@@ -63,6 +63,7 @@ def default_predictor_factory(settings: Settings) -> Predictor:
     )
     if settings.inference_streams is not None:
         predictor.set_streams(settings.inference_streams)
+    predictor.openvino_precision = settings.openvino_precision
     predictor.use_backend(settings.backend, settings.onnx, settings.export_cache_dir, threads)
     if settings.inference_streams is None and elastic_streams_fit(predictor, plan):
         predictor.set_streams(2, shared_threads=threads)

@@ -56,6 +56,21 @@ def test_extras_table_matches_pyproject():
     assert "shapely" in reqs["base"]  # evaluation of prediction files and synth are base features
 
 
+def test_quantizer_has_an_extra_of_its_own():
+    """`export --quantize int8` needs [quantize] (nncf, onnx, onnxruntime's quantization tools); [serve] never
+    carries a quantizer, and serving an int8 file needs only [onnx] or [openvino]."""
+    from scalablemap._extras import EXTRAS, extra_for
+
+    reqs = _extra_requirements()
+    assert {"nncf", "onnx", "onnxruntime"} <= reqs["quantize"] and set(EXTRAS["quantize"]) == {
+        "nncf",
+        "onnx",
+        "onnxruntime",
+    }
+    assert "nncf" not in reqs["serve"] and "nncf" not in reqs["onnx"] and "nncf" not in reqs["openvino"]
+    assert extra_for("nncf") == "quantize" and extra_for("onnx") == "onnx"
+
+
 def test_serving_path_runs_without_training_dependencies():
     """The embedded checkpoint loads, predicts and the app answers /readyz with scipy, matplotlib and tqdm hidden
     (and onnx, onnxruntime, openvino: the default backend is torch),

@@ -16,6 +16,8 @@ the extras in agreement):
     onnx      pip install 'scalablemap-serve[onnx]'     `export --format onnx` and `serve --backend onnxruntime`
                                                          (onnx, onnxruntime)
     openvino  pip install 'scalablemap-serve[openvino]' `serve --backend openvino` (openvino; onnx for the export)
+    quantize  pip install 'scalablemap-serve[quantize]' `export --quantize int8`: the int8 calibration (nncf, onnx,
+                                                         onnxruntime's quantization tools); never in [serve]
     otel      pip install 'scalablemap-serve[otel]'     OpenTelemetry traces (service spans over OTLP/HTTP, the
                                                          client's traceparent): opentelemetry-api, -sdk, -exporter
     dev       pip install -e '.[dev]'                   everything above that the tests need, plus test tools
@@ -56,6 +58,7 @@ EXTRAS: dict[str, dict[str, str]] = {
     "otel": {"opentelemetry": "opentelemetry-api"},
     "onnx": {"onnx": "onnx", "onnxruntime": "onnxruntime"},
     "openvino": {"openvino": "openvino", "onnx": "onnx"},
+    "quantize": {"nncf": "nncf", "onnx": "onnx", "onnxruntime": "onnxruntime"},
 }
 
 

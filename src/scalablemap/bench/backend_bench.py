@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -33,8 +34,17 @@ import torch
 
 from scalablemap.bench.stats import machine_info, summarize_ms
 
-BACKENDS = ("torch", "torch-compile", "onnxruntime", "openvino")
-ENGINE_BACKENDS = ("onnxruntime", "openvino")  # the ONNX export on scalablemap.model.engines.GRAPH_ENGINES
+BACKENDS = ("torch", "torch-compile", "onnxruntime", "openvino", "onnxruntime-int8", "openvino-int8", "openvino-bf16")
+# the graph backends: name -> (engine of scalablemap.model.engines.GRAPH_ENGINES, the file's precision, OpenVINO's
+# inference precision). The int8 ones run the `--int8-onnx` file (`scalablemap export --quantize int8`).
+ENGINE_VARIANTS = {
+    "onnxruntime": ("onnxruntime", "fp32", "f32"),
+    "openvino": ("openvino", "fp32", "f32"),
+    "onnxruntime-int8": ("onnxruntime", "int8", "f32"),
+    "openvino-int8": ("openvino", "int8", "f32"),
+    "openvino-bf16": ("openvino", "fp32", "bf16"),
+}
+ENGINE_BACKENDS = tuple(ENGINE_VARIANTS)
 FLOP_PER_CYCLE = 32
 
 
@@ -82,10 +92,13 @@ def _torch_forward(model, post, images, ego2img, compiled: bool):
     return forward
 
 
-def _engine_forward(name: str, onnx_path: Path, post, images, ego2img, threads: int, streams: int = 1):
+def _engine_forward(name: str, onnx_path, post, images, ego2img, threads: int, streams: int = 1):
     from scalablemap.model.engines import GRAPH_ENGINES
 
-    engine = GRAPH_ENGINES[name](onnx_path, threads, streams)
+    engine_name, precision, ov_precision = ENGINE_VARIANTS[name]
+    path = onnx_path[precision] if isinstance(onnx_path, dict) else onnx_path
+    extra = (ov_precision,) if engine_name == "openvino" else ()
+    engine = GRAPH_ENGINES[engine_name](path, threads, streams, *extra)
 
     def forward():
         return post(engine.forward(images, ego2img))
@@ -99,8 +112,9 @@ def engine_precision(engine) -> str:
     compiled = getattr(engine, "compiled", None)
     if compiled is not None and hasattr(compiled, "get_property"):
         hint = compiled.get_property("INFERENCE_PRECISION_HINT")  # an openvino Type: 'f32', 'bf16'
-        return f"inference precision {hint.get_type_name() if hasattr(hint, 'get_type_name') else hint}"
-    return "float32"
+        hint = hint.get_type_name() if hasattr(hint, "get_type_name") else hint
+        return f"{getattr(engine, 'precision', 'fp32')} graph, inference precision {hint}"
+    return f"{getattr(engine, 'precision', 'fp32')} graph"
 
 
 def build_timer(name: str, preset: str, checkpoint: str | None, onnx_path: Path | None, threads: int, warmup=2):
@@ -219,7 +233,7 @@ def peak_memory_child(spec: str) -> None:
     args = json.loads(spec)
     torch.set_num_threads(args["threads"])
     before = _status_kb("VmRSS")
-    onnx = Path(args["onnx"]) if args["onnx"] else None
+    onnx = {k: Path(v) for k, v in args["onnx"].items()} if args["onnx"] else None
     timer = build_timer(args["name"], args["preset"], args["checkpoint"], onnx, args["threads"], warmup=1)
     timer.measure(args["repeats"])
     print(json.dumps({"before_kb": before, "peak_kb": _status_kb("VmHWM")}))
@@ -228,7 +242,8 @@ def peak_memory_child(spec: str) -> None:
 def peak_memory(name: str, preset: str, checkpoint, onnx_path, threads: int, repeats: int = 3) -> dict:
     """The backend's peak resident memory, measured in a child process of its own (MiB)."""
     spec = json.dumps(
-        {"name": name, "preset": preset, "checkpoint": checkpoint, "onnx": str(onnx_path or ""), "threads": threads}
+        {"name": name, "preset": preset, "checkpoint": checkpoint, "threads": threads}
+        | {"onnx": {k: str(v) for k, v in (onnx_path or {}).items() if v is not None}}
         | {"repeats": repeats}
     )
     code = "import sys; from scalablemap.bench.backend_bench import peak_memory_child; peak_memory_child(sys.argv[1])"
@@ -334,19 +349,18 @@ def bench_backends(
     http_rounds: int = 0,
     streams: int = 1,
     stream_seconds: float = 5.0,
+    int8_onnx: str | None = None,
     log=print,
 ) -> dict:
-    """Run the comparison; returns the JSON-able result (module docstring). http_rounds 0: no HTTP figure.
-    streams > 1: also each backend's samples/s with that many forwards side by side (`stream_throughput`), and
-    the ratios to torch eager's one stream and to torch eager's own streams."""
-    import tempfile
-
+    """The comparison's JSON-able result (module docstring); http_rounds 0: no HTTP figure; streams > 1: also each
+    backend's samples/s with that many forwards side by side (`stream_throughput`), and the ratios to torch
+    eager's one stream and own streams; -int8 backends run `int8_onnx`."""
     threads = threads or torch.get_num_threads()
     torch.set_num_threads(threads)
     names = parse_backends(",".join(backends))
     tmp = Path(workdir or tempfile.mkdtemp(prefix="smbackends-"))
     tmp.mkdir(parents=True, exist_ok=True)
-    onnx = export_for_engines(preset, checkpoint, tmp) if any(n in ENGINE_BACKENDS for n in names) else None
+    onnx = _graphs(names, preset, checkpoint, tmp, int8_onnx)
     timers = {}
     for n in names:
         t0 = time.perf_counter()
@@ -381,6 +395,30 @@ def bench_backends(
     if http_rounds:
         out["http"] = http_overhead(timers[fastest], preset, checkpoint, http_rounds, repeats, tmp / "serve", log)
     return out
+
+
+def _graphs(names, preset: str, checkpoint, workdir: Path, int8_onnx) -> dict:
+    """{"fp32": the export every fp32 engine reads, "int8": the --int8-onnx file} (None where no backend needs it)."""
+    fp32 = export_for_engines(preset, checkpoint, workdir) if any(n in ENGINE_BACKENDS for n in names) else None
+    return {"fp32": fp32, "int8": int8_graph(int8_onnx, names, checkpoint)}
+
+
+def int8_graph(int8_onnx, names, checkpoint) -> Path | None:
+    """The --int8-onnx file when an -int8 backend is asked for: an int8 export of the benched --checkpoint."""
+    if not any(ENGINE_VARIANTS.get(n, ("", ""))[1] == "int8" for n in names):
+        return None
+    from scalablemap.model import checkpoint as ckpt
+    from scalablemap.model.export import graph_identity_problem, graph_precision, read_metadata
+
+    if int8_onnx is None:
+        raise ValueError("the -int8 backends need --int8-onnx FILE (scalablemap export --quantize int8)")
+    if graph_precision(read_metadata(int8_onnx)) != "int8":
+        raise ValueError(f"--int8-onnx {int8_onnx} is not an int8 graph (its metadata says another precision)")
+    sha = ckpt.file_sha256(ckpt.checkpoint_argument(checkpoint)) if checkpoint else None  # none: untrained init
+    problem = graph_identity_problem(int8_onnx, sha)
+    if problem:
+        raise ValueError(f"{problem} (give --checkpoint, the checkpoint the int8 file was calibrated for)")
+    return Path(int8_onnx)
 
 
 def format_backends(out: dict) -> str:
@@ -419,12 +457,14 @@ def format_backends(out: dict) -> str:
 
 __all__ = [
     "BACKENDS",
+    "ENGINE_VARIANTS",
     "BackendTimer",
     "bench_backends",
     "build_timer",
     "cpu_peak",
     "format_backends",
     "forward_flops",
+    "int8_graph",
     "interleaved",
     "parse_backends",
     "peak_memory",

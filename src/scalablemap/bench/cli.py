@@ -19,7 +19,8 @@ def _add_model_parser(sub) -> None:
     m.add_argument("--checkpoint", help="load weights (and preset) from a checkpoint")
     m.add_argument(
         "--backend",
-        help="compare backends in one interleaved run, e.g. torch,onnxruntime,openvino,torch-compile "
+        help="compare backends in one interleaved run, e.g. torch,onnxruntime,openvino,torch-compile, "
+        "onnxruntime-int8,openvino-int8 (with --int8-onnx), openvino-bf16 "
         "(scalablemap.bench.backend_bench; torch eager is always included as the reference)",
     )
     m.add_argument("--rounds", type=int, default=6, help="interleaved rounds of --repeats forwards (with --backend)")
@@ -38,6 +39,11 @@ def _add_model_parser(sub) -> None:
         help="with --backend: also the samples/s of this many forwards side by side, threads divided (default 1)",
     )
     m.add_argument("--workdir", help="where the ONNX file and the server logs go (with --backend)")
+    m.add_argument(
+        "--int8-onnx",
+        help="with --backend onnxruntime-int8 / openvino-int8: the int8 export of --checkpoint "
+        "(scalablemap export --quantize int8)",
+    )
     m.add_argument("--json", help="write the results here")
 
 
@@ -175,6 +181,7 @@ def _run_backends(args, log) -> dict:
         memory=not args.no_memory,
         http_rounds=args.http_rounds,
         streams=args.streams,
+        int8_onnx=args.int8_onnx,
         log=log,
     )
     print(format_backends(out))

@@ -16,6 +16,7 @@ from pathlib import Path
 
 MODEL_RUNS = ("model_fp32", "model_bf16", "model_fp16", "model_fp32_compile", "model_bf16_compile")
 EXPORTED_RUN = "exported"  # bench/gpu_exported.py: ONNX Runtime CUDA / TensorRT / trtexec, batch 1
+NANO_INT8_RUN = "exported_nano_int8"  # the same, nano's fp32, fp16 and QDQ int8 graphs (TensorRT int8)
 SERVE_RUN = "serve_bf16"
 
 
@@ -30,11 +31,13 @@ def gpu_table(out_dir: str | Path) -> str:
                 lines.append(
                     f"{name:34s} {r['batch_size']:>3d} {r['latency_ms']['p50']:9.2f} {r['samples_per_s']:10.1f}"
                 )
-    f = out / f"{EXPORTED_RUN}.json"
-    if f.exists():
+    for run, label in ((EXPORTED_RUN, "exported"), (NANO_INT8_RUN, "nano")):
+        f = out / f"{run}.json"
+        if not f.exists():
+            continue
         for name, r in json.loads(f.read_text())["runs"].items():
             tail = f"{r['p50_ms']:9.2f} {1e3 / r['p50_ms']:10.1f}" if "p50_ms" in r else f"skipped: {r['skipped']}"
-            lines.append(f"{'exported ' + name:34s} {1:>3d} {tail}")
+            lines.append(f"{label + ' ' + name:34s} {1:>3d} {tail}")
     f = out / f"{SERVE_RUN}.json"
     if f.exists():
         s = json.loads(f.read_text())

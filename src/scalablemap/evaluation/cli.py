@@ -3,6 +3,7 @@
     scalablemap eval --data DIR --predictions preds.jsonl [--json metrics.json]
     scalablemap eval --data DIR --predictions labels/          (a `scalablemap label` folder, ego or WGS 84)
     scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl]
+    scalablemap eval --data DIR --onnx nano-int8.onnx --backend onnxruntime|openvino   (an exported graph)
     scalablemap eval --data DIR --checkpoint model.safetensors --record [--out copy.safetensors]
     scalablemap eval --data CLEAN RICH --checkpoint model.safetensors [--json metrics.json]   (one table per set)
 
@@ -12,7 +13,7 @@ have predictions and says how many were left out.
 
 GT comes from DIR/manifest.jsonl (every sample needs `vectors`). The evaluation range is, first found:
 `--range`, DIR/dataset.json (x_range, y_range), the checkpoint's config, the long range (x +-60 m, y +-15 m).
-Torch is imported only for `--checkpoint`. `--record` adds the result to the checkpoint's model card
+Torch is imported only for `--checkpoint` and `--onnx`. `--record` adds the result to the checkpoint's model card
 (`scalablemap.evaluation.record`: header only, tensor bytes unchanged; the packaged checkpoint only into an
 `--out` copy).
 """
@@ -91,14 +92,43 @@ def resolve_range(args, root: Path, cfg=None):
 def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size: int, score_threshold=None):
     """Run a checkpoint over the dataset: (cfg, {sample_id: elements}). Post-processing as the official eval:
     the config's score threshold (unless given) with the 0.9 decay when nothing passes."""
-    import torch
-
-    from scalablemap.data.dataset import MapDataset, collate_fn
     from scalablemap.model.checkpoint import load_checkpoint
-    from scalablemap.model.postprocess import PostProcess
 
     model, cfg, _meta = load_checkpoint(checkpoint, map_location=device)
     model = model.to(device).eval()
+    return cfg, predict_with_forward(
+        root, cfg, lambda x, e: model(x.to(device), e.to(device)), batch_size, score_threshold
+    )
+
+
+def predict_with_graph(root: Path, onnx: str, backend: str, batch_size: int, score_threshold=None, ov_precision="f32"):
+    """Run an exported graph (fp32 or int8, `scalablemap export`) over the dataset on `backend` (onnxruntime or
+    openvino): (cfg, {sample_id: elements}), decoded by the same post-processing as `predict_with_checkpoint`; the
+    config is the one the file's metadata carries."""
+    from scalablemap.model.config import ModelConfig
+    from scalablemap.model.engines import GRAPH_ENGINES, backend_problem
+    from scalablemap.model.export import graph_identity_problem, read_metadata
+
+    problem = backend_problem(backend)
+    if problem:
+        raise EvalError(problem)
+    meta = read_metadata(onnx)
+    problem = graph_identity_problem(onnx, meta.get("scalablemap.checkpoint_sha256"), meta)
+    if problem or "scalablemap.config" not in meta:
+        raise EvalError(problem or f"--onnx {onnx}: its metadata holds no config; export it with `scalablemap export`")
+    cfg = ModelConfig.from_dict(json.loads(meta["scalablemap.config"]))
+    extra = (ov_precision,) if backend == "openvino" else ()
+    engine = GRAPH_ENGINES[backend](onnx, None, 1, *extra)
+    return cfg, predict_with_forward(root, cfg, engine.forward, batch_size, score_threshold)
+
+
+def predict_with_forward(root: Path, cfg, forward, batch_size: int, score_threshold=None) -> dict[str, list[dict]]:
+    """{sample_id: elements} of `forward(imgs, ego2img) -> the network's output dict` over the dataset."""
+    import torch
+
+    from scalablemap.data.dataset import MapDataset, collate_fn
+    from scalablemap.model.postprocess import PostProcess
+
     post = PostProcess(cfg)
     thr = cfg.score_threshold if score_threshold is None else float(score_threshold)
     ds = MapDataset(root, cfg, augment=False)
@@ -106,7 +136,7 @@ def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size
     with torch.no_grad():
         for start in range(0, len(ds), batch_size):
             batch = collate_fn([ds[i] for i in range(start, min(start + batch_size, len(ds)))])
-            out = model(batch["images"].to(device), batch["ego2img"].to(device))
+            out = forward(batch["images"], batch["ego2img"])
             dets = post(out, score_threshold=thr, decay=True)
             for sid, els in zip(batch["sample_id"], dets):
                 preds[sid] = [
@@ -119,7 +149,7 @@ def predict_with_checkpoint(root: Path, checkpoint: str, device: str, batch_size
                     }
                     for e in els
                 ]
-    return cfg, preds
+    return preds
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -205,6 +235,11 @@ def add_arguments(parser) -> None:
         "dataset (needs torch)",
     )
     src.add_argument(
+        "--onnx",
+        help="run this exported graph (fp32 or int8, `scalablemap export`; its metadata gives the config) on "
+        "--backend over the dataset",
+    )
+    src.add_argument(
         "--predictions",
         help="predictions: a label folder written by `scalablemap label` (either engine, ego or WGS 84), a JSONL "
         "file (elements lines or the service's FeatureCollections) or GeoJSON documents concatenated in one file",
@@ -222,6 +257,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--batch-size", type=int, default=1, help="--checkpoint: batch size (default 1)")
     parser.add_argument("--device", default="cpu", help="--checkpoint: torch device (default cpu)")
+    _add_graph_arguments(parser)
     parser.add_argument("--score-threshold", type=float, help="--checkpoint: override the config's score threshold")
     parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
     parser.add_argument(
@@ -234,6 +270,18 @@ def add_arguments(parser) -> None:
         "--out",
         help="--record: write the checkpoint with the updated card here instead of rewriting --checkpoint (needed "
         "for the packaged checkpoint, `embedded`)",
+    )
+
+
+def _add_graph_arguments(parser) -> None:
+    parser.add_argument(
+        "--backend", choices=("onnxruntime", "openvino"), default="onnxruntime", help="--onnx: the engine"
+    )
+    parser.add_argument(
+        "--openvino-precision",
+        choices=("f32", "bf16"),
+        default="f32",
+        help="--onnx --backend openvino: the float parts' inference precision (bf16 needs AVX512_BF16 or AMX)",
     )
 
 
@@ -264,6 +312,13 @@ def _check_args(args) -> Path:
             raise EvalError(f"--batch-size must be at least 1, got {args.batch_size}")
         if args.device != "cpu":
             _check_device(args.device)
+    elif getattr(args, "onnx", None):
+        if not Path(args.onnx).is_file():
+            raise EvalError(f"--onnx {args.onnx}: no such file (an ONNX graph of `scalablemap export`)")
+        if args.batch_size < 1:
+            raise EvalError(f"--batch-size must be at least 1, got {args.batch_size}")
+        if getattr(args, "record", False):
+            raise EvalError("--record writes a checkpoint's model card: it needs --checkpoint, not --onnx")
     else:
         if not Path(args.predictions).exists():
             raise EvalError(f"--predictions {args.predictions}: no such file or label folder")
@@ -336,10 +391,14 @@ def run(args) -> dict:
     cfg, left_out = None, 0
     if args.checkpoint:
         cfg, preds = predict_with_checkpoint(root, args.checkpoint, args.device, args.batch_size, args.score_threshold)
-        if args.save_predictions:
-            write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
+    elif getattr(args, "onnx", None):
+        cfg, preds = predict_with_graph(
+            root, args.onnx, args.backend, args.batch_size, args.score_threshold, args.openvino_precision
+        )
     else:
         preds, gts, left_out = _given_predictions(args, gts, root)
+    if cfg is not None and args.save_predictions:
+        write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
     x_range, y_range, source = resolve_range(args, root, cfg)
     result = evaluate(gts, preds, x_range=x_range, y_range=y_range)
     result["range_source"] = source

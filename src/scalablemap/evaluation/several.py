@@ -50,7 +50,7 @@ def _per_folder(args, folders: list[str]) -> list:
     from scalablemap.evaluation.cli import EvalError, _check_args
 
     if getattr(args, "predictions", None):
-        raise EvalError("several --data folders need --checkpoint (a --predictions file covers one dataset)")
+        raise EvalError("several --data folders need --checkpoint or --onnx (a --predictions file covers one dataset)")
     if getattr(args, "save_predictions", None):
         raise EvalError("--save-predictions writes one dataset's predictions: give one --data")
     copies = []
