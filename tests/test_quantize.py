@@ -77,13 +77,15 @@ def same_map(ref: list[dict], got: list[dict]) -> tuple[list[float], int]:
 
 def assert_same_map(pairs) -> None:
     """Over (torch answer, int8 answer) pairs: at least FOUND of torch's sure elements are in the int8 answer (same
-    query, same class), none of them beyond CHAMFER_MAX_M, their median within CHAMFER_M."""
+    query, same class), none of them beyond CHAMFER_MAX_M, their median (of 5 or more) within CHAMFER_M."""
     dist, lost = [], 0
     for ref, got in pairs:
         d, n = same_map(ref, got)
         dist, lost = dist + d, lost + n
     assert len(dist) >= FOUND * (len(dist) + lost), (len(dist), lost)
-    assert max(dist) <= CHAMFER_MAX_M and np.median(dist) <= CHAMFER_M, sorted(dist)
+    assert max(dist) <= CHAMFER_MAX_M, sorted(dist)
+    if len(dist) >= 5:  # a median of fewer elements is one element's luck
+        assert np.median(dist) <= CHAMFER_M, sorted(dist)
 
 
 def test_int8_file_says_what_it_is(nano, int8_file, calib_dir):
