@@ -84,6 +84,12 @@ def resolve_batch_mode(batch_mode: str, device: torch.device) -> str:
     return batch_mode
 
 
+def _file_precision(path) -> str:
+    from scalablemap.model.export import graph_precision, read_metadata
+
+    return graph_precision(read_metadata(path))
+
+
 def _filter(elements: list[dict], score_threshold: float, max_elements: int) -> list[dict]:
     """Per-request threshold (strict, as PostProcess) and cap on an already score-sorted list."""
     out = [e for e in elements if e["score"] > score_threshold]
@@ -142,6 +148,7 @@ class Predictor:
         self.engine = TorchEngine(self.model, self.device, autocast)  # `use_backend` swaps it for an exported graph
         self.backend_forward_ms: dict[str, float] | None = None  # what `auto` measured
         self.graph_file: Path | None = None  # the ONNX file an exported-graph backend runs (`use_backend`)
+        self.openvino_precision = "f32"  # the openvino engine's INFERENCE_PRECISION_HINT (f32, or bf16 asked for)
         self.streams = 1  # forwards allowed at once (`set_streams`; the service's inference streams)
         self._graph: tuple[Path, int | None] | None = None  # a graph engine's (file, threads): rebuilt by set_streams
         self.shared_threads: int | None = None  # elastic streams: the threads the running forwards share
@@ -306,10 +313,13 @@ class Predictor:
             )
         names = engines.installed_backends() if backend == "auto" else (backend,)
         graph = self._graph_file(onnx, cache_dir) if any(n != "torch" for n in names) else None
+        if backend == "auto" and graph is not None and _file_precision(graph) != "fp32":
+            raise ValueError(
+                f"--backend auto never serves an {_file_precision(graph)} graph by itself: --onnx {graph} is one; "
+                "give --backend onnxruntime or openvino to serve it"
+            )
         self.graph_file = graph
-        built = {
-            n: self.engine if n == "torch" else engines.GRAPH_ENGINES[n](graph, threads, self.streams) for n in names
-        }
+        built = {n: self.engine if n == "torch" else self._graph_engine(n, graph, threads) for n in names}
         if backend == "auto":
             imgs, ego2img = self.warmup_sample()
             self.backend_forward_ms = engines.measure(built, imgs.unsqueeze(0), ego2img.unsqueeze(0))
@@ -318,9 +328,16 @@ class Predictor:
         self.engine = built[backend]
         self._graph = None if backend == "torch" else (graph, threads)
 
+    def _graph_engine(self, name: str, graph: Path, threads):
+        from scalablemap.model.engines import GRAPH_ENGINES
+
+        if name == "openvino":
+            return GRAPH_ENGINES[name](graph, threads, self.streams, self.openvino_precision)
+        return GRAPH_ENGINES[name](graph, threads, self.streams)
+
     def _graph_file(self, onnx, cache_dir) -> Path:
         from scalablemap.model.engines import cached_onnx
-        from scalablemap.model.export import export_mismatch, read_metadata
+        from scalablemap.model.export import graph_identity_problem
 
         if onnx is None:
             batch = "1" if self.batch_mode == "sequential" else "dynamic"
@@ -328,9 +345,9 @@ class Predictor:
         path = Path(onnx)
         if not path.is_file():
             raise FileNotFoundError(f"--onnx {path} does not exist")
-        mismatch = export_mismatch(read_metadata(path), self.checkpoint_sha256)
-        if mismatch:
-            raise ValueError(f"--onnx {path} {mismatch}")
+        problem = graph_identity_problem(path, self.checkpoint_sha256)
+        if problem:
+            raise ValueError(problem)
         return path
 
     def predict(self, batch: Sequence, score_threshold=None, max_elements=None) -> list[list[dict]]:
@@ -393,6 +410,8 @@ class Predictor:
             "backend": self.engine.name,
             "backend_version": self.engine.version,
             **({"onnx_file": str(self.graph_file)} if self.graph_file and self.engine.name != "torch" else {}),
+            "precision": getattr(self.engine, "precision", "fp32"),  # fp32 | int8 (an int8 graph) | bf16 | fp16
+            **({"inference_precision": self.engine.inference_precision} if self.engine.name == "openvino" else {}),
             "inference_streams": self.streams,
             **({"inference_threads": f"elastic, {self.shared_threads} shared"} if self.shared_threads else {}),
             **({"backend_forward_ms": dict(self.backend_forward_ms)} if self.backend_forward_ms else {}),

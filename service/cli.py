@@ -31,6 +31,11 @@ _FLAGS = {
     ),
     "onnx": ("--onnx", str, "an ONNX export of the checkpoint for --backend onnxruntime/openvino (default: export)"),
     "export_cache_dir": ("--export-cache-dir", str, "cache of start-up exports (default $XDG_CACHE_HOME/scalablemap)"),
+    "openvino_precision": (
+        "--openvino-precision",
+        str,
+        "f32 | bf16: --backend openvino's float precision (default f32; bf16 needs AVX512_BF16 or AMX)",
+    ),
     "dtype": ("--dtype", str, "float32 | bfloat16 | float16: autocast compute dtype on CUDA (default float32)"),
     "drain_timeout_s": ("--drain-timeout", float, "seconds to finish admitted requests after SIGTERM (default 30)"),
     "inference_streams": (
@@ -119,7 +124,7 @@ def startup_problem(settings) -> str | None:
 
 def _file_problem(settings) -> str | None:
     """The checkpoint's safetensors header, and --onnx: its ONNX metadata and that it names the checkpoint
-    (`scalablemap.model.export.export_mismatch`). Reads headers and metadata only, never the weights' tensors."""
+    (`scalablemap.model.export.graph_identity_problem`, the one identity rule). Reads headers and metadata only, never the weights' tensors."""
     from scalablemap.model.checkpoint import CheckpointError, file_sha256, read_header
     from scalablemap.model.inference import checkpoint_file
 
@@ -132,7 +137,7 @@ def _file_problem(settings) -> str | None:
     if settings.onnx is None or settings.backend == "torch" or not settings.onnx.is_file():
         return None  # (_backend_problem words those)
     from scalablemap._extras import MissingDependency
-    from scalablemap.model.export import export_mismatch, read_metadata
+    from scalablemap.model.export import graph_identity_problem, read_metadata
 
     try:
         meta = read_metadata(settings.onnx)
@@ -141,9 +146,9 @@ def _file_problem(settings) -> str | None:
     except Exception as e:  # whatever the protobuf parser raises: the file is not ONNX
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         return f"--onnx {settings.onnx} is not an ONNX file (its header does not parse: {reason[:200]})"
-    mismatch = export_mismatch(meta, file_sha256(path) if path is not None else None)
+    mismatch = graph_identity_problem(settings.onnx, file_sha256(path) if path is not None else None, meta)
     if mismatch:
-        return f"--onnx {settings.onnx} {mismatch}; export this checkpoint (`scalablemap export`) or drop --onnx"
+        return f"{mismatch}; export this checkpoint (`scalablemap export`) or drop --onnx"
     return None
 
 

@@ -3,6 +3,7 @@
     scalablemap eval --data DIR --predictions preds.jsonl [--json metrics.json]
     scalablemap eval --data DIR --predictions labels/          (a `scalablemap label` folder, ego or WGS 84)
     scalablemap eval --data DIR --checkpoint model.safetensors [--save-predictions preds.jsonl] [--per-query]
+    scalablemap eval --data DIR --onnx nano-int8.onnx --backend onnxruntime|openvino   (an exported graph)
     scalablemap eval --data DIR --checkpoint model.safetensors --record [--out copy.safetensors]
     scalablemap eval --data CLEAN RICH --checkpoint model.safetensors [--json metrics.json]   (one table per set)
 
@@ -12,7 +13,7 @@ have predictions and says how many were left out.
 
 GT comes from DIR/manifest.jsonl (every sample needs `vectors`). The evaluation range is, first found:
 `--range`, DIR/dataset.json (x_range, y_range), the checkpoint's config, the long range (x +-60 m, y +-15 m).
-Torch is imported only for `--checkpoint`.
+Torch is imported only for `--checkpoint` and `--onnx`.
 
 Elements scored with `--checkpoint`: by default the MapTR evaluation protocol, the top k over query x class
 (one query may be scored twice, under two categories: it hedges for mAP), which is what published mAPs use;
@@ -60,6 +61,11 @@ def add_arguments(parser) -> None:
         "dataset (needs torch)",
     )
     src.add_argument(
+        "--onnx",
+        help="run this exported graph (fp32 or int8, `scalablemap export`; its metadata gives the config) on "
+        "--backend over the dataset",
+    )
+    src.add_argument(
         "--predictions",
         help="predictions: a label folder written by `scalablemap label` (either engine, ego or WGS 84), a JSONL "
         "file (elements lines or the service's FeatureCollections) or GeoJSON documents concatenated in one file",
@@ -77,6 +83,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--batch-size", type=int, default=1, help="--checkpoint: batch size (default 1)")
     parser.add_argument("--device", default="cpu", help="--checkpoint: torch device (default cpu)")
+    _add_graph_arguments(parser)
     parser.add_argument("--score-threshold", type=float, help="--checkpoint: override the config's score threshold")
     parser.add_argument("--save-predictions", help="--checkpoint: also write the predictions (JSONL)")
     parser.add_argument(
@@ -95,6 +102,18 @@ def add_arguments(parser) -> None:
         "--out",
         help="--record: write the checkpoint with the updated card here instead of rewriting --checkpoint (needed "
         "for the packaged checkpoint, `embedded`)",
+    )
+
+
+def _add_graph_arguments(parser) -> None:
+    parser.add_argument(
+        "--backend", choices=("onnxruntime", "openvino"), default="onnxruntime", help="--onnx: the engine"
+    )
+    parser.add_argument(
+        "--openvino-precision",
+        choices=("f32", "bf16"),
+        default="f32",
+        help="--onnx --backend openvino: the float parts' inference precision (bf16 needs AVX512_BF16 or AMX)",
     )
 
 

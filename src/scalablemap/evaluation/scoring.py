@@ -90,14 +90,44 @@ def predict_with_checkpoint(
     """Run a checkpoint over the dataset: (cfg, {sample_id: elements}). Post-processing as the official eval:
     the config's score threshold (unless given) with the 0.9 decay when nothing passes, and `mode` "topk" (the
     MapTR rule) or "per_query" (the service's answer; `scalablemap.model.postprocess.MODES`)."""
-    import torch
-
-    from scalablemap.data.dataset import MapDataset, collate_fn
     from scalablemap.model.checkpoint import load_checkpoint
-    from scalablemap.model.postprocess import PostProcess
 
     model, cfg, _meta = load_checkpoint(checkpoint, map_location=device)
     model = model.to(device).eval()
+    forward = lambda x, e: model(x.to(device), e.to(device))  # noqa: E731
+    return cfg, predict_with_forward(root, cfg, forward, batch_size, score_threshold, mode)
+
+
+def predict_with_graph(
+    root: Path, onnx: str, backend: str, batch_size: int, score_threshold=None, ov_precision="f32", mode="topk"
+):
+    """Run an exported graph (fp32 or int8, `scalablemap export`) over the dataset on `backend` (onnxruntime or
+    openvino): (cfg, {sample_id: elements}), decoded by the same post-processing as `predict_with_checkpoint`; the
+    config is the one the file's metadata carries."""
+    from scalablemap.model.config import ModelConfig
+    from scalablemap.model.engines import GRAPH_ENGINES, backend_problem
+    from scalablemap.model.export import graph_identity_problem, read_metadata
+
+    problem = backend_problem(backend)
+    if problem:
+        raise EvalError(problem)
+    meta = read_metadata(onnx)
+    problem = graph_identity_problem(onnx, meta.get("scalablemap.checkpoint_sha256"), meta)
+    if problem or "scalablemap.config" not in meta:
+        raise EvalError(problem or f"--onnx {onnx}: its metadata holds no config; export it with `scalablemap export`")
+    cfg = ModelConfig.from_dict(json.loads(meta["scalablemap.config"]))
+    extra = (ov_precision,) if backend == "openvino" else ()
+    engine = GRAPH_ENGINES[backend](onnx, None, 1, *extra)
+    return cfg, predict_with_forward(root, cfg, engine.forward, batch_size, score_threshold, mode)
+
+
+def predict_with_forward(root: Path, cfg, forward, batch_size: int, score_threshold=None, mode="topk") -> dict:
+    """{sample_id: elements} of `forward(imgs, ego2img) -> the network's output dict` over the dataset."""
+    import torch
+
+    from scalablemap.data.dataset import MapDataset, collate_fn
+    from scalablemap.model.postprocess import PostProcess
+
     post = PostProcess(cfg)
     thr = cfg.score_threshold if score_threshold is None else float(score_threshold)
     ds = MapDataset(root, cfg, augment=False)
@@ -105,7 +135,7 @@ def predict_with_checkpoint(
     with torch.no_grad():
         for start in range(0, len(ds), batch_size):
             batch = collate_fn([ds[i] for i in range(start, min(start + batch_size, len(ds)))])
-            out = model(batch["images"].to(device), batch["ego2img"].to(device))
+            out = forward(batch["images"], batch["ego2img"])
             dets = post(out, score_threshold=thr, decay=True, mode=mode)
             for sid, els in zip(batch["sample_id"], dets):
                 preds[sid] = [
@@ -118,7 +148,7 @@ def predict_with_checkpoint(
                     }
                     for e in els
                 ]
-    return cfg, preds
+    return preds
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -210,6 +240,13 @@ def check_args(args) -> Path:
             raise EvalError(f"--batch-size must be at least 1, got {args.batch_size}")
         if args.device != "cpu":
             _check_device(args.device)
+    elif getattr(args, "onnx", None):
+        if not Path(args.onnx).is_file():
+            raise EvalError(f"--onnx {args.onnx}: no such file (an ONNX graph of `scalablemap export`)")
+        if args.batch_size < 1:
+            raise EvalError(f"--batch-size must be at least 1, got {args.batch_size}")
+        if getattr(args, "record", False):
+            raise EvalError("--record writes a checkpoint's model card: it needs --checkpoint, not --onnx")
     else:
         if not Path(args.predictions).exists():
             raise EvalError(f"--predictions {args.predictions}: no such file or label folder")
@@ -284,19 +321,23 @@ def run(args) -> dict:
     root = check_args(args)
     gts = load_ground_truth(root)
     cfg, left_out = None, 0
+    mode = "per_query" if getattr(args, "per_query", False) else "topk"
     if args.checkpoint:
-        mode = "per_query" if getattr(args, "per_query", False) else "topk"
         cfg, preds = predict_with_checkpoint(
             root, args.checkpoint, args.device, args.batch_size, args.score_threshold, mode=mode
         )
-        if args.save_predictions:
-            write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
+    elif getattr(args, "onnx", None):
+        cfg, preds = predict_with_graph(
+            root, args.onnx, args.backend, args.batch_size, args.score_threshold, args.openvino_precision, mode
+        )
     else:
         preds, gts, left_out = _given_predictions(args, gts, root)
+    if cfg is not None and args.save_predictions:
+        write_predictions(args.save_predictions, ((sid, preds.get(sid, [])) for sid in gts))
     x_range, y_range, source = resolve_range(args, root, cfg)
     result = evaluate(gts, preds, x_range=x_range, y_range=y_range)
     result["range_source"] = source
-    result["elements"] = ELEMENT_RULES[mode] if args.checkpoint else "as given (--predictions)"
+    result["elements"] = ELEMENT_RULES[mode] if cfg is not None else "as given (--predictions)"
     result["samples_without_predictions"] = left_out
     result["scores"] = "fractions in [0, 1]"
     result["frame"] = EGO_FRAME
