@@ -3,7 +3,7 @@
 Every user-facing coordinate is in the nuScenes vehicle (ego) frame: x forward, y left, z up, metres,
 origin at the centre of the rear axle projected onto the ground.
 
-Folders and what they need (the README's layout table and docs/architecture.md say the same):
+Folders and what they need (docs/architecture.md says the same):
     scalablemap (src/scalablemap/*.py)  the core: frames and geometry, schema, image decoding and its limits
                             (imaging), the label-folder rules (labelfolder), georeferencing (geo), pictures
                             (render), extras, the CLI; torch-free
