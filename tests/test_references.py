@@ -38,6 +38,7 @@ ALLOWED_NAMES = {
     "openapi.json": "the service's route GET /openapi.json, not a file",
     "model.py": "a Python model of the user's own Triton model repository (docs/export.md's recipe)",
     "scalablemap.json": "the extra file inside an exported .pt2 that holds its metadata (model/export.py)",
+    "scene_eval.py": "GlobalMapNet's public evaluator, named in docs/maps.md as the protocol's source",
 }
 
 # Backticked `scalablemap.*` names in prose that are not modules or attributes, each with the reason.
@@ -46,6 +47,8 @@ ALLOWED_DOTTED = {
     "scalablemap.batch.id": "a span attribute's name (docs/service.md, Tracing)",
     "scalablemap.json": "the extra file inside an exported .pt2 that holds its metadata (model/export.py)",
     "scalablemap.preset": "an ONNX metadata_props key of an exported model (docs/export.md)",
+    "scalablemap.checkpoint_sha256": "an ONNX metadata_props key of an exported model (docs/export.md)",
+    "scalablemap.precision": "an ONNX metadata_props key of an exported model: fp32 or int8 (docs/export.md)",
     "scalablemap.batch.size": "a span attribute's name (docs/service.md, Tracing)",
     "scalablemap.request_id": "a span attribute's name (docs/service.md, Tracing)",
     "scalablemap.x._y": "tests/test_private_imports.py's made-up example of a reach-in spelled out in full",
