@@ -97,8 +97,7 @@ def eager(data: str, rounds: int) -> dict:
 
 def graphs(rounds: int, threads: int) -> dict:
     from scalablemap.model.engines import OnnxRuntimeEngine, OpenVinoEngine, installed_backends
-    from scalablemap.model.export import example_inputs, export_onnx
-    from scalablemap.model.export_cli import load_for_export
+    from scalablemap.model.export import example_inputs, export_onnx, load_for_export
 
     out, engines = {}, {}
     with tempfile.TemporaryDirectory() as tmp:

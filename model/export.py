@@ -278,6 +278,37 @@ def as_output_dict(names: tuple[str, ...], values) -> dict[str, torch.Tensor]:
     return out
 
 
+def load_for_export(checkpoint: str, preset: str | None, seed: int = 0):
+    """(model, cfg, checkpoint_sha256 or None) for `--checkpoint` (a path, 'embedded' or 'random').
+
+    Raises ValueError with a sentence naming the option when the checkpoint cannot be used."""
+    from scalablemap.model import checkpoint as ckpt
+    from scalablemap.model.config import get_preset
+
+    if checkpoint == "random":
+        from scalablemap.model.network import ScalableMap
+
+        cfg = get_preset(preset or "nano")
+        torch.manual_seed(seed)
+        return ScalableMap(cfg).eval(), cfg, None
+    if checkpoint == "embedded":
+        path = ckpt.default_checkpoint_path()
+        if path is None or not Path(path).is_file():
+            raise ValueError("--checkpoint embedded: this install has no embedded nano checkpoint")
+    else:
+        path = Path(checkpoint)
+        if not path.is_file():
+            what = "is a folder" if path.is_dir() else "does not exist"
+            raise ValueError(f"--checkpoint {path} {what}; give a .safetensors file, 'embedded' or 'random'")
+    try:
+        model, cfg, _meta = ckpt.load_checkpoint(path, map_location="cpu")
+    except Exception as e:  # a truncated or foreign file: say which and why
+        raise ValueError(f"--checkpoint {path}: not a loadable checkpoint ({type(e).__name__}: {e})") from None
+    if preset is not None and preset != cfg.name:
+        raise ValueError(f"--preset {preset} disagrees with the checkpoint {path}, which holds preset {cfg.name!r}")
+    return model.eval(), cfg, ckpt.file_sha256(path)
+
+
 __all__ = [
     "BATCH_MODES",
     "DEFAULT_OPSET",
@@ -291,6 +322,7 @@ __all__ = [
     "example_inputs",
     "export_metadata",
     "graph_identity",
+    "load_for_export",
     "graph_identity_problem",
     "graph_precision",
     "export_onnx",

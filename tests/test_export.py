@@ -317,8 +317,14 @@ def test_paper_r50_long_exports_to_both_formats(tmp_path):
     outputs match PyTorch (logits and drivable within 5e-3, points within 5e-3 of the normalised range: an
     untrained model's logits are large and its points sit near 0.5, so compare the raw outputs only)."""
     from scalablemap.model.engines import OnnxRuntimeEngine
-    from scalablemap.model.export import RawHeads, example_inputs, export_onnx, export_program, load_program
-    from scalablemap.model.export_cli import load_for_export
+    from scalablemap.model.export import (
+        RawHeads,
+        example_inputs,
+        export_onnx,
+        export_program,
+        load_for_export,
+        load_program,
+    )
 
     model, cfg, sha = load_for_export("random", "paper-r50-long")
     x, e = example_inputs(cfg, 1, seed=11)

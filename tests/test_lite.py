@@ -285,8 +285,7 @@ def test_lite_exports_and_runs_on_the_graph_backends(tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
     from scalablemap.model.engines import OnnxRuntimeEngine, OpenVinoEngine, installed_backends
-    from scalablemap.model.export import RawHeads, example_inputs, export_onnx
-    from scalablemap.model.export_cli import load_for_export
+    from scalablemap.model.export import RawHeads, example_inputs, export_onnx, load_for_export
 
     model, cfg, sha = load_for_export("random", "lite")
     x, e = example_inputs(cfg, 1, seed=5)

@@ -269,6 +269,7 @@ def test_diff_finds_the_edits_and_never_calls_unseen_removed(tmp_path):
     assert r.returncode == 0, r.stderr
     score = json.loads((tmp_path / "score.json").read_text())
     assert score["precision"] >= 0.9 and score["recall"] == 1.0, score
+    assert score["by_kind"]["removed"]["still_in_new_map"] == 0  # the crossing's paint is gone from the new map
     found = json.loads((tmp_path / "changes-found.geojson").read_text())["features"]
     kinds = {(f["properties"]["change"], f["properties"]["category"]) for f in found}
     assert {("removed", "ped_crossing"), ("moved", "boundary"), ("added", "divider")} <= kinds
@@ -373,3 +374,23 @@ def test_more_frames_of_one_area_give_the_same_map_and_bench_reports_memory(tmp_
     one, two = (json.loads((tmp_path / f"map-x{k}-local.geojson").read_text())["features"] for k in (1, 2))
     cats = [sorted(f["properties"]["category"] for f in m) for m in (one, two)]
     assert cats[0] == cats[1] and "ped_crossing" in cats[0]  # twice the drives over one street: the same map
+
+
+def test_a_removal_the_new_map_still_has_is_counted_apart():
+    """A removed divider the new build still draws is invisible against any prior: the score counts it apart."""
+    from shapely.geometry import box
+
+    from scalablemap.formats.mapworld import CHANGES_PROFILE, MAP_PROFILE
+    from scalablemap.maps.diff import SeenArea, score_changes
+    from scalablemap.maps.mapfile import MapDocument, MapFeature
+
+    line = np.array([[0.0, 0.0], [40.0, 0.0]])
+    gone = MapFeature("divider", line, False, {"change": "removed", "element_id": "d1"})
+    other = MapFeature("divider", line + [0.0, 50.0], False, {"change": "removed", "element_id": "d2"})
+    truth = MapDocument(CHANGES_PROFILE, ORIGIN, [gone, other], {})
+    seen = SeenArea(box(-50, -50, 100, 100))
+    still = MapDocument(MAP_PROFILE, ORIGIN, [MapFeature("divider", line + [0.0, 0.4], False, {})], {})
+    removed = score_changes([], truth, seen, still)["by_kind"]["removed"]
+    assert removed["known_in_area_seen"] == 2 and removed["still_in_new_map"] == 1
+    assert removed["still_in_new_map_recalled"] == 0
+    assert "still_in_new_map" not in score_changes([], truth, seen)["by_kind"]["removed"]

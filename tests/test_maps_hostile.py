@@ -151,14 +151,14 @@ def test_a_200k_point_line_keeps_memory_bounded(tiny, tmp_path):
     labels = tmp_path / "labels"
     shutil.copytree(tiny / "labels", labels)
     _set_first_line(_label(labels), np.stack([np.linspace(0, 50, 200_000), np.zeros(200_000)], 1).tolist())
-    code = (
-        "import resource, sys; from scalablemap.cli import main; rc = main(sys.argv[1:]); "
-        "print('peak_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)"
-    )
+    from scalablemap.bench.label_bench import CHILD_PEAK  # the child's own VmHWM, not the suite's RSS it forked from
+
+    code = CHILD_PEAK + "import sys\nfrom scalablemap.cli import main\nrc = main(sys.argv[1:])\n"
+    code += "print('peak_mb', _peak_mb())\nsys.exit(rc)\n"
     r = subprocess.run([sys.executable, "-c", code, *_build_args(tiny, tmp_path / "m.geojson", labels)],
                        capture_output=True, text=True, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    peak_mb = int(r.stdout.split("peak_kb")[-1]) / 1024
+    peak_mb = float(r.stdout.split("peak_mb")[-1])
     assert peak_mb < 2048 and "more than 10000" in r.stdout
 
 

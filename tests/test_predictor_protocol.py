@@ -155,13 +155,13 @@ def test_the_client_renderer_is_the_core_renderer():
 
 
 def test_the_routers_ship_in_the_wheel():
-    """Every package folder of the service is in pyproject's `packages` (an editable install finds a missing one,
-    a wheel does not)."""
+    """setup.py puts every package under pyproject's package-dir folders in the wheel (tests/test_install.py builds
+    it and compares with the tree); a package is a folder with an __init__.py, so a service folder of Python files
+    without one (a namespace package) would be left out of the wheel while an editable install still finds it."""
     import tomllib
 
-    packages = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    folders = {
-        ".".join(["scalablemap.service", *p.parent.relative_to(ROOT / "service").parts])
-        for p in (ROOT / "service").rglob("__init__.py")
-    }
-    assert folders <= packages, f"not packaged: {sorted(folders - packages)}"
+    mapping = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    assert mapping.get("scalablemap.service") == "service", mapping
+    for folder in {p.parent for p in (ROOT / "service").rglob("*.py")}:
+        assert (folder / "__init__.py").is_file(), f"{folder.relative_to(ROOT)} has Python files but no __init__.py"
+    assert (ROOT / "service" / "routes" / "__init__.py").is_file()

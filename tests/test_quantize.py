@@ -89,8 +89,8 @@ def assert_same_map(pairs) -> None:
 
 
 def test_int8_file_says_what_it_is(nano, int8_file, calib_dir):
+    from scalablemap.data.calibration import read_calibration
     from scalablemap.model.export import graph_identity, read_metadata
-    from scalablemap.model.quantize import read_calibration
 
     meta = read_metadata(int8_file)
     ident = graph_identity(meta)
@@ -112,7 +112,7 @@ def test_int8_file_says_what_it_is(nano, int8_file, calib_dir):
 
 
 def test_digest_changes_with_the_scenes(nano, calib_dir, tmp_path):
-    from scalablemap.model.quantize import read_calibration
+    from scalablemap.data.calibration import read_calibration
 
     a = read_calibration([calib_dir], nano.cfg)
     b = read_calibration([calib_dir], nano.cfg, max_scenes=CALIB_SCENES - 1)

@@ -27,7 +27,7 @@ from scalablemap.console import error_line, usage_error
 COMMANDS: dict[str, tuple[str, str, str | None]] = {
     "serve": ("scalablemap.service.cli", "run the HTTP inference service", "serve"),
     "info": ("scalablemap.model.info", "model summary of a preset (and checkpoint)", "model"),
-    "export": ("scalablemap.model.export_cli", "write the network as ONNX or a torch.export program", "model"),
+    "export": ("scalablemap.training.export_cli", "write the network as ONNX or a torch.export program", "model"),
     "synth": ("scalablemap.data.synth_cli", "generate synthetic surround-view scenes", None),
     "convert-nuscenes": ("scalablemap.data.nuscenes", "convert nuScenes + map expansion to a manifest", None),
     "train": ("scalablemap.training.cli", "train a preset on a manifest dataset", "model"),

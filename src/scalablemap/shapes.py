@@ -25,6 +25,10 @@ from shapely.geometry import LineString, MultiLineString, Polygon, box
 
 from scalablemap.geometry import orient_ring
 
+# The ground truth's margin (metres): crossings are clipped to the range grown by it, road boundaries to the range
+# shrunk by it (`scalablemap.data.gt`); `map eval` cuts a built map's windows by the same rule.
+GT_MARGIN_M = 0.2
+
 
 def range_box(x_range, y_range, margin: float = 0.0) -> Polygon:
     """The range as a shapely box, grown by `margin` metres on every side (shrunk when negative)."""
@@ -105,4 +109,4 @@ def polygon_rings(geoms, min_length: float = 0.0) -> list[np.ndarray]:
     return rings
 
 
-__all__ = ["clip_lines", "clip_polygon", "inside_range", "line_parts", "polygon_rings", "range_box"]
+__all__ = ["GT_MARGIN_M", "clip_lines", "clip_polygon", "inside_range", "line_parts", "polygon_rings", "range_box"]

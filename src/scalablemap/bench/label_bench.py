@@ -32,14 +32,26 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-# Runs the CLI in a child process and reports its own peak RSS (the driver's) and wall time.
-_WRAPPER = (
-    "import json, resource, sys, time\n"
+# Runs the CLI in a child process and reports its own peak RSS (the driver's) and wall time. The peak is VmHWM of
+# /proc/self/status, this process's own; ru_maxrss would start at the parent's RSS (Linux carries it over the
+# fork and exec), which hid the child's figure under the benchmark's. Where /proc is missing, ru_maxrss is it.
+CHILD_PEAK = (
+    "def _peak_mb():\n"
+    "    try:\n"
+    "        for line in open('/proc/self/status'):\n"
+    "            if line.startswith('VmHWM:'):\n"
+    "                return int(line.split()[1]) / 1024\n"
+    "    except OSError:\n"
+    "        pass\n"
+    "    import resource\n"
+    "    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
+)
+_WRAPPER = CHILD_PEAK + (
+    "import json, sys, time\n"
     "from scalablemap.cli import main\n"
     "t0 = time.monotonic()\n"
     "rc = main(sys.argv[2:])\n"
-    "ru = resource.getrusage(resource.RUSAGE_SELF)\n"
-    "json.dump({'rc': rc, 'wall_s': time.monotonic() - t0, 'peak_rss_mb': ru.ru_maxrss / 1024}, open(sys.argv[1], 'w'))\n"
+    "json.dump({'rc': rc, 'wall_s': time.monotonic() - t0, 'peak_rss_mb': _peak_mb()}, open(sys.argv[1], 'w'))\n"
 )
 
 

@@ -67,10 +67,14 @@ def simulated_labels(folder: Path, streets: int, length: float, scale: int, seed
 
 
 def _timed_build(labels: Path, out: Path, engine: str) -> dict:
+    from scalablemap.bench.label_bench import CHILD_PEAK
+
+    code = CHILD_PEAK + "import sys\nfrom scalablemap.cli import main\nrc = main(sys.argv[1:])\n"
+    code += "print('peak_rss_mb', _peak_mb(), file=sys.stderr)\nsys.exit(rc)\n"
     cmd = [
         sys.executable,
-        "-m",
-        "scalablemap.cli",
+        "-c",
+        code,
         "map",
         "build",
         "--labels",
@@ -83,16 +87,12 @@ def _timed_build(labels: Path, out: Path, engine: str) -> dict:
         str(out),
     ]
     t = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(p.pid, 0)  # this child's own peak memory (getrusage would mix children)
-    p.returncode = os.waitstatus_to_exitcode(status)
+    p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t
-    err = p.stderr.read().decode(errors="replace")
-    p.stdout.close()
-    p.stderr.close()
     if p.returncode != 0:
-        raise RuntimeError(f"map build failed: {err[-2000:]}")
-    return {"seconds": round(wall, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024.0, 1)}
+        raise RuntimeError(f"map build failed: {p.stderr[-2000:]}")
+    peak = float(p.stderr.rsplit("peak_rss_mb", 1)[1].split()[0])  # the child's own VmHWM (label_bench.CHILD_PEAK)
+    return {"seconds": round(wall, 2), "peak_rss_mb": round(peak, 1)}
 
 
 def run(args, log) -> dict:

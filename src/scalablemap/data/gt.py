@@ -19,9 +19,9 @@ import shapely
 from shapely.ops import unary_union
 
 from scalablemap.geometry import cell_centres
-from scalablemap.shapes import clip_lines, polygon_rings, range_box
+from scalablemap.shapes import GT_MARGIN_M, clip_lines, polygon_rings, range_box
 
-MARGIN = 0.2
+MARGIN = GT_MARGIN_M  # the one value lives in scalablemap.shapes
 
 
 def _rings_to_vectors(rings, x_range, y_range, margin: float, category: str) -> list[dict]:

@@ -320,6 +320,25 @@ def generate(
     return {"samples": samples, "seconds": dt, "rate": samples / dt if dt > 0 else float("inf")}
 
 
+def _options(args):
+    """(effects, None) for good scene options, else (None, the sentence saying what is wrong)."""
+    from scalablemap.data.rich_effects import EffectsError, parse_effects, resolve_effects
+
+    try:
+        effects = parse_effects(args.effects)
+        resolve_effects(args.scene_style, effects)
+    except EffectsError as e:
+        return None, str(e)
+    for flag, value, least in (
+        ("--samples", args.samples, 1),
+        ("--start", args.start, 0),
+        ("--workers", args.workers, 1),
+    ):
+        if value < least:
+            return None, f"{flag} must be at least {least}, got {value}"
+    return effects, None
+
+
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
@@ -327,30 +346,18 @@ def main(args) -> int:
             args.image_size, getattr(args, "preset", None), getattr(args, "supersample", None)
         )
     except ValueError as e:
-        log.error("synth: %s", e)
+        log.error("%s", error_line("synth", str(e)))
         return 2
     if getattr(args, "town", None) is not None:
         from scalablemap.data.town_cli import main_town
 
         return main_town(args)
-    from scalablemap.data.rich_effects import EffectsError, parse_effects, resolve_effects
     from scalablemap.data.synth_target import TargetError
 
-    try:
-        effects = parse_effects(args.effects)
-        resolve_effects(args.scene_style, effects)
-    except EffectsError as e:
-        log.error("%s", error_line("synth", str(e)))
+    effects, problem = _options(args)
+    if problem:
+        log.error("%s", error_line("synth", problem))
         return 2
-
-    for flag, value, least in (
-        ("--samples", args.samples, 1),
-        ("--start", args.start, 0),
-        ("--workers", args.workers, 1),
-    ):
-        if value < least:
-            log.error("%s", error_line("synth", f"{flag} must be at least {least}, got {value}"))
-            return 2
     try:
         stats = generate(
             args.out,

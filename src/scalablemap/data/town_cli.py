@@ -233,7 +233,6 @@ def generate_town(
     from scalablemap.data.town_drives import pose_noise as noise_of
     from scalablemap.data.town_io import town_member
     from scalablemap.data.town_render import prepare
-    from scalablemap.formats.mapworld import TRUTH_POSES_NAME
     from scalablemap.geo import MapOrigin
 
     fx = _town_effects(scene_style, effects)
@@ -257,6 +256,16 @@ def generate_town(
     prepare(town)
     jobs = [(d, k) for d in range(drives) for k in range(frames)]
     t0 = time.perf_counter()
+    _write_frames(out, jobs, workers)
+    dt = time.perf_counter() - t0
+    return {"frames": len(jobs), "seconds": dt, "rate": len(jobs) / dt if dt > 0 else float("inf")}
+
+
+def _write_frames(out: Path, jobs: list, workers: int) -> None:
+    """Render every (drive, frame) job of `_STATE` and write the manifest and the true poses, each through a
+    temporary file renamed at the end (an interrupted run leaves no manifest)."""
+    from scalablemap.formats.mapworld import TRUTH_POSES_NAME
+
     tmp, poses = out / (MANIFEST_NAME + ".tmp"), out / (TRUTH_POSES_NAME + ".tmp")
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     with tmp.open("w", encoding="utf-8") as f, poses.open("w", encoding="utf-8") as g:
@@ -270,8 +279,6 @@ def generate_town(
     tmp.replace(out / MANIFEST_NAME)
     poses.replace(out / TRUTH_POSES_NAME)
     _STATE.clear()
-    dt = time.perf_counter() - t0
-    return {"frames": len(jobs), "seconds": dt, "rate": len(jobs) / dt if dt > 0 else float("inf")}
 
 
 def main_town(args) -> int:

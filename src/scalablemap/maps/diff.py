@@ -366,8 +366,20 @@ def _judged_share(f: MapFeature, seen: SeenArea) -> bool:
     return np.mean([seen.judged(p) for p in pieces]) >= 0.5
 
 
-def score_changes(reported: list[Change], truth: MapDocument, seen: SeenArea) -> dict:
-    """Precision and recall of `reported` against the known edits inside the area seen."""
+def still_mapped(removed: MapFeature, new: MapDocument) -> bool:
+    """Whether `new` still has an element of the removed one's class over it: its points lie, on average, within
+    CHANGE_MATCH_M of the new map's elements of that class. Such a removal is invisible against any prior (the
+    true one and one the same model built alike): the new map says the paint is still there."""
+    lines = [LineString(f.points) for f in new.features if f.category == removed.category and len(f.points) >= 2]
+    if not lines:
+        return False
+    near = shapely.distance(shapely.points(removed.points), shapely.union_all(lines))
+    return float(near.mean()) <= CHANGE_MATCH_M
+
+
+def score_changes(reported: list[Change], truth: MapDocument, seen: SeenArea, new: MapDocument | None = None) -> dict:
+    """Precision and recall of `reported` against the known edits inside the area seen; with the new map, also how
+    many known removals it still maps (`by_kind.removed.still_in_new_map`: no prior can show those)."""
     known = [f for f in truth.features if _judged_share(f, seen)]
     hit = np.zeros(len(known), bool)
     tp = 0
@@ -384,6 +396,11 @@ def score_changes(reported: list[Change], truth: MapDocument, seen: SeenArea) ->
         rk = [r for r in reported if r.kind == kind]
         kk = [i for i, t in enumerate(known) if t.properties.get("change") == kind]
         by_kind[kind] = {"reported": len(rk), "known_in_area_seen": len(kk), "recalled": int(hit[kk].sum())}
+    if new is not None:
+        gone = [i for i, t in enumerate(known) if t.properties.get("change") == "removed"]
+        kept = [i for i in gone if still_mapped(known[i], new)]
+        by_kind["removed"]["still_in_new_map"] = len(kept)
+        by_kind["removed"]["still_in_new_map_recalled"] = int(hit[kept].sum())
     return {
         "precision": tp / len(reported) if reported else float("nan"),
         "recall": float(hit.mean()) if len(known) else float("nan"),
@@ -456,7 +473,7 @@ def diff_main(args) -> int:
         + (" within the prior's coverage" if isinstance(prior.members.get("coverage"), dict) else ""),
         "area_seen_m2": round(float(seen.area.area), 1),
     }
-    report = score_changes(changes, truth, seen) if truth is not None else None
+    report = score_changes(changes, truth, seen, new) if truth is not None else None
     write_document(args.out, changes_document(changes, new.origin, meta))
     if report is not None and args.json is not None:
         write_atomic(Path(args.json), (json.dumps(report, indent=2) + "\n").encode("utf-8"))

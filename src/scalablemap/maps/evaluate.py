@@ -27,13 +27,12 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from scalablemap.data.gt import MARGIN as GT_MARGIN
 from scalablemap.evaluation.chamfer import evaluate, greedy_tpfp, resample_polylines, voc_area_ap
 from scalablemap.formats.mapworld import ELEMENT_MATCH_M as MATCH_M
 from scalablemap.geometry import CLASSES as CATS
 from scalablemap.maps.frames import WINDOW_X, WINDOW_Y, Frame, MapInputError, manifest_samples, pose_to_2d
 from scalablemap.maps.mapfile import MapFeature, read_map, read_town, same_origin
-from scalablemap.shapes import clip_lines, clip_polygon
+from scalablemap.shapes import GT_MARGIN_M, clip_lines, clip_polygon
 
 
 def read_truth_poses(path: Path) -> dict[str, dict]:
@@ -76,7 +75,7 @@ def clip_feature(f: MapFeature, frame: Frame) -> list[dict]:
         parts = [np.asarray(p.exterior.coords) for p in clip_polygon(ego, WINDOW_X, WINDOW_Y)]
         return [{"category": f.category, "points": p, "closed": True, "score": score} for p in parts]
     if f.category == "boundary":
-        parts = clip_lines(ego, WINDOW_X, WINDOW_Y, margin=-GT_MARGIN, merge=True)
+        parts = clip_lines(ego, WINDOW_X, WINDOW_Y, margin=-GT_MARGIN_M, merge=True)
     else:
         parts = clip_lines(ego, WINDOW_X, WINDOW_Y, merge=False)
     return [{"category": f.category, "points": p, "closed": False, "score": score} for p in parts]

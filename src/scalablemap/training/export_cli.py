@@ -77,39 +77,6 @@ def _add_quantize_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def load_for_export(checkpoint: str, preset: str | None, seed: int = 0):
-    """(model, cfg, checkpoint_sha256 or None) for `--checkpoint` (a path, 'embedded' or 'random').
-
-    Raises ValueError with a sentence naming the option when the checkpoint cannot be used."""
-    import torch
-
-    from scalablemap.model import checkpoint as ckpt
-    from scalablemap.model.config import get_preset
-
-    if checkpoint == "random":
-        from scalablemap.model.network import ScalableMap
-
-        cfg = get_preset(preset or "nano")
-        torch.manual_seed(seed)
-        return ScalableMap(cfg).eval(), cfg, None
-    if checkpoint == "embedded":
-        path = ckpt.default_checkpoint_path()
-        if path is None or not Path(path).is_file():
-            raise ValueError("--checkpoint embedded: this install has no embedded nano checkpoint")
-    else:
-        path = Path(checkpoint)
-        if not path.is_file():
-            what = "is a folder" if path.is_dir() else "does not exist"
-            raise ValueError(f"--checkpoint {path} {what}; give a .safetensors file, 'embedded' or 'random'")
-    try:
-        model, cfg, _meta = ckpt.load_checkpoint(path, map_location="cpu")
-    except Exception as e:  # a truncated or foreign file: say which and why
-        raise ValueError(f"--checkpoint {path}: not a loadable checkpoint ({type(e).__name__}: {e})") from None
-    if preset is not None and preset != cfg.name:
-        raise ValueError(f"--preset {preset} disagrees with the checkpoint {path}, which holds preset {cfg.name!r}")
-    return model.eval(), cfg, ckpt.file_sha256(path)
-
-
 def _out_problem(out: Path) -> str | None:
     parent = out.resolve().parent
     if out.is_dir():
@@ -144,7 +111,8 @@ def _quantize_problem(args) -> str | None:
 
 
 def _calibration(args, cfg):
-    from scalablemap.model.quantize import RECOMMENDED_CALIBRATION_SCENES, read_calibration
+    from scalablemap.data.calibration import read_calibration
+    from scalablemap.model.quantize import RECOMMENDED_CALIBRATION_SCENES
 
     calib = read_calibration(args.calibration, cfg, max_scenes=args.calibration_scenes)
     if calib.scenes < RECOMMENDED_CALIBRATION_SCENES:
@@ -180,7 +148,7 @@ def _write(args, model, cfg, sha, out: Path, calib) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from scalablemap._extras import MissingDependency, require
-    from scalablemap.model.export import OPSETS
+    from scalablemap.model.export import OPSETS, load_for_export
 
     out = Path(args.out)
     problem = _out_problem(out)
@@ -217,4 +185,4 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "load_for_export", "main"]
+__all__ = ["add_arguments", "main"]
