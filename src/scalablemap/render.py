@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from scalablemap.formats.geojson import decode_feature_collection
-from scalablemap.geometry import ego_to_image
+from scalablemap.geometry import CLASSES, ego_to_image
 from scalablemap.schema import Calibration, ManifestSample
 
 COLOURS: dict[str, tuple[int, int, int]] = {
@@ -238,7 +238,7 @@ def _header(width: int, title: str | None) -> Image.Image:
     lines = _wrap(tmp, text, f, width - 12)
     # legend items, wrapped onto as many rows as the width needs
     items, x, row = [], 6, 0
-    for cat in ("divider", "ped_crossing", "boundary"):
+    for cat in CLASSES:
         w = 18 + int(tmp.textlength(LABELS[cat], font=f)) + 12
         if x > 6 and x + w > width:
             x, row = 6, row + 1
